@@ -1,0 +1,565 @@
+//! 2-D convolutions whose backward candle does slowly or wrongly: a dense conv (groups = 1)
+//! whose input and weight gradients run through gemm on CPU and whose input gradient is
+//! skipped when the input needs none (the image), and a depthwise conv (groups = C, any
+//! kernel, stride, padding, dilation) that is one kernel rather than C convs. No bias: add it
+//! with a broadcast.
+//!
+//! Why (re-checked in candle-core 0.11.1):
+//! - `Op::Conv2D` backward (`src/backprop.rs`) computes the input gradient with
+//!   `conv_transpose2d`, a direct loop on CPU (`cpu_backend/mod.rs`, `ConvTranspose2D`), about
+//!   3× slower than the forward's im2col + gemm; it always computes it, and it takes the
+//!   transposed conv's output padding from the height only, so a stride-2 conv on a 9×10 map
+//!   fails in backward with a shape error.
+//! - `Tensor::conv2d_with_algo` (`src/conv.rs`) runs groups > 1 as `chunk` + one conv per
+//!   group + `cat`: a depthwise conv over C channels is C tiny convs.
+//!
+//! How: the forward is candle's own conv2d (im2col + gemm) on detached tensors, attached to
+//! the graph by a custom op whose backward does, per image, `dW += G · colsᵀ` and
+//! `dX = col2im(Wᵀ · G)` with the im2col / col2im kernels below and candle's matmul (gemm).
+//! On other devices [`conv2d`] is candle's conv2d ([`conv2d_taps`] for shapes where candle's
+//! backward fails) and [`depthwise_conv2d`] a composition of shifted strided views (module
+//! `pool`'s windows), both differentiable there.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use rayon::prelude::*;
+
+/// Stride, padding and dilation of a convolution (the same along both axes).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvParams {
+    /// Step between output positions.
+    pub stride: usize,
+    /// Zero padding on each side.
+    pub padding: usize,
+    /// Spacing between kernel taps.
+    pub dilation: usize,
+}
+
+impl Default for ConvParams {
+    fn default() -> Self {
+        Self { stride: 1, padding: 0, dilation: 1 }
+    }
+}
+
+/// The full geometry of one conv: input channels and size, kernel, output size.
+#[derive(Clone, Copy, Debug)]
+struct Geom {
+    c: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    p: ConvParams,
+    ho: usize,
+    wo: usize,
+}
+
+fn out_len(len: usize, k: usize, p: ConvParams) -> Result<usize> {
+    let span = p.dilation * (k - 1) + 1;
+    if p.stride == 0 || p.dilation == 0 {
+        bail!("conv2d: stride and dilation must be positive ({p:?})")
+    }
+    if len + 2 * p.padding < span {
+        bail!("conv2d: input length {len} with padding {} is smaller than the kernel span {span}", p.padding)
+    }
+    Ok((len + 2 * p.padding - span) / p.stride + 1)
+}
+
+impl Geom {
+    fn new(x: &Tensor, kh: usize, kw: usize, p: ConvParams) -> Result<Self> {
+        let (_, c, h, w) = x.dims4()?;
+        Ok(Self { c, h, w, kh, kw, p, ho: out_len(h, kh, p)?, wo: out_len(w, kw, p)? })
+    }
+
+    /// The input cell a tap reads for an output position, if it is not padding.
+    #[inline]
+    fn src(o: usize, tap: usize, p: ConvParams, len: usize) -> Option<usize> {
+        let i = (o * p.stride + tap * p.dilation) as isize - p.padding as isize;
+        (i >= 0 && (i as usize) < len).then_some(i as usize)
+    }
+}
+
+/// Along one axis, for one kernel tap: the output positions `lo..hi` whose input cell is not
+/// padding, and the input cell `lo` reads (consecutive outputs read every `stride`-th cell).
+fn valid(outs: usize, tap: usize, p: ConvParams, len: usize) -> (usize, usize, usize) {
+    let (off, s) = (tap * p.dilation, p.stride);
+    // Input index of output o: o·s + off − padding.
+    let lo = if p.padding > off { (p.padding - off).div_ceil(s) } else { 0 };
+    let hi = if len + p.padding > off { (len + p.padding - off).div_ceil(s).min(outs) } else { 0 };
+    let lo = lo.min(hi);
+    (lo, hi, (lo * s + off).saturating_sub(p.padding))
+}
+
+/// The `n` cells of `line` from `first` on, every `s`-th.
+fn cells<T>(line: &[T], first: usize, n: usize, s: usize) -> impl Iterator<Item = &T> {
+    line[first..].iter().step_by(s).take(n)
+}
+
+/// [`cells`], mutable.
+fn cells_mut<T>(line: &mut [T], first: usize, n: usize, s: usize) -> impl Iterator<Item = &mut T> {
+    line[first..].iter_mut().step_by(s).take(n)
+}
+
+fn fast(x: &Tensor, w: &Tensor) -> bool {
+    crate::cpu::fast(x) && x.dtype() == w.dtype()
+}
+
+fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => bail!("advent-nn conv kernel: input is not contiguous"),
+    }
+}
+
+macro_rules! float_dispatch {
+    ($dtype:expr, $name:expr, $f:ident :: <T> ( $($arg:expr),* )) => {
+        match $dtype {
+            DType::F32 => $f::<f32>($($arg),*),
+            DType::F64 => $f::<f64>($($arg),*),
+            d => bail!("{} CPU kernel: unsupported dtype {d:?}", $name),
+        }
+    };
+}
+
+/// Dense 2-D convolution, `x` (B, C, H, W) with `weight` (Cout, C, kh, kw) → (B, Cout, Ho, Wo),
+/// PyTorch's `F.conv2d(x, weight, None, stride, padding, dilation, groups=1)`. On CPU
+/// (f32/f64) its backward runs through gemm and leaves out the input gradient when `x`
+/// depends on no variable (`Tensor::track_op`); elsewhere it is [`conv2d_portable`].
+pub fn conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
+    let (_, c, _, _) = x.dims4()?;
+    let (_, wc, kh, kw) = weight.dims4()?;
+    if wc != c {
+        bail!("conv2d: weight {:?} expects {wc} input channels, input {:?} has {c}", weight.dims(), x.dims())
+    }
+    let geom = Geom::new(x, kh, kw, p)?;
+    if !fast(x, weight) {
+        return conv2d_portable(x, weight, p);
+    }
+    let y = x.detach().conv2d(&weight.detach(), p.padding, p.stride, p.dilation, 1)?;
+    x.apply_op2(weight, Conv2dGemm { geom, y: std::sync::Mutex::new(Some(y)) })
+}
+
+/// [`conv2d`] without the CPU backward (what non-CPU devices run): candle's conv2d where its
+/// backward works, [`conv2d_taps`] where it would fail (its transposed conv takes the output
+/// padding from the height only, `Op::Conv2D` in `backprop.rs`, so the width's must agree).
+pub fn conv2d_portable(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let (_, _, kh, kw) = weight.dims4()?;
+    let g = Geom::new(x, kh, kw, p)?;
+    // The output padding candle's backward needs along each axis.
+    let out_pad =
+        |len: usize, o: usize, k: usize| len + 2 * p.padding - ((o - 1) * p.stride + p.dilation * (k - 1) + 1);
+    if out_pad(h, g.ho, kh) == out_pad(w, g.wo, kw) {
+        x.conv2d(weight, p.padding, p.stride, p.dilation, 1)
+    } else {
+        conv2d_taps(x, weight, p)
+    }
+}
+
+/// Dense conv as a sum over the kh·kw kernel taps of `tap(x) · W[:, :, i, j]ᵀ`, each tap a
+/// strided view of the zero-padded input: candle ops only, differentiable for any shape.
+/// Slow; [`conv2d_portable`] uses it only where candle's own backward would fail.
+pub fn conv2d_taps(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
+    let (b, c, _, _) = x.dims4()?;
+    let (cout, wc, kh, kw) = weight.dims4()?;
+    if wc != c {
+        bail!("conv2d: weight {:?} expects {wc} input channels, input {:?} has {c}", weight.dims(), x.dims())
+    }
+    let taps = crate::pool::Taps::new(x, (kh, kw), p.stride, p.padding, p.dilation)?;
+    let (ho, wo) = (taps.out_h, taps.out_w);
+    let mut sum: Option<Tensor> = None;
+    for i in 0..kh {
+        for j in 0..kw {
+            // (B·Ho·Wo, C) · (C, Cout)
+            let t = taps.tap(i, j)?.permute((0, 2, 3, 1))?.contiguous()?.reshape((b * ho * wo, c))?;
+            let wij = weight.narrow(2, i, 1)?.narrow(3, j, 1)?.reshape((cout, c))?;
+            let term = t.matmul(&wij.t()?)?;
+            sum = Some(match sum {
+                None => term,
+                Some(s) => (s + term)?,
+            });
+        }
+    }
+    let Some(sum) = sum else { bail!("conv2d: empty kernel") };
+    sum.reshape((b, ho, wo, cout))?.permute((0, 3, 1, 2))?.contiguous()
+}
+
+/// Attaches candle's forward result to `x` and `weight` with a gemm backward. The result is
+/// handed over once, in the forward, and not kept by the graph (only `x` and `weight` are).
+struct Conv2dGemm {
+    geom: Geom,
+    y: std::sync::Mutex<Option<Tensor>>,
+}
+
+fn take_out<T: WithDType>(y: &Tensor) -> Result<(CpuStorage, Shape)> {
+    Ok((T::to_cpu_storage_owned(y.flatten_all()?.to_vec1::<T>()?), y.shape().clone()))
+}
+
+impl CustomOp2 for Conv2dGemm {
+    fn name(&self) -> &'static str {
+        "advent-conv2d"
+    }
+
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        let y = self.y.lock().map_err(|_| candle_core::Error::Msg("conv2d: poisoned lock".into()))?.take();
+        let Some(y) = y else { bail!("conv2d: the forward result was already taken") };
+        float_dispatch!(y.dtype(), "conv2d", take_out::<T>(&y))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = self.geom;
+        let (b, cout, ho, wo) = grad.dims4()?;
+        let ckk = g.c * g.kh * g.kw;
+        let w2 = weight.reshape((cout, ckk))?; // (Cout, C·kh·kw)
+        let w2t = w2.t()?; // (C·kh·kw, Cout)
+                           // Leave out what nothing needs: the image's gradient, a frozen weight's.
+        let (want_dx, want_dw) = (x.track_op(), weight.track_op());
+        let x = x.detach().contiguous()?;
+        let grad = grad.contiguous()?;
+        let mut dw: Option<Tensor> = None;
+        let mut dx = Vec::with_capacity(if want_dx { b } else { 0 });
+        for i in 0..b {
+            let gi = grad.narrow(0, i, 1)?.reshape((cout, ho * wo))?; // (Cout, Ho·Wo)
+            if want_dw {
+                let cols = x.narrow(0, i, 1)?.apply_op1_no_bwd(&Im2Col(g))?; // (C·kh·kw, Ho·Wo)
+                let dwi = gi.matmul(&cols.t()?)?; // (Cout, C·kh·kw)
+                dw = Some(match dw {
+                    None => dwi,
+                    Some(acc) => (acc + dwi)?,
+                });
+            }
+            if want_dx {
+                let dcols = w2t.matmul(&gi)?; // (C·kh·kw, Ho·Wo)
+                dx.push(dcols.apply_op1_no_bwd(&Col2Im(g))?); // (1, C, H, W)
+            }
+        }
+        let dw = match dw {
+            Some(dw) => Some(dw.reshape(weight.dims())?),
+            None => None,
+        };
+        let dx = if want_dx { Some(Tensor::cat(&dx, 0)?) } else { None };
+        Ok((dx, dw))
+    }
+}
+
+/// One image (1, C, H, W) → its columns (C·kh·kw, Ho·Wo): row (c, i, j), column (oh, ow)
+/// holds the input cell tap (i, j) of output (oh, ow) reads, 0 on padding.
+struct Im2Col(Geom);
+
+impl Im2Col {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let x = slice::<T>(s, l)?;
+        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
+        let mut out = vec![T::zero(); g.c * kk * howo];
+        out.par_chunks_mut(howo).enumerate().for_each(|(row, out)| {
+            let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
+            let plane = &x[c * hw..(c + 1) * hw];
+            for oh in 0..g.ho {
+                let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                let line = &plane[sh * g.w..(sh + 1) * g.w];
+                let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+                let dst = &mut out[oh * g.wo + lo..oh * g.wo + hi];
+                for (d, &v) in dst.iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
+                    *d = v;
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((g.c * kk, howo))))
+    }
+}
+
+impl CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "advent-im2col"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s.dtype(), "im2col", run_im2col::<T>(self, s, l))
+    }
+}
+
+fn run_im2col<T: WithDType>(op: &Im2Col, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+    op.run::<T>(s, l)
+}
+
+/// Columns (C·kh·kw, Ho·Wo) → one image gradient (1, C, H, W): each column entry added to
+/// the input cell it was read from (the adjoint of [`Im2Col`]).
+struct Col2Im(Geom);
+
+impl Col2Im {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let cols = slice::<T>(s, l)?;
+        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
+        let mut out = vec![T::zero(); g.c * hw];
+        out.par_chunks_mut(hw).enumerate().for_each(|(c, plane)| {
+            for q in 0..kk {
+                let (i, j) = (q / g.kw, q % g.kw);
+                let col = &cols[(c * kk + q) * howo..(c * kk + q + 1) * howo];
+                for oh in 0..g.ho {
+                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                    let line = &mut plane[sh * g.w..(sh + 1) * g.w];
+                    let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+                    let src = &col[oh * g.wo + lo..oh * g.wo + hi];
+                    for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(src) {
+                        *d += v;
+                    }
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((1, g.c, g.h, g.w))))
+    }
+}
+
+impl CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "advent-col2im"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s.dtype(), "col2im", run_col2im::<T>(self, s, l))
+    }
+}
+
+fn run_col2im<T: WithDType>(op: &Col2Im, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+    op.run::<T>(s, l)
+}
+
+/// Depthwise 2-D convolution, `x` (B, C, H, W) with `weight` (C, 1, kh, kw) → (B, C, Ho, Wo),
+/// PyTorch's `F.conv2d(x, weight, None, stride, padding, dilation, groups=C)` (DeepLabv3+'s
+/// separable ASPP branches: 3×3 at dilation 12/24/36). On CPU (f32/f64) a kernel with its
+/// own backward (the input gradient skipped when `x` needs none); elsewhere
+/// [`depthwise_conv2d_portable`].
+pub fn depthwise_conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
+    let (kh, kw) = check_depthwise(x, weight)?;
+    if !fast(x, weight) {
+        return depthwise_conv2d_portable(x, weight, p);
+    }
+    let geom = Geom::new(x, kh, kw, p)?;
+    x.contiguous()?.apply_op2(&weight.contiguous()?, Depthwise(geom))
+}
+
+fn check_depthwise(x: &Tensor, weight: &Tensor) -> Result<(usize, usize)> {
+    let (_, c, _, _) = x.dims4()?;
+    let (wc, one, kh, kw) = weight.dims4()?;
+    if wc != c || one != 1 {
+        bail!("depthwise_conv2d: weight {:?} should be ({c}, 1, kh, kw) for input {:?}", weight.dims(), x.dims())
+    }
+    Ok((kh, kw))
+}
+
+/// [`depthwise_conv2d`] from candle ops only (what non-CPU devices run): the sum over taps of
+/// the zero-padded input's strided view at that tap times the tap's per-channel weight.
+pub fn depthwise_conv2d_portable(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
+    let (kh, kw) = check_depthwise(x, weight)?;
+    let (_, c, _, _) = x.dims4()?;
+    let taps = crate::pool::Taps::new(x, (kh, kw), p.stride, p.padding, p.dilation)?;
+    let mut sum: Option<Tensor> = None;
+    for i in 0..kh {
+        for j in 0..kw {
+            let wij = weight.narrow(2, i, 1)?.narrow(3, j, 1)?.reshape((1, c, 1, 1))?;
+            let term = taps.tap(i, j)?.broadcast_mul(&wij)?; // (B, C, Ho, Wo)
+            sum = Some(match sum {
+                None => term,
+                Some(s) => (s + term)?,
+            });
+        }
+    }
+    sum.ok_or_else(|| candle_core::Error::Msg("depthwise_conv2d: empty kernel".into()))
+}
+
+/// The depthwise conv on CPU: (x (B, C, H, W), w (C, 1, kh, kw)) → (B, C, Ho, Wo).
+struct Depthwise(Geom);
+
+impl Depthwise {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let b = l1.dims()[0];
+        let x = slice::<T>(s1, l1)?;
+        let w = slice::<T>(s2, l2)?;
+        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
+        let mut out = vec![T::zero(); b * g.c * howo];
+        out.par_chunks_mut(howo).enumerate().for_each(|(bc, out)| {
+            let plane = &x[bc * hw..(bc + 1) * hw];
+            let wc = &w[(bc % g.c) * kk..(bc % g.c + 1) * kk];
+            for oh in 0..g.ho {
+                let dst = &mut out[oh * g.wo..(oh + 1) * g.wo];
+                for i in 0..g.kh {
+                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                    let line = &plane[sh * g.w..(sh + 1) * g.w];
+                    for j in 0..g.kw {
+                        let wv = wc[i * g.kw + j];
+                        let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+                        for (d, &v) in dst[lo..hi].iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
+                            *d += wv * v;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, g.c, g.ho, g.wo))))
+    }
+}
+
+fn run_depthwise<T: WithDType>(
+    op: &Depthwise,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, Shape)> {
+    op.run::<T>(s1, l1, s2, l2)
+}
+
+impl CustomOp2 for Depthwise {
+    fn name(&self) -> &'static str {
+        "advent-depthwise-conv2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s1.dtype(), "depthwise_conv2d", run_depthwise::<T>(self, s1, l1, s2, l2))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dw = if w.track_op() { Some(x.apply_op2_no_bwd(&grad, &DepthwiseWeightGrad(self.0))?) } else { None };
+        let dx = if x.track_op() { Some(grad.apply_op2_no_bwd(w, &DepthwiseInputGrad(self.0))?) } else { None };
+        Ok((dx, dw))
+    }
+}
+
+/// The input gradient of [`Depthwise`]: (grad (B, C, Ho, Wo), w) → (B, C, H, W).
+struct DepthwiseInputGrad(Geom);
+
+impl DepthwiseInputGrad {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let b = l1.dims()[0];
+        let dy = slice::<T>(s1, l1)?;
+        let w = slice::<T>(s2, l2)?;
+        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
+        let mut out = vec![T::zero(); b * g.c * hw];
+        out.par_chunks_mut(hw).enumerate().for_each(|(bc, dx)| {
+            let dyp = &dy[bc * howo..(bc + 1) * howo];
+            let wc = &w[(bc % g.c) * kk..(bc % g.c + 1) * kk];
+            for oh in 0..g.ho {
+                let src = &dyp[oh * g.wo..(oh + 1) * g.wo];
+                for i in 0..g.kh {
+                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                    let line = &mut dx[sh * g.w..(sh + 1) * g.w];
+                    for j in 0..g.kw {
+                        let wv = wc[i * g.kw + j];
+                        let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+                        for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(&src[lo..hi]) {
+                            *d += wv * v;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, g.c, g.h, g.w))))
+    }
+}
+
+fn run_dw_input<T: WithDType>(
+    op: &DepthwiseInputGrad,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, Shape)> {
+    op.run::<T>(s1, l1, s2, l2)
+}
+
+impl CustomOp2 for DepthwiseInputGrad {
+    fn name(&self) -> &'static str {
+        "advent-depthwise-conv2d-input-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s1.dtype(), "depthwise_conv2d backward", run_dw_input::<T>(self, s1, l1, s2, l2))
+    }
+}
+
+/// The weight gradient of [`Depthwise`]: (x (B, C, H, W), grad (B, C, Ho, Wo)) → (C, 1, kh, kw),
+/// summed over the batch in a fixed order.
+struct DepthwiseWeightGrad(Geom);
+
+impl DepthwiseWeightGrad {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let b = l1.dims()[0];
+        let x = slice::<T>(s1, l1)?;
+        let dy = slice::<T>(s2, l2)?;
+        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
+        let mut out = vec![T::zero(); g.c * kk];
+        out.par_chunks_mut(kk).enumerate().for_each(|(c, dw)| {
+            for n in 0..b {
+                let bc = n * g.c + c;
+                let plane = &x[bc * hw..(bc + 1) * hw];
+                let dyp = &dy[bc * howo..(bc + 1) * howo];
+                for i in 0..g.kh {
+                    for j in 0..g.kw {
+                        let mut acc = T::zero();
+                        for oh in 0..g.ho {
+                            let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                            let line = &plane[sh * g.w..(sh + 1) * g.w];
+                            let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+                            let dyr = &dyp[oh * g.wo + lo..oh * g.wo + hi];
+                            for (&v, &x) in dyr.iter().zip(cells(line, first, hi - lo, g.p.stride)) {
+                                acc += v * x;
+                            }
+                        }
+                        dw[i * g.kw + j] += acc;
+                    }
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((g.c, 1, g.kh, g.kw))))
+    }
+}
+
+fn run_dw_weight<T: WithDType>(
+    op: &DepthwiseWeightGrad,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, Shape)> {
+    op.run::<T>(s1, l1, s2, l2)
+}
+
+impl CustomOp2 for DepthwiseWeightGrad {
+    fn name(&self) -> &'static str {
+        "advent-depthwise-conv2d-weight-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s1.dtype(), "depthwise_conv2d backward", run_dw_weight::<T>(self, s1, l1, s2, l2))
+    }
+}

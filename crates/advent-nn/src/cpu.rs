@@ -1,0 +1,591 @@
+//! CPU kernels behind this crate's custom ops: max-pool arg-max indices, average pooling,
+//! nearest and bilinear resizing and the fused pixel cross-entropy, each with its backward. They run
+//! only for CPU tensors in f32 or f64 ([`fast`]); every other device or dtype takes the
+//! composition of candle ops in the op's own module (CANDLE.md, "Portability rule"), and the
+//! tests check both paths against finite differences. Kernels parallelise over planes or
+//! images with rayon and reduce in a fixed order, so results do not depend on the thread
+//! count. This module holds no public API.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use rayon::prelude::*;
+
+/// Whether `t` takes the CPU kernels (a CPU tensor in f32 or f64).
+pub(crate) fn fast(t: &Tensor) -> bool {
+    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
+}
+
+/// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
+fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => bail!("advent-nn CPU kernel: input is not contiguous"),
+    }
+}
+
+fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
+    match *l.dims() {
+        [b, c, h, w] => Ok((b, c, h, w)),
+        ref d => bail!("{op}: expected (B, C, H, W), got {d:?}"),
+    }
+}
+
+/// The real cells `lo..hi` a window starting at `o·s − p` covers on an axis of length `len`.
+fn window(o: usize, k: usize, s: usize, p: usize, len: usize) -> (usize, usize) {
+    let start = (o * s) as isize - p as isize;
+    let lo = start.max(0) as usize;
+    let hi = ((start + k as isize) as usize).min(len);
+    (lo, hi)
+}
+
+/// Pooling geometry: kernel, stride, padding, input and output sizes.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PoolGeom {
+    pub k: usize,
+    pub s: usize,
+    pub p: usize,
+    pub h: usize,
+    pub w: usize,
+    pub ho: usize,
+    pub wo: usize,
+}
+
+/// Flat `h·W + w` index of the first strict maximum of each window: (B, C, H, W) → u32
+/// (B, C, Ho, Wo). Padded cells are never candidates. No gradient (indices).
+pub(crate) struct MaxPoolIndices(pub PoolGeom);
+
+impl MaxPoolIndices {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "max_pool2d")?;
+        let g = self.0;
+        let x = slice::<T>(s, l)?;
+        let mut out = vec![0u32; b * c * g.ho * g.wo];
+        out.par_chunks_mut(g.ho * g.wo).zip(x.par_chunks(h * w)).for_each(|(out, plane)| {
+            for oh in 0..g.ho {
+                let (h0, h1) = window(oh, g.k, g.s, g.p, h);
+                for ow in 0..g.wo {
+                    let (w0, w1) = window(ow, g.k, g.s, g.p, w);
+                    let mut best = h0 * w + w0;
+                    let mut best_v = plane[best];
+                    for hh in h0..h1 {
+                        for ww in w0..w1 {
+                            let v = plane[hh * w + ww];
+                            if v > best_v {
+                                best_v = v;
+                                best = hh * w + ww;
+                            }
+                        }
+                    }
+                    out[oh * g.wo + ow] = best as u32;
+                }
+            }
+        });
+        Ok((CpuStorage::U32(out), Shape::from((b, c, g.ho, g.wo))))
+    }
+}
+
+impl CustomOp1 for MaxPoolIndices {
+    fn name(&self) -> &'static str {
+        "advent-max-pool-indices"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("max_pool2d CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// Average pooling with zero padding counted (`count_include_pad = true`):
+/// (B, C, H, W) → (B, C, Ho, Wo); backward through [`AvgPoolBackward`].
+pub(crate) struct AvgPool(pub PoolGeom);
+
+impl AvgPool {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "avg_pool2d")?;
+        let g = self.0;
+        let x = slice::<T>(s, l)?;
+        let scale = 1.0 / (g.k * g.k) as f64;
+        let mut out = vec![T::zero(); b * c * g.ho * g.wo];
+        out.par_chunks_mut(g.ho * g.wo).zip(x.par_chunks(h * w)).for_each(|(out, plane)| {
+            for oh in 0..g.ho {
+                let (h0, h1) = window(oh, g.k, g.s, g.p, h);
+                for ow in 0..g.wo {
+                    let (w0, w1) = window(ow, g.k, g.s, g.p, w);
+                    let mut sum = 0.0;
+                    for hh in h0..h1 {
+                        for ww in w0..w1 {
+                            sum += plane[hh * w + ww].to_f64();
+                        }
+                    }
+                    out[oh * g.wo + ow] = T::from_f64(sum * scale);
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, g.ho, g.wo))))
+    }
+}
+
+impl CustomOp1 for AvgPool {
+    fn name(&self) -> &'static str {
+        "advent-avg-pool"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("avg_pool2d CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&AvgPoolBackward(self.0))?))
+    }
+}
+
+/// The gradient of [`AvgPool`]: (B, C, Ho, Wo) → (B, C, H, W), each output gradient / k²
+/// added to every real cell of its window.
+pub(crate) struct AvgPoolBackward(pub PoolGeom);
+
+impl AvgPoolBackward {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, _, _) = dims4(l, "avg_pool2d backward")?;
+        let g = self.0;
+        let dy = slice::<T>(s, l)?;
+        let scale = 1.0 / (g.k * g.k) as f64;
+        let mut out = vec![T::zero(); b * c * g.h * g.w];
+        out.par_chunks_mut(g.h * g.w).zip(dy.par_chunks(g.ho * g.wo)).for_each(|(dx, dy)| {
+            let mut acc = vec![0.0f64; g.h * g.w];
+            for oh in 0..g.ho {
+                let (h0, h1) = window(oh, g.k, g.s, g.p, g.h);
+                for ow in 0..g.wo {
+                    let (w0, w1) = window(ow, g.k, g.s, g.p, g.w);
+                    let v = dy[oh * g.wo + ow].to_f64() * scale;
+                    for hh in h0..h1 {
+                        for a in &mut acc[hh * g.w + w0..hh * g.w + w1] {
+                            *a += v;
+                        }
+                    }
+                }
+            }
+            for (d, a) in dx.iter_mut().zip(acc) {
+                *d = T::from_f64(a);
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, g.h, g.w))))
+    }
+}
+
+impl CustomOp1 for AvgPoolBackward {
+    fn name(&self) -> &'static str {
+        "advent-avg-pool-backward"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("avg_pool2d backward CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// Nearest upsampling by integer factors `(fh, fw)`: (B, C, H, W) → (B, C, fh·H, fw·W);
+/// backward through [`NearestBackward`] (block sums, added to other uses by candle).
+pub(crate) struct UpsampleNearest {
+    pub fh: usize,
+    pub fw: usize,
+}
+
+impl UpsampleNearest {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "upsample_nearest")?;
+        let (fh, fw) = (self.fh, self.fw);
+        let x = slice::<T>(s, l)?;
+        let (oh, ow) = (h * fh, w * fw);
+        let mut out = vec![T::zero(); b * c * oh * ow];
+        out.par_chunks_mut(oh * ow).zip(x.par_chunks(h * w)).for_each(|(out, plane)| {
+            for (hh, src) in plane.chunks(w).enumerate() {
+                let row = &mut out[hh * fh * ow..(hh * fh + 1) * ow];
+                for (ww, &v) in src.iter().enumerate() {
+                    row[ww * fw..(ww + 1) * fw].fill(v);
+                }
+                let (first, rest) = out[hh * fh * ow..(hh + 1) * fh * ow].split_at_mut(ow);
+                for r in rest.chunks_mut(ow) {
+                    r.copy_from_slice(first);
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, oh, ow))))
+    }
+}
+
+impl CustomOp1 for UpsampleNearest {
+    fn name(&self) -> &'static str {
+        "advent-upsample-nearest"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("upsample_nearest CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&NearestBackward { fh: self.fh, fw: self.fw })?))
+    }
+}
+
+/// The gradient of [`UpsampleNearest`]: (B, C, fh·H, fw·W) → (B, C, H, W), block sums.
+pub(crate) struct NearestBackward {
+    pub fh: usize,
+    pub fw: usize,
+}
+
+impl NearestBackward {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, oh, ow) = dims4(l, "upsample_nearest backward")?;
+        let (fh, fw) = (self.fh, self.fw);
+        let (h, w) = (oh / fh, ow / fw);
+        let dy = slice::<T>(s, l)?;
+        let mut out = vec![T::zero(); b * c * h * w];
+        out.par_chunks_mut(h * w).zip(dy.par_chunks(oh * ow)).for_each(|(dx, dy)| {
+            let mut acc = vec![0.0f64; w];
+            for hh in 0..h {
+                acc.fill(0.0);
+                for row in dy[hh * fh * ow..(hh + 1) * fh * ow].chunks(ow) {
+                    for (ww, a) in acc.iter_mut().enumerate() {
+                        *a += row[ww * fw..(ww + 1) * fw].iter().map(|v| v.to_f64()).sum::<f64>();
+                    }
+                }
+                for (d, a) in dx[hh * w..(hh + 1) * w].iter_mut().zip(&acc) {
+                    *d = T::from_f64(*a);
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, h, w))))
+    }
+}
+
+impl CustomOp1 for NearestBackward {
+    fn name(&self) -> &'static str {
+        "advent-upsample-nearest-backward"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("upsample_nearest backward CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// Fused pixel cross-entropy over logits (B, C, H, W) and u32 targets (B, H, W): the weighted
+/// mean `Σ w_y·(lse − x_y) / Σ w_y` over pixels whose target is not `ignore`, a scalar; 0 when
+/// the weights sum to 0. Backward through [`CrossEntropyGrad`].
+#[derive(Clone)]
+pub(crate) struct CrossEntropy {
+    pub ignore: u32,
+    pub weights: Option<Vec<f64>>,
+}
+
+/// The float element types the kernels with transcendental functions run on.
+pub(crate) trait Real: WithDType {
+    const NEG_INFINITY: Self;
+    fn exp_(self) -> Self;
+}
+
+impl Real for f32 {
+    const NEG_INFINITY: Self = f32::NEG_INFINITY;
+    fn exp_(self) -> Self {
+        self.exp()
+    }
+}
+
+impl Real for f64 {
+    const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    fn exp_(self) -> Self {
+        self.exp()
+    }
+}
+
+impl CrossEntropy {
+    fn weight(&self, y: u32, c: usize) -> Result<f64> {
+        if y as usize >= c {
+            bail!("cross_entropy2d: target {y} is neither a class of 0..{c} nor the ignore index {}", self.ignore)
+        }
+        Ok(self.weights.as_ref().map_or(1.0, |w| w[y as usize]))
+    }
+
+    /// Σ w_y over valid pixels.
+    fn denominator(&self, t: &[u32], c: usize) -> Result<f64> {
+        let mut den = 0.0;
+        for &y in t {
+            if y != self.ignore {
+                den += self.weight(y, c)?;
+            }
+        }
+        Ok(den)
+    }
+
+    /// Per pixel of one image `x` (C, HW): the maximum over classes and the sum of
+    /// `exp(x − max)`, computed in `T` (one exp per element).
+    fn max_and_sum<T: Real>(x: &[T], hw: usize) -> (Vec<T>, Vec<T>) {
+        let mut max = vec![T::NEG_INFINITY; hw];
+        for row in x.chunks(hw) {
+            for (m, &v) in max.iter_mut().zip(row) {
+                if v > *m {
+                    *m = v;
+                }
+            }
+        }
+        let mut sum = vec![T::zero(); hw];
+        for row in x.chunks(hw) {
+            for ((s, &m), &v) in sum.iter_mut().zip(&max).zip(row) {
+                *s += (v - m).exp_();
+            }
+        }
+        (max, sum)
+    }
+
+    fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (_, c, h, w) = dims4(l1, "cross_entropy2d")?;
+        let x = slice::<T>(s1, l1)?;
+        let t = slice::<u32>(s2, l2)?;
+        let hw = h * w;
+        let den = self.denominator(t, c)?;
+        let parts = x
+            .par_chunks(c * hw)
+            .zip(t.par_chunks(hw))
+            .map(|(x, t)| {
+                let (max, sum) = Self::max_and_sum(x, hw);
+                let mut num = 0.0;
+                for (i, &y) in t.iter().enumerate() {
+                    if y != self.ignore {
+                        let lse = max[i].to_f64() + sum[i].to_f64().ln();
+                        num += self.weight(y, c)? * (lse - x[y as usize * hw + i].to_f64());
+                    }
+                }
+                Ok(num)
+            })
+            .collect::<Result<Vec<f64>>>()?;
+        let num: f64 = parts.iter().sum();
+        let loss = if den == 0.0 { 0.0 } else { num / den };
+        Ok((T::to_cpu_storage_owned(vec![T::from_f64(loss)]), Shape::from(())))
+    }
+}
+
+impl CustomOp2 for CrossEntropy {
+    fn name(&self) -> &'static str {
+        "advent-cross-entropy2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s1.dtype() {
+            DType::F32 => self.run::<f32>(s1, l1, s2, l2),
+            DType::F64 => self.run::<f64>(s1, l1, s2, l2),
+            d => bail!("cross_entropy2d CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        logits: &Tensor,
+        targets: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = logits.apply_op2_no_bwd(targets, &CrossEntropyGrad(self.clone()))?;
+        Ok((Some(g.broadcast_mul(grad)?), None))
+    }
+}
+
+/// The gradient of [`CrossEntropy`] for a unit output gradient: (B, C, H, W),
+/// `w_y / Σw · (softmax − onehot(y))` at valid pixels, 0 at ignored ones.
+pub(crate) struct CrossEntropyGrad(pub CrossEntropy);
+
+impl CrossEntropyGrad {
+    fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let ce = &self.0;
+        let (b, c, h, w) = dims4(l1, "cross_entropy2d backward")?;
+        let x = slice::<T>(s1, l1)?;
+        let t = slice::<u32>(s2, l2)?;
+        let hw = h * w;
+        let den = ce.denominator(t, c)?;
+        let mut out = vec![T::zero(); b * c * hw];
+        out.par_chunks_mut(c * hw).zip(x.par_chunks(c * hw)).zip(t.par_chunks(hw)).try_for_each(
+            |((g, x), t)| -> Result<()> {
+                if den == 0.0 {
+                    return Ok(());
+                }
+                let mut max = vec![T::NEG_INFINITY; hw];
+                for row in x.chunks(hw) {
+                    for (m, &v) in max.iter_mut().zip(row) {
+                        if v > *m {
+                            *m = v;
+                        }
+                    }
+                }
+                // g ← exp(x − max), summed per pixel; then g ← scale·(g/sum − onehot).
+                let mut sum = vec![T::zero(); hw];
+                for (g, x) in g.chunks_mut(hw).zip(x.chunks(hw)) {
+                    for (((g, &v), &m), s) in g.iter_mut().zip(x).zip(&max).zip(sum.iter_mut()) {
+                        *g = (v - m).exp_();
+                        *s += *g;
+                    }
+                }
+                // scale / sum per pixel (0 where ignored), so the loop below only multiplies.
+                let mut scale = vec![T::zero(); hw];
+                let mut hot_scale = vec![T::zero(); hw];
+                for (i, &y) in t.iter().enumerate() {
+                    if y != ce.ignore {
+                        let sc = ce.weight(y, c)? / den;
+                        scale[i] = T::from_f64(sc / sum[i].to_f64());
+                        hot_scale[i] = T::from_f64(sc);
+                    }
+                }
+                for (k, g) in g.chunks_mut(hw).enumerate() {
+                    for (i, g) in g.iter_mut().enumerate() {
+                        *g *= scale[i];
+                        if t[i] as usize == k {
+                            *g -= hot_scale[i];
+                        }
+                    }
+                }
+                Ok(())
+            },
+        )?;
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, h, w))))
+    }
+}
+
+impl CustomOp2 for CrossEntropyGrad {
+    fn name(&self) -> &'static str {
+        "advent-cross-entropy2d-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s1.dtype() {
+            DType::F32 => self.run::<f32>(s1, l1, s2, l2),
+            DType::F64 => self.run::<f64>(s1, l1, s2, l2),
+            d => bail!("cross_entropy2d backward CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// One output sample of 1-D linear interpolation: `(i0, i1, w0, w1)`.
+pub(crate) type Tap = (usize, usize, f64, f64);
+
+/// Separable bilinear interpolation with precomputed taps: (B, C, H, W) → (B, C, Ho, Wo),
+/// first along W into (H, Wo), then along H. Backward through [`BilinearBackward`].
+pub(crate) struct Bilinear {
+    pub rows: Vec<Tap>,
+    pub cols: Vec<Tap>,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl Bilinear {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "resize_bilinear")?;
+        let x = slice::<T>(s, l)?;
+        let (ho, wo) = (self.rows.len(), self.cols.len());
+        let cols: Vec<(usize, usize, T, T)> =
+            self.cols.iter().map(|&(a, b, u, v)| (a, b, T::from_f64(u), T::from_f64(v))).collect();
+        let mut out = vec![T::zero(); b * c * ho * wo];
+        out.par_chunks_mut(ho * wo).zip(x.par_chunks(h * w)).for_each(|(out, plane)| {
+            let mut tmp = vec![T::zero(); h * wo]; // (H, Wo)
+            for (src, dst) in plane.chunks(w).zip(tmp.chunks_mut(wo)) {
+                for (d, &(i0, i1, u, v)) in dst.iter_mut().zip(&cols) {
+                    *d = u * src[i0] + v * src[i1];
+                }
+            }
+            for (dst, &(i0, i1, u, v)) in out.chunks_mut(wo).zip(&self.rows) {
+                let (u, v) = (T::from_f64(u), T::from_f64(v));
+                let (r0, r1) = (&tmp[i0 * wo..(i0 + 1) * wo], &tmp[i1 * wo..(i1 + 1) * wo]);
+                for ((d, &a), &b) in dst.iter_mut().zip(r0).zip(r1) {
+                    *d = u * a + v * b;
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, ho, wo))))
+    }
+}
+
+impl CustomOp1 for Bilinear {
+    fn name(&self) -> &'static str {
+        "advent-resize-bilinear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("resize_bilinear CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let back = BilinearBackward { rows: self.rows.clone(), cols: self.cols.clone(), h: self.h, w: self.w };
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&back)?))
+    }
+}
+
+/// The adjoint of [`Bilinear`]: (B, C, Ho, Wo) → (B, C, H, W), each output gradient spread
+/// back over the taps it was made from.
+pub(crate) struct BilinearBackward {
+    rows: Vec<Tap>,
+    cols: Vec<Tap>,
+    h: usize,
+    w: usize,
+}
+
+impl BilinearBackward {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, ho, wo) = dims4(l, "resize_bilinear backward")?;
+        let (h, w) = (self.h, self.w);
+        let dy = slice::<T>(s, l)?;
+        let cols: Vec<(usize, usize, T, T)> =
+            self.cols.iter().map(|&(a, b, u, v)| (a, b, T::from_f64(u), T::from_f64(v))).collect();
+        let mut out = vec![T::zero(); b * c * h * w];
+        out.par_chunks_mut(h * w).zip(dy.par_chunks(ho * wo)).for_each(|(dx, dy)| {
+            let mut tmp = vec![T::zero(); h * wo]; // (H, Wo)
+            for (src, &(i0, i1, u, v)) in dy.chunks(wo).zip(&self.rows) {
+                let (u, v) = (T::from_f64(u), T::from_f64(v));
+                for (t, &g) in tmp[i0 * wo..(i0 + 1) * wo].iter_mut().zip(src) {
+                    *t += u * g;
+                }
+                for (t, &g) in tmp[i1 * wo..(i1 + 1) * wo].iter_mut().zip(src) {
+                    *t += v * g;
+                }
+            }
+            for (src, dst) in tmp.chunks(wo).zip(dx.chunks_mut(w)) {
+                for (&g, &(i0, i1, u, v)) in src.iter().zip(&cols) {
+                    dst[i0] += u * g;
+                    dst[i1] += v * g;
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, h, w))))
+    }
+}
+
+impl CustomOp1 for BilinearBackward {
+    fn name(&self) -> &'static str {
+        "advent-resize-bilinear-backward"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("resize_bilinear backward CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}

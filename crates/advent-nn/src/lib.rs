@@ -1,0 +1,16 @@
+//! What candle 0.11 lacks for training conv nets (the gaps, with their upstream issues, are
+//! in `shared/design/CANDLE.md`): pooling with PyTorch's semantics and correct gradients,
+//! differentiable bilinear and nearest resizing, masked and weighted pixel cross-entropy,
+//! Adam/AdamW with parameter groups and a saved state, and convolutions with a gemm backward
+//! and a real depthwise kernel. Every op exists as a composition of candle's own
+//! differentiable ops (the `*_portable` functions), which is what non-CPU devices run; where
+//! that is slow on CPU, a custom op with its own backward (module `cpu`, and `conv`) takes
+//! over for CPU tensors in f32/f64. Both paths have finite-difference gradient tests in
+//! `tests/`. This crate knows nothing of models, data or the training loop.
+
+pub mod conv;
+mod cpu;
+pub mod loss;
+pub mod optim;
+pub mod pool;
+pub mod resize;

@@ -1,0 +1,168 @@
+//! Tests of `advent_nn::conv`: forward values computed by hand, gradients against central
+//! finite differences (non-square maps, stride 2, dilation), agreement with candle's own
+//! conv2d, and the skipped input gradient.
+
+mod common;
+
+use advent_nn::conv::{conv2d, conv2d_portable, conv2d_taps, depthwise_conv2d, depthwise_conv2d_portable, ConvParams};
+
+type Dense = fn(&Tensor, &Tensor, ConvParams) -> Result<Tensor>;
+
+/// The dense paths: CPU gemm backward, the portable choice, and the tap composition.
+const DENSE: [(&str, Dense); 3] = [("gemm", conv2d), ("portable", conv2d_portable), ("taps", conv2d_taps)];
+use candle_core::{DType, Device, Result, Tensor, Var};
+use common::{assert_close, check_grad, rand_tensor, to_vec};
+
+type Depthwise = fn(&Tensor, &Tensor, ConvParams) -> Result<Tensor>;
+
+/// Both depthwise paths: the CPU kernel and the portable composition.
+const DEPTHWISE: [(&str, Depthwise); 2] = [("kernel", depthwise_conv2d), ("portable", depthwise_conv2d_portable)];
+
+fn params(stride: usize, padding: usize, dilation: usize) -> ConvParams {
+    ConvParams { stride, padding, dilation }
+}
+
+/// A 3×3 kernel of ones with padding 1 on the 3×4 ramp 0..11: each output is the sum of its
+/// real neighbours, e.g. (0, 0) = 0+1+4+5 and (1, 1) = 0+1+2+4+5+6+8+9+10.
+fn case_conv_box_sum(dev: &Device) -> Result<()> {
+    let x = Tensor::arange(0.0f64, 12.0, dev)?.reshape((1, 1, 3, 4))?;
+    let w = Tensor::ones((1, 1, 3, 3), DType::F64, dev)?;
+    let want = [10.0, 18.0, 24.0, 18.0, 27.0, 45.0, 54.0, 39.0, 26.0, 42.0, 48.0, 34.0];
+    for (path, conv) in DENSE {
+        assert_close(&to_vec(&conv(&x, &w, params(1, 1, 1))?)?, &want, 1e-12, path);
+    }
+    Ok(())
+}
+
+/// Depthwise 3×3 at dilation 2, padding 2, on the 5×5 ramp 0..24. Channel 0 sums taps with
+/// weight 1: output (0, 0) reads rows/columns {−2, 0, 2} → 0+2+10+12 = 24, output (2, 2)
+/// reads {0, 2, 4}² → 6+36+66 = 108. Channel 1 has only a centre tap of weight 2: twice its
+/// input.
+fn case_depthwise_dilated(dev: &Device) -> Result<()> {
+    let ramp = Tensor::arange(0.0f64, 25.0, dev)?.reshape((1, 1, 5, 5))?;
+    let x = Tensor::cat(&[&ramp, &ramp], 1)?;
+    let centre = Tensor::new(&[[0.0f64, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 0.0]], dev)?.reshape((1, 1, 3, 3))?;
+    let w = Tensor::cat(&[&Tensor::ones((1, 1, 3, 3), DType::F64, dev)?, &centre], 0)?;
+    for (path, dw) in DEPTHWISE {
+        let y = dw(&x, &w, params(1, 2, 2))?;
+        assert_eq!(y.dims(), &[1, 2, 5, 5], "{path}");
+        let c0 = to_vec(&y.narrow(1, 0, 1)?)?;
+        assert_close(&[c0[0], c0[12]], &[24.0, 108.0], 1e-12, path);
+        let c1 = to_vec(&y.narrow(1, 1, 1)?)?;
+        let twice: Vec<f64> = (0..25).map(|v| 2.0 * v as f64).collect();
+        assert_close(&c1, &twice, 1e-12, path);
+    }
+    Ok(())
+}
+
+/// (input, kernel, params): non-square maps, stride 2 on odd sizes (where candle's own backward
+/// fails), dilation, a non-square kernel.
+/// (stride, padding, dilation).
+type Spd = (usize, usize, usize);
+
+const CONV_CASES: &[([usize; 4], [usize; 4], Spd)] = &[
+    ([1, 2, 7, 9], [3, 2, 3, 3], (1, 1, 1)),
+    ([2, 2, 7, 9], [3, 2, 3, 3], (2, 1, 1)),
+    ([1, 3, 9, 10], [2, 3, 3, 3], (2, 1, 1)),
+    ([1, 2, 8, 7], [2, 2, 3, 3], (1, 2, 2)),
+    ([1, 2, 6, 9], [2, 2, 2, 3], (2, 0, 1)),
+    ([1, 3, 5, 6], [4, 3, 1, 1], (1, 0, 1)),
+];
+
+fn case_grad_conv(dev: &Device) -> Result<()> {
+    for (n, &(xs, ws, (s, p, d))) in CONV_CASES.iter().enumerate() {
+        let x = rand_tensor(&xs, n as u64, dev)?;
+        let w = rand_tensor(&ws, 100 + n as u64, dev)?;
+        for (_, conv) in DENSE {
+            check_grad(|t| conv(t, &w, params(s, p, d)), &x, 1e-6)?;
+            check_grad(|k| conv(&x, k, params(s, p, d)), &w, 1e-6)?;
+        }
+    }
+    Ok(())
+}
+
+/// (input, params) for depthwise 3×3 kernels.
+const DEPTHWISE_CASES: &[([usize; 4], Spd)] = &[
+    ([1, 3, 7, 9], (1, 1, 1)),
+    ([2, 2, 7, 9], (2, 1, 1)),
+    ([1, 3, 8, 7], (1, 2, 2)),
+    ([1, 2, 7, 9], (1, 4, 4)),
+    ([1, 2, 9, 6], (2, 0, 1)),
+];
+
+fn case_grad_depthwise(dev: &Device) -> Result<()> {
+    for (n, &(xs, (s, p, d))) in DEPTHWISE_CASES.iter().enumerate() {
+        let x = rand_tensor(&xs, 7 + n as u64, dev)?;
+        let w = rand_tensor(&[xs[1], 1, 3, 3], 70 + n as u64, dev)?;
+        for (_, dw) in DEPTHWISE {
+            check_grad(|t| dw(t, &w, params(s, p, d)), &x, 1e-6)?;
+            check_grad(|k| dw(&x, k, params(s, p, d)), &w, 1e-6)?;
+        }
+    }
+    Ok(())
+}
+
+/// f32 on square maps: the same forward as candle's conv2d (groups 1 and C), the same
+/// gradients as candle's backward where that one works.
+fn case_agrees_with_candle(dev: &Device) -> Result<()> {
+    let f32 = |t: Tensor| t.to_dtype(DType::F32);
+    let x = f32(rand_tensor(&[2, 4, 8, 8], 1, dev)?)?;
+    let w = f32(rand_tensor(&[5, 4, 3, 3], 2, dev)?)?;
+    let grads = |f: &dyn Fn(&Tensor, &Tensor) -> Result<Tensor>, w: &Tensor| -> Result<[Vec<f64>; 3]> {
+        let (xv, wv) = (Var::from_tensor(&x)?, Var::from_tensor(w)?);
+        let y = f(xv.as_tensor(), wv.as_tensor())?;
+        let r = f32(rand_tensor(y.dims(), 3, dev)?)?;
+        let g = (&y * r)?.sum_all()?.backward()?;
+        Ok([to_vec(&y)?, to_vec(g.get(xv.as_tensor()).expect("dx"))?, to_vec(g.get(wv.as_tensor()).expect("dw"))?])
+    };
+    for (s, p, d) in [(1, 1, 1), (2, 1, 1), (1, 2, 2)] {
+        let ours = grads(&|x, w| conv2d(x, w, params(s, p, d)), &w)?;
+        let theirs = grads(&|x, w| x.conv2d(w, p, s, d, 1), &w)?;
+        for (a, b) in ours.iter().zip(&theirs) {
+            assert_close(a, b, 1e-4, &format!("conv s{s} p{p} d{d}"));
+        }
+    }
+    let wd = f32(rand_tensor(&[4, 1, 3, 3], 4, dev)?)?;
+    for (s, p, d) in [(1, 1, 1), (1, 2, 2)] {
+        let ours = grads(&|x, w| depthwise_conv2d(x, w, params(s, p, d)), &wd)?;
+        let theirs = grads(&|x, w| x.conv2d(w, p, s, d, 4), &wd)?;
+        for (a, b) in ours.iter().zip(&theirs) {
+            assert_close(a, b, 1e-4, &format!("depthwise s{s} p{p} d{d}"));
+        }
+    }
+    Ok(())
+}
+
+/// An input that depends on no variable (the image) gets no gradient computed; the weight's
+/// gradient is unchanged by that.
+fn case_skips_input_gradient(dev: &Device) -> Result<()> {
+    let image = rand_tensor(&[1, 2, 7, 9], 5, dev)?;
+    let w = Var::from_tensor(&rand_tensor(&[3, 2, 3, 3], 6, dev)?)?;
+    let g = conv2d(&image, w.as_tensor(), params(2, 1, 1))?.sum_all()?.backward()?;
+    assert!(g.get(&image).is_none(), "input gradient computed");
+    assert!(g.get(w.as_tensor()).is_some());
+    let wd = Var::from_tensor(&rand_tensor(&[2, 1, 3, 3], 7, dev)?)?;
+    let g = depthwise_conv2d(&image, wd.as_tensor(), params(1, 1, 1))?.sum_all()?.backward()?;
+    assert!(g.get(&image).is_none(), "depthwise input gradient computed");
+    assert!(g.get(wd.as_tensor()).is_some());
+    Ok(())
+}
+
+fn case_errors(dev: &Device) -> Result<()> {
+    let x = rand_tensor(&[1, 2, 4, 4], 1, dev)?;
+    assert!(conv2d(&x, &rand_tensor(&[3, 3, 3, 3], 2, dev)?, params(1, 1, 1)).is_err(), "channels");
+    assert!(conv2d(&x, &rand_tensor(&[3, 2, 5, 5], 2, dev)?, params(1, 0, 1)).is_err(), "kernel > map");
+    assert!(depthwise_conv2d(&x, &rand_tensor(&[3, 1, 3, 3], 2, dev)?, params(1, 1, 1)).is_err(), "dw channels");
+    assert!(depthwise_conv2d(&x, &rand_tensor(&[2, 1, 3, 3], 2, dev)?, params(0, 1, 1)).is_err(), "stride 0");
+    Ok(())
+}
+
+device_tests!(
+    case_conv_box_sum,
+    case_depthwise_dilated,
+    case_grad_conv,
+    case_grad_depthwise,
+    case_agrees_with_candle,
+    case_skips_input_gradient,
+    case_errors,
+);

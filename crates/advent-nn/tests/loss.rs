@@ -1,0 +1,148 @@
+//! Tests of `advent_nn::loss::cross_entropy2d`: values computed by hand from chosen
+//! softmaxes, the ignore index, class weights, stability, the empty case, and gradients
+//! against central finite differences.
+
+mod common;
+
+use advent_nn::loss::{cross_entropy2d, cross_entropy2d_portable, IGNORE_INDEX};
+
+type Ce = fn(&Tensor, &Tensor, u32, Option<&Tensor>) -> Result<Tensor>;
+
+/// Both paths: the fused CPU kernel and the portable composition.
+const PATHS: [(&str, Ce); 2] = [("kernel", cross_entropy2d), ("portable", cross_entropy2d_portable)];
+use candle_core::{Device, Result, Tensor, Var};
+use common::{assert_close, check_grad, rand_tensor, to_vec};
+
+/// Logits (1, 3, 1, 3) whose softmaxes are round: pixel 0 has exps (1, 2, 3) → p = (1/6,
+/// 1/3, 1/2); pixel 1 exps (4, 1, 4) → p = (4/9, 1/9, 4/9); pixel 2 is ignored.
+fn logits(dev: &Device) -> Result<Tensor> {
+    let l = |v: f64| v.ln();
+    // (C, W) laid out as (1, C, 1, W).
+    let data = [[l(1.0), l(4.0), 5.0], [l(2.0), l(1.0), -3.0], [l(3.0), l(4.0), 0.5]];
+    Tensor::new(&data, dev)?.reshape((1, 3, 1, 3))
+}
+
+fn targets(dev: &Device) -> Result<Tensor> {
+    Tensor::new(&[[[2u32, 1, IGNORE_INDEX]]], dev)
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(to_vec(t)?[0])
+}
+
+/// Mean over the two valid pixels: (−ln(1/2) − ln(1/9)) / 2 = ln(18)/2.
+fn case_value(dev: &Device) -> Result<()> {
+    for (path, ce) in PATHS {
+        let loss = ce(&logits(dev)?, &targets(dev)?, IGNORE_INDEX, None)?;
+        assert_close(&[scalar(&loss)?], &[18f64.ln() / 2.0], 1e-14, &format!("{path}: plain CE"));
+    }
+    Ok(())
+}
+
+/// Weights (1, 3, 0.5): (0.5·ln 2 + 3·ln 9) / (0.5 + 3), PyTorch's weighted mean.
+fn case_weighted(dev: &Device) -> Result<()> {
+    for (path, ce) in PATHS {
+        let w = Tensor::new(&[1.0f64, 3.0, 0.5], dev)?;
+        let loss = ce(&logits(dev)?, &targets(dev)?, IGNORE_INDEX, Some(&w))?;
+        let want = (0.5 * 2f64.ln() + 3.0 * 9f64.ln()) / 3.5;
+        assert_close(&[scalar(&loss)?], &[want], 1e-14, &format!("{path}: weighted CE"));
+    }
+    Ok(())
+}
+
+/// Logits ±1000: −log softmax is (0, 1000, 2000) up to e^−1000; no overflow to inf/NaN.
+fn case_stable(dev: &Device) -> Result<()> {
+    for (path, ce) in PATHS {
+        let x = Tensor::new(&[[1000.0f64, 1000.0, 1000.0], [0.0, 0.0, 0.0], [-1000.0, -1000.0, -1000.0]], dev)?
+            .to_dtype(candle_core::DType::F32)?
+            .reshape((1, 3, 1, 3))?;
+        let t = Tensor::new(&[[[0u32, 1, 2]]], dev)?;
+        let loss = ce(&x, &t, IGNORE_INDEX, None)?;
+        assert_close(&[scalar(&loss)?], &[1000.0], 1e-6, &format!("{path}: stable CE"));
+    }
+    Ok(())
+}
+
+/// No valid pixel: 0 and a zero gradient, not NaN.
+fn case_all_ignored(dev: &Device) -> Result<()> {
+    for (path, ce) in PATHS {
+        let x = Var::from_tensor(&logits(dev)?)?;
+        let t = Tensor::new(&[[[IGNORE_INDEX; 3]]], dev)?;
+        let loss = ce(x.as_tensor(), &t, IGNORE_INDEX, None)?;
+        assert_eq!(scalar(&loss)?, 0.0, "{path}");
+        let g = loss.backward()?;
+        let g = to_vec(g.get(x.as_tensor()).expect("gradient"))?;
+        assert!(g.iter().all(|v| *v == 0.0), "{path}: gradient {g:?}");
+        // Valid pixels whose classes all weigh 0 count as none, too.
+        let w = Tensor::new(&[1.0f64, 0.0, 0.0], dev)?;
+        let loss = ce(x.as_tensor(), &targets(dev)?, IGNORE_INDEX, Some(&w))?;
+        assert_eq!(scalar(&loss)?, 0.0);
+    }
+    Ok(())
+}
+
+/// Another ignore index works the same way, and 255 is then an invalid class.
+fn case_other_ignore_index(dev: &Device) -> Result<()> {
+    for (path, ce) in PATHS {
+        let t = Tensor::new(&[[[2u32, 1, 0]]], dev)?;
+        let loss = ce(&logits(dev)?, &t, 0, None)?;
+        assert_close(&[scalar(&loss)?], &[18f64.ln() / 2.0], 1e-14, &format!("{path}: ignore 0"));
+        assert!(ce(&logits(dev)?, &targets(dev)?, 0, None).is_err(), "class 255 of 3");
+    }
+    Ok(())
+}
+
+fn case_errors(dev: &Device) -> Result<()> {
+    for (_, ce) in PATHS {
+        let x = logits(dev)?;
+        assert!(ce(&x, &targets(dev)?.to_dtype(candle_core::DType::I64)?, 255, None).is_err());
+        assert!(ce(&x, &Tensor::zeros((1, 1, 2), candle_core::DType::U32, dev)?, 255, None).is_err());
+        let w = Tensor::new(&[1.0f64, 2.0], dev)?;
+        assert!(ce(&x, &targets(dev)?, 255, Some(&w)).is_err());
+    }
+    Ok(())
+}
+
+/// (2, 4, 3, 5) logits with a few ignored pixels, with and without weights.
+fn case_grad(dev: &Device) -> Result<()> {
+    for (_, ce) in PATHS {
+        let x = rand_tensor(&[2, 4, 3, 5], 7, dev)?.affine(3.0, 0.0)?;
+        let t: Vec<u32> = (0..30).map(|i| if i % 7 == 3 { IGNORE_INDEX } else { (i * 5 % 4) as u32 }).collect();
+        let t = Tensor::from_vec(t, (2, 3, 5), dev)?;
+        check_grad(|l| ce(l, &t, IGNORE_INDEX, None), &x, 1e-6)?;
+        let w = Tensor::new(&[0.5f64, 2.0, 1.0, 0.25], dev)?;
+        check_grad(|l| ce(l, &t, IGNORE_INDEX, Some(&w)), &x, 1e-6)?;
+    }
+    Ok(())
+}
+
+/// Kernel and composition agree in f32 on (3, 23, 17, 30) with ignored pixels and weights,
+/// value and gradient.
+fn case_paths_agree(dev: &Device) -> Result<()> {
+    let x = rand_tensor(&[3, 23, 17, 30], 8, dev)?.affine(4.0, 0.0)?.to_dtype(candle_core::DType::F32)?;
+    let t: Vec<u32> = (0..3 * 17 * 30).map(|i| if i % 11 == 0 { IGNORE_INDEX } else { (i * 7 % 23) as u32 }).collect();
+    let t = Tensor::from_vec(t, (3, 17, 30), dev)?;
+    let w = rand_tensor(&[23], 9, dev)?.affine(0.5, 1.0)?.to_dtype(candle_core::DType::F32)?;
+    let run = |ce: Ce| -> Result<(f64, Vec<f64>)> {
+        let v = Var::from_tensor(&x)?;
+        let loss = ce(v.as_tensor(), &t, IGNORE_INDEX, Some(&w))?;
+        let g = loss.backward()?;
+        Ok((scalar(&loss)?, to_vec(g.get(v.as_tensor()).expect("gradient"))?))
+    };
+    let (la, ga) = run(cross_entropy2d)?;
+    let (lb, gb) = run(cross_entropy2d_portable)?;
+    assert_close(&[la], &[lb], 1e-6, "loss");
+    assert_close(&ga, &gb, 1e-6, "gradient");
+    Ok(())
+}
+
+device_tests!(
+    case_value,
+    case_weighted,
+    case_stable,
+    case_all_ignored,
+    case_other_ignore_index,
+    case_errors,
+    case_grad,
+    case_paths_agree
+);
