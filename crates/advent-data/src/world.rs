@@ -604,13 +604,18 @@ impl Scene {
                             let u = side * (rh + sw * g.range(0.6, 0.9));
                             things.push((s, Thing::Prop { u, s, class, size, color }))
                         }
-                        7 if zone == Zone::Open && side > 0.0 && g.chance(0.15) => {
-                            things.push((s, Thing::Bridge { s, width: g.range(6.0, 10.0) }))
-                        }
                         _ => {}
                     }
                     s += g.range(6.0, 14.0);
                 }
+            }
+        }
+        // Now and then a bridge crosses the road: an overpass in the city, a road bridge in
+        // the open.
+        for &(a, b, zone) in &zones {
+            if zone != Zone::Suburb && b - a > 30 && g.chance(0.4) {
+                let s = self.s_lo + g.range(a as f64 + 10.0, b as f64 - 10.0);
+                things.push((s, Thing::Bridge { s, width: g.range(6.0, 10.0) }));
             }
         }
         for (si, a, b, seg) in placements {
@@ -1245,23 +1250,28 @@ impl Scene {
         let mut color = vec![[0.0f64; 3]; wi * hi];
         let mut label = vec![0u8; wi * hi];
         let mut depth = vec![0f32; wi * hi];
-        // Objects by row, so that a pixel tests only the objects whose screen box covers it.
-        let mut rows: Vec<Vec<u32>> = vec![Vec::new(); hi];
-        for (k, (_, (i0, i1, _, _))) in ctx.objs.iter().enumerate() {
-            for row in &mut rows[*i0..=*i1] {
-                row.push(k as u32);
+        // Objects by 8×8 tile, so that a pixel tests only the objects whose screen box
+        // covers its tile.
+        const TILE: usize = 8;
+        let tiles_x = wi.div_ceil(TILE);
+        let mut tiles: Vec<Vec<u32>> = vec![Vec::new(); tiles_x * hi.div_ceil(TILE)];
+        for (k, (_, (i0, i1, j0, j1))) in ctx.objs.iter().enumerate() {
+            for ti in i0 / TILE..=i1 / TILE {
+                for tj in j0 / TILE..=j1 / TILE {
+                    tiles[ti * tiles_x + tj].push(k as u32);
+                }
             }
         }
         let columns: Vec<Vec<ColumnHit>> = (0..wi).map(|j| self.column_hits(&ctx, cam.ray(0, j))).collect();
-        for (i, row) in rows.iter().enumerate() {
+        for i in 0..hi {
             for j in 0..wi {
                 let raw = cam.ray(i, j);
                 let inv = 1.0 / dot(raw, raw).sqrt();
                 let d = scale(raw, inv);
                 let mut hit = self.cast_static(&ctx, &columns[j], raw, inv);
-                for &k in row {
-                    let (o, (_, _, j0, j1)) = &ctx.objs[k as usize];
-                    if j < *j0 || j > *j1 {
+                for &k in &tiles[(i / TILE) * tiles_x + j / TILE] {
+                    let (o, (i0, i1, j0, j1)) = &ctx.objs[k as usize];
+                    if i < *i0 || i > *i1 || j < *j0 || j > *j1 {
                         continue;
                     }
                     if let Some((t, n)) = intersect(&o.prim, cam.pos, d) {
@@ -1379,7 +1389,7 @@ impl Scene {
         let key = self.key;
         let mut hit = Hit { t, class: tag::ROAD, albedo: [0.2; 3], normal: n, emit: [0.0; 3], wet: true, gloss: 0.05 };
         if au < rh {
-            let asphalt = 0.17 + 0.06 * vnoise(u * 2.0, s * 2.0, key ^ 11) + 0.03 * vnoise(u * 9.0, s * 9.0, key ^ 12);
+            let asphalt = 0.17 + 0.08 * vnoise(u * 2.0, s * 2.0, key ^ 11);
             hit.albedo = [asphalt, asphalt, asphalt * 1.04];
             let dash = fract(s / 9.0) < 0.4;
             let center = au < 0.08 && dash;
@@ -1552,25 +1562,30 @@ fn post(ctx: &FrameCtx, color: &[V3], depth: &[f32], w: usize, h: usize, key: u6
             (v / (1.0 + 0.25 * v) * 1.25).min(1.0).powf(gamma)
         })
         .collect();
-    // Poisson–Gaussian sensor noise: variance a·x + b, stronger at night (higher gain).
+    // Poisson–Gaussian sensor noise: variance a·x + b at output level x, stronger at night
+    // (higher gain); its standard deviation per table entry.
     let (na, nb) = (0.0015 + 0.012 * l.night, 0.00003 + 0.0012 * l.night);
+    let sigma: Vec<f64> = curve.iter().map(|&v| (na * v + nb).sqrt()).collect();
     let mut out = vec![0u8; w * h * 3];
-    for (k, c) in img.iter().enumerate() {
+    for (k, (c, px)) in img.iter().zip(out.chunks_exact_mut(3)).enumerate() {
         if k % w == 0 {
             g = SplitMix64::new(&[key, 0x5e45, (k / w) as u64]); // one noise stream per row
         }
+        // Three unit normal deviates, to within the Irwin–Hall approximation: each the sum
+        // of three uniform 7-bit draws, centred and scaled to variance 1 (one draw of 64
+        // bits per pixel).
+        let bits = g.next_u64();
         let luma = 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
         for ch in 0..3 {
             let mut v = luma + (c[ch] - luma) * (1.0 - desat);
             v = 0.35 + (v - 0.35) * (1.0 - flat);
-            let mut v = curve[(v.clamp(0.0, 1.5) * (LUT as f64 / 1.5)) as usize];
-            // A unit normal deviate, to within the Irwin–Hall approximation: the sum of four
-            // uniform 16-bit draws from one hash, centred and scaled to variance 1.
-            let hsh = g.next_u64();
-            let sum: u64 = (0..4).map(|q| (hsh >> (16 * q)) & 0xffff).sum();
-            let z = (sum as f64 / 65536.0 - 2.0) * 3f64.sqrt();
-            v += (na * v + nb).sqrt() * z;
-            out[k * 3 + ch] = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+            let idx = (v.clamp(0.0, 1.5) * (LUT as f64 / 1.5)) as usize;
+            let part = bits >> (21 * ch);
+            let sum = (part & 127) + ((part >> 7) & 127) + ((part >> 14) & 127);
+            // Each 7-bit draw is uniform on {0..127}: mean 63.5, variance (128² − 1)/12.
+            let z = (sum as f64 - 190.5) * (1.0 / (3.0 * (128.0 * 128.0 - 1.0) / 12.0f64).sqrt());
+            let v = curve[idx] + sigma[idx] * z;
+            px[ch] = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
         }
     }
     out
