@@ -19,7 +19,9 @@
 //! contrast and saturation. Labels never depend on the weather, as in CARLA.
 //!
 //! Everything is a pure function of (seed, sequence, frame): frames can be rendered in any
-//! order on any number of threads with byte-identical results. This module does no I/O.
+//! order on any number of threads with byte-identical results, and transcendental functions
+//! come from the pure-Rust `libm` crate rather than the platform's, so the bytes do not
+//! depend on the C library either. This module does no I/O.
 
 use crate::classes::carla as tag;
 use crate::rng::{hash, unit, SplitMix64};
@@ -191,7 +193,7 @@ impl Road {
         let (sg, r) = self.sigma_r();
         let th = s / r;
         let rho = r + sg * u;
-        (-sg * r + sg * rho * th.cos(), rho * th.sin())
+        (-sg * r + sg * rho * libm::cos(th), rho * libm::sin(th))
     }
 
     /// Unit tangent (x, z) at arclength `s`.
@@ -201,7 +203,7 @@ impl Road {
         }
         let (sg, r) = self.sigma_r();
         let th = s / r;
-        (-sg * th.sin(), th.cos())
+        (-sg * libm::sin(th), libm::cos(th))
     }
 
     /// Ray parameters `t` where the ray (origin `o`, direction `d`, both (x, z)) meets the
@@ -662,11 +664,12 @@ impl Scene {
                 let ego_lane = dir > 0.0 && lane == 0;
                 let mut s = s_start + if ego_lane { g.range(12.0, 30.0) } else { g.range(-30.0, 20.0) };
                 let count = (span / g.range(30.0, 70.0)) as usize + 1;
-                // One speed per lane, so that vehicles of a lane never drive through each other.
-                let v = if ego_lane { self.speed * g.range(1.15, 1.5) } else { dir * g.range(6.0, 14.0) };
+                let mut lane_cars: Vec<Vehicle> = Vec::with_capacity(count);
                 for _ in 0..count {
                     let big = g.chance(0.15);
-                    self.vehicles.push(Vehicle {
+                    // Each its own speed; ego-lane traffic is faster than the ego car.
+                    let v = if ego_lane { self.speed * g.range(1.15, 1.5) } else { dir * g.range(6.0, 14.0) };
+                    lane_cars.push(Vehicle {
                         u: u + g.range(-0.3, 0.3),
                         s0: s,
                         v,
@@ -677,6 +680,18 @@ impl Scene {
                     });
                     s += g.range(14.0, 60.0) + if ego_lane { 10.0 } else { 0.0 };
                 }
+                // No vehicle catches up with the one ahead of it within the sequence: going
+                // from the front of the queue backwards, a follower is slowed to at most the
+                // speed that keeps a 2 m gap at the end.
+                lane_cars.sort_by(|a, b| (dir * b.s0).total_cmp(&(dir * a.s0)));
+                for k in 1..lane_cars.len() {
+                    let lead = lane_cars[k - 1];
+                    let car = &mut lane_cars[k];
+                    let gap = dir * (lead.s0 - car.s0) - 0.5 * (lead.len + car.len) - 2.0;
+                    let max_speed = lead.v.abs() + gap.max(0.0) / dur.max(1e-9);
+                    car.v = dir * car.v.abs().min(max_speed);
+                }
+                self.vehicles.extend(lane_cars);
             }
         }
         let mut s = self.s_lo + 10.0;
@@ -701,7 +716,7 @@ impl Scene {
     /// Distance along the road of the camera at time `t` (seconds): speed varies gently.
     fn cam_s(&self, t: f64) -> f64 {
         let w = 0.35;
-        30.0 + self.speed * t + 0.08 * self.speed / w * (w * t).sin()
+        30.0 + self.speed * t + 0.08 * self.speed / w * libm::sin(w * t)
     }
 
     /// Primitives of every object near the road stretch [s0, s1] at time `t`.
@@ -875,7 +890,7 @@ impl Scene {
             if s < s0 - 5.0 || s > s1 {
                 continue;
             }
-            let bob = 0.03 * (t * 6.0 + w.phase).sin().abs();
+            let bob = 0.03 * libm::sin(t * 6.0 + w.phase).abs();
             out.push(Obj {
                 prim: Prim::Cyl { c: pos(w.u, s, 0.0), r: 0.22, hgt: 1.45 + bob },
                 class: tag::PEDESTRIAN,
@@ -1126,14 +1141,14 @@ impl Light {
         let rain = w.precipitation / 100.0;
         let snow = w.snow / 100.0;
         let (e, az) = (alt.max(2.0).to_radians(), w.sun_azimuth_angle.to_radians());
-        let sun_dir = [e.cos() * az.sin(), e.sin(), e.cos() * az.cos()];
+        let sun_dir = [libm::cos(e) * libm::sin(az), libm::sin(e), libm::cos(e) * libm::cos(az)];
         let warm = 1.0 - smoothstep(4.0, 25.0, alt);
         let sun_col = lerp3([1.0, 0.96, 0.88], [1.0, 0.55, 0.3], warm);
         let sun = day * (1.0 - 0.85 * cloud) * (1.0 - 0.5 * rain) * 1.1;
         let sky_amb = lerp3([0.35, 0.4, 0.5], [0.45, 0.45, 0.47], cloud);
         let ambient = add(scale(sky_amb, day * (0.55 + 0.2 * cloud) * (1.0 - 0.35 * rain)), [0.012, 0.014, 0.022]);
         let fog = w.fog_density / 100.0;
-        let beta = HAZE + 0.11 * fog.powf(1.5) + 0.012 * snow + 0.008 * rain;
+        let beta = HAZE + 0.11 * libm::pow(fog, 1.5) + 0.012 * snow + 0.008 * rain;
         let airlight = add(
             scale(lerp3([0.72, 0.76, 0.82], [0.62, 0.63, 0.65], cloud), day * (1.0 - 0.4 * rain)),
             [0.02, 0.02, 0.025],
@@ -1160,7 +1175,7 @@ impl Light {
 
     fn sky(&self, d: V3, time: f64, key: u64, clouds: bool) -> V3 {
         let up = d[1].max(0.0);
-        let clear = lerp3(self.horizon, [0.16, 0.36, 0.78], up.powf(0.5));
+        let clear = lerp3(self.horizon, [0.16, 0.36, 0.78], libm::sqrt(up));
         let overcast = lerp3([0.62, 0.63, 0.66], [0.5, 0.52, 0.56], up);
         let mut col = scale(lerp3(clear, overcast, self.cloud), self.day * (1.0 - 0.45 * self.rain));
         col = add(col, [0.006, 0.008, 0.018]);
@@ -1182,7 +1197,7 @@ impl Light {
 /// Koschmieder's law: radiance `j` seen through `d` metres of fog of extinction `beta`
 /// against the airlight `a`: `I = J·t + A·(1 − t)`, `t = exp(−β·d)`.
 fn koschmieder(j: V3, a: V3, beta: f64, d: f64) -> V3 {
-    let t = (-beta * d).exp();
+    let t = libm::exp(-beta * d);
     add(scale(j, t), scale(a, 1.0 - t))
 }
 
@@ -1212,16 +1227,16 @@ impl Scene {
     ) -> RenderedFrame {
         let time = frame as f64 / self.fps;
         let s_cam = self.cam_s(time);
-        let u_cam = self.cam_u + 0.12 * (0.4 * time + (self.key % 7) as f64).sin();
+        let u_cam = self.cam_u + 0.12 * libm::sin(0.4 * time + (self.key % 7) as f64);
         let (cx, cz) = self.road.to_world(u_cam, s_cam);
         let (hx, hz) = self.road.heading(s_cam + 2.0);
-        let pitch = (-2.0f64 + 0.25 * (3.1 * time).sin() * (self.speed / 10.0)).to_radians();
+        let pitch = (-2.0f64 + 0.25 * libm::sin(3.1 * time) * (self.speed / 10.0)).to_radians();
         let fwd = norm([hx, 0.0, hz]);
         let right = [fwd[2], 0.0, -fwd[0]];
         let (w, h) = (cfg.width as f64, cfg.height as f64);
-        let focal = w * 0.5 / (cfg.fov_deg.to_radians() * 0.5).tan();
+        let focal = w * 0.5 / libm::tan(cfg.fov_deg.to_radians() * 0.5);
         // Looking down by −pitch puts the horizon above the centre: principal point up.
-        let cy = h * 0.5 + focal * pitch.tan();
+        let cy = h * 0.5 + focal * libm::tan(pitch);
         let cam = Camera { pos: [cx, CAM_HEIGHT, cz], right, up: [0.0, 1.0, 0.0], fwd, focal, w, h, cy };
         let light = Light::new(weather);
         let mut objs = Vec::new();
@@ -1510,7 +1525,7 @@ fn post(ctx: &FrameCtx, color: &[V3], depth: &[f32], w: usize, h: usize, key: u6
     let mut g = SplitMix64::new(&[key, 0x9a1]);
     // Rain: short bright slanted streaks, in front of the scene (nearer than 15 m).
     let streaks = (l.rain * px / 55.0) as usize;
-    let slant = (l.wind * 25.0f64).to_radians().tan();
+    let slant = libm::tan((l.wind * 25.0f64).to_radians());
     let rain_col = scale([0.72, 0.74, 0.78], 0.25 + 0.75 * l.day);
     for _ in 0..streaks {
         let (x0, y0) = (g.range(-10.0, w as f64), g.range(-10.0, h as f64));
@@ -1559,7 +1574,7 @@ fn post(ctx: &FrameCtx, color: &[V3], depth: &[f32], w: usize, h: usize, key: u6
     let curve: Vec<f64> = (0..=LUT)
         .map(|k| {
             let v = 1.5 * k as f64 / LUT as f64;
-            (v / (1.0 + 0.25 * v) * 1.25).min(1.0).powf(gamma)
+            libm::pow((v / (1.0 + 0.25 * v) * 1.25).min(1.0), gamma)
         })
         .collect();
     // Poisson–Gaussian sensor noise: variance a·x + b at output level x, stronger at night
@@ -1622,6 +1637,30 @@ mod tests {
                         if t.is_finite() && t > 0.0 {
                             let (uu, _) = road.to_road(o.0 + t * d.0, o.1 + t * d.1);
                             assert!((uu - u).abs() < 1e-6, "kappa {kappa} u {u}: hit at u {uu}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn vehicles_never_drive_through_each_other_or_the_ego_car() {
+        for index in 0..20 {
+            let frames = 60;
+            let scene = Scene::generate(3, index, frames, 10.0);
+            for f in 0..frames {
+                let t = f as f64 / 10.0;
+                let cam = scene.cam_s(t);
+                for (i, a) in scene.vehicles.iter().enumerate() {
+                    let sa = a.s0 + a.v * t;
+                    if (a.u - scene.cam_u).abs() < 1.0 {
+                        assert!(sa - cam > 0.5 * a.len + 1.0, "scene {index} frame {f}: vehicle {i} at the ego car");
+                    }
+                    for b in &scene.vehicles[i + 1..] {
+                        if (a.u - b.u).abs() < 1.0 {
+                            let sb = b.s0 + b.v * t;
+                            assert!((sa - sb).abs() >= 0.5 * (a.len + b.len), "scene {index} frame {f}: overlap");
                         }
                     }
                 }
