@@ -138,23 +138,13 @@ struct Plan {
     left: usize,
 }
 
-const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
-
-/// SplitMix64 (Steele, Lea and Flood, 2014): the output of a generator whose state is `x`,
-/// i.e. the finaliser applied to `x + 0x9E3779B97F4A7C15`. `splitmix64(0)` is
-/// `0xE220A8397B1DCDAF`, the first output of the reference generator seeded with 0.
-///
-/// Batching hashes with it: a sample's key is
+/// Batching hashes with SplitMix64 ([`crate::rng`]): a sample's key is
 /// `splitmix64(splitmix64(splitmix64(seed) ^ seq) ^ t)`, and its k-th random draw is the
 /// k-th output of a SplitMix64 generator started at that key,
-/// `splitmix64(key + k · 0x9E3779B97F4A7C15)`. Draw 0 decides the flip (its top bit),
-/// draws 1 and 2 the crop's top and left offsets (`⌊draw · n / 2^64⌋` for `n` choices).
-pub fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(GOLDEN);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+/// `splitmix64(key + k · GOLDEN)`. Draw 0 decides the flip (its top bit), draws 1 and 2 the
+/// crop's top and left offsets (`⌊draw · n / 2^64⌋` for `n` choices).
+pub use crate::rng::splitmix64;
+use crate::rng::GOLDEN;
 
 fn sample_key(seed: u64, seg: Segment) -> u64 {
     splitmix64(splitmix64(splitmix64(seed) ^ seg.seq as u64) ^ seg.t as u64)

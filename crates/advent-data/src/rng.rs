@@ -15,6 +15,17 @@ pub fn mix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The golden-ratio increment of SplitMix64's state.
+pub const GOLDEN: u64 = 0x9e37_79b9_7f4a_7c15;
+
+/// The output of a SplitMix64 generator whose state is `x`: the finaliser applied to
+/// `x + GOLDEN`. `splitmix64(0)` is `0xE220A8397B1DCDAF`, the reference generator's first
+/// output for seed 0.
+#[inline]
+pub fn splitmix64(x: u64) -> u64 {
+    mix64(x.wrapping_add(GOLDEN))
+}
+
 /// Hashes a few words into one: a counter-based random value for (seed, a, b, ...).
 #[inline]
 pub fn hash(words: &[u64]) -> u64 {
@@ -46,8 +57,9 @@ impl SplitMix64 {
     /// The next 64 random bits.
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        mix64(self.state)
+        let out = splitmix64(self.state);
+        self.state = self.state.wrapping_add(GOLDEN);
+        out
     }
 
     /// Uniform in [0, 1).
