@@ -80,13 +80,19 @@ impl Geom {
 }
 
 /// Along one axis, for one kernel tap: the output positions `lo..hi` whose input cell is not
-/// padding, and the input cell `lo` reads (consecutive outputs read every `stride`-th cell).
+/// padding, and the input cell `lo` reads (consecutive outputs read every `stride`-th cell);
+/// an empty range, starting at cell 0, where every output's cell is padding.
 fn valid(outs: usize, tap: usize, p: ConvParams, len: usize) -> (usize, usize, usize) {
     let (off, s) = (tap * p.dilation, p.stride);
     // Input index of output o: o·s + off − padding.
     let lo = if p.padding > off { (p.padding - off).div_ceil(s) } else { 0 };
     let hi = if len + p.padding > off { (len + p.padding - off).div_ceil(s).min(outs) } else { 0 };
-    let lo = lo.min(hi);
+    if lo >= hi {
+        // The tap lies wholly in the padding for every output (dilation ≥ the map's size):
+        // no output reads it. Say so with an empty range that starts at cell 0, so that no
+        // caller slices past the end of the line.
+        return (hi, hi, 0);
+    }
     (lo, hi, (lo * s + off).saturating_sub(p.padding))
 }
 

@@ -67,6 +67,10 @@ const CONV_CASES: &[([usize; 4], [usize; 4], Spd)] = &[
     ([1, 2, 8, 7], [2, 2, 3, 3], (1, 2, 2)),
     ([1, 2, 6, 9], [2, 2, 2, 3], (2, 0, 1)),
     ([1, 3, 5, 6], [4, 3, 1, 1], (1, 0, 1)),
+    // Dilation beyond the map (DeepLabv3+'s ASPP at rate 12 on a 4×6 stride-16 map): whole
+    // kernel taps fall in the padding, on both axes.
+    ([1, 2, 4, 6], [2, 2, 3, 3], (1, 12, 12)),
+    ([1, 2, 6, 3], [2, 2, 3, 3], (1, 4, 4)),
 ];
 
 fn case_grad_conv(dev: &Device) -> Result<()> {
@@ -88,6 +92,10 @@ const DEPTHWISE_CASES: &[([usize; 4], Spd)] = &[
     ([1, 3, 8, 7], (1, 2, 2)),
     ([1, 2, 7, 9], (1, 4, 4)),
     ([1, 2, 9, 6], (2, 0, 1)),
+    // Dilation beyond the map: whole taps in the padding (ASPP rates 12–36 at 128×256).
+    ([1, 2, 4, 6], (1, 12, 12)),
+    ([2, 3, 8, 16], (1, 36, 36)),
+    ([1, 2, 6, 3], (1, 4, 4)),
 ];
 
 fn case_grad_depthwise(dev: &Device) -> Result<()> {
