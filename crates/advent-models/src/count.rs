@@ -1,0 +1,141 @@
+//! Parameter and FLOP counts of a model configuration, computed from its structure (the
+//! same block geometry the constructors build from, [`ResNetConfig::blocks`]) without
+//! building or running a model, so they are instant at any size.
+//!
+//! Conventions, those of PyTorch: parameters are what `model.parameters()` yields (conv
+//! weights and biases, BatchNorm weights and biases; not the running statistics, which are
+//! buffers). FLOPs follow `torch.utils.flop_counter.FlopCounterMode`, which counts only
+//! matrix products and convolutions, at 2 FLOPs per multiply-add: a conv costs
+//! `2 · (Cin/groups) · k² · Cout · Ho · Wo` per image (its bias is not counted), and
+//! BatchNorm, ReLU, pooling, concatenation, dropout and interpolation cost nothing. Counts are
+//! for one image; multiply by the batch size.
+
+use advent_nn::conv::ConvParams;
+
+use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
+use crate::resnet::ResNetConfig;
+
+/// Parameters and FLOPs of a model on one image of a given size.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counts {
+    /// Trainable parameters.
+    pub params: u64,
+    /// FLOPs of one forward pass on one image (2 per multiply-add).
+    pub flops: u64,
+}
+
+impl Counts {
+    /// Adds a conv of `cin → cout` channels, square kernel `k`, `groups`, optional bias, on a
+    /// `(h, w)` input, and returns its output size.
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        &mut self,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        groups: usize,
+        bias: bool,
+        p: ConvParams,
+        (h, w): (usize, usize),
+    ) -> (usize, usize) {
+        let (ho, wo) = (out_len(h, k, p), out_len(w, k, p));
+        let weights = (cin / groups * k * k * cout) as u64;
+        self.params += weights + if bias { cout as u64 } else { 0 };
+        self.flops += 2 * weights * (ho * wo) as u64;
+        (ho, wo)
+    }
+
+    /// Adds a BatchNorm over `c` channels: 2·c parameters, no FLOPs.
+    fn bn(&mut self, c: usize) {
+        self.params += 2 * c as u64;
+    }
+
+    /// Adds a `conv` without bias followed by a BatchNorm.
+    fn conv_bn(&mut self, cin: usize, cout: usize, k: usize, p: ConvParams, hw: (usize, usize)) -> (usize, usize) {
+        let out = self.conv(cin, cout, k, 1, false, p, hw);
+        self.bn(cout);
+        out
+    }
+
+    /// Adds smp's `SeparableConv2d` (depthwise 3×3 at `dilation`, pointwise 1×1, no bias)
+    /// followed by a BatchNorm.
+    fn separable_bn(&mut self, cin: usize, cout: usize, dilation: usize, hw: (usize, usize)) -> (usize, usize) {
+        let dw = ConvParams { stride: 1, padding: dilation, dilation };
+        let hw = self.conv(cin, cin, 3, cin, false, dw, hw);
+        self.conv_bn(cin, cout, 1, ConvParams::default(), hw)
+    }
+}
+
+/// PyTorch's conv output length `floor((len + 2p − d·(k−1) − 1) / s) + 1` (0 where the kernel
+/// does not fit).
+fn out_len(len: usize, k: usize, p: ConvParams) -> usize {
+    let span = p.dilation * (k - 1) + 1;
+    (len + 2 * p.padding).checked_sub(span).map_or(0, |n| n / p.stride + 1)
+}
+
+/// The encoder's counts and the sizes of its six feature maps on an `(h, w)` input.
+fn resnet_walk(cfg: &ResNetConfig, hw: (usize, usize)) -> (Counts, [(usize, usize); 6]) {
+    let mut c = Counts::default();
+    let mut sizes = [hw; 6];
+    let stem = cfg.stem_channels();
+    let mut cur = c.conv_bn(cfg.in_channels, stem, 7, ConvParams { stride: 2, padding: 3, dilation: 1 }, hw);
+    sizes[1] = cur;
+    // The 3×3/s2/p1 max pool: no FLOPs.
+    let pool = ConvParams { stride: 2, padding: 1, dilation: 1 };
+    cur = (out_len(cur.0, 3, pool), out_len(cur.1, 3, pool));
+    for block in cfg.blocks() {
+        let input = cur;
+        for (name, cin, cout, k, p) in block.convs() {
+            if name == "downsample.0" {
+                c.conv_bn(cin, cout, k, p, input);
+            } else {
+                cur = c.conv_bn(cin, cout, k, p, cur);
+            }
+        }
+        sizes[block.stage + 2] = cur;
+    }
+    (c, sizes)
+}
+
+/// Counts of the ResNet encoder alone (no `fc`) on one `(h, w)` image.
+pub fn resnet(cfg: &ResNetConfig, hw: (usize, usize)) -> Counts {
+    resnet_walk(cfg, hw).0
+}
+
+/// Counts of DeepLabv3+ on one `(h, w)` image (`h`, `w` multiples of 16).
+pub fn deeplab_v3_plus(cfg: &DeepLabV3PlusConfig, hw: (usize, usize)) -> Counts {
+    let enc = cfg.encoder();
+    let (mut c, sizes) = resnet_walk(&enc, hw);
+    let ch = enc.out_channels();
+    let (dc, hc) = (cfg.decoder_channels(), cfg.highres_channels());
+    let one = ConvParams::default();
+    let deep = sizes[5];
+    // ASPP: 1×1 branch, three separable branches, the pooling branch on a 1×1 map, projection.
+    c.conv_bn(ch[5], dc, 1, one, deep);
+    for rate in ATROUS_RATES {
+        c.separable_bn(ch[5], dc, rate, deep);
+    }
+    c.conv_bn(ch[5], dc, 1, one, (1, 1));
+    c.conv_bn(5 * dc, dc, 1, one, deep);
+    // decoder.aspp.1/2, then ×4 to the skip's size.
+    c.separable_bn(dc, dc, 1, deep);
+    let skip = sizes[2];
+    c.conv_bn(ch[2], hc, 1, one, skip);
+    let fused = c.separable_bn(hc + dc, dc, 1, (4 * deep.0, 4 * deep.1));
+    c.conv(dc, cfg.num_classes, 1, 1, true, one, fused);
+    c
+}
+
+impl ResNetConfig {
+    /// [`resnet`] of this configuration.
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        resnet(self, hw)
+    }
+}
+
+impl DeepLabV3PlusConfig {
+    /// [`deeplab_v3_plus`] of this configuration.
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        deeplab_v3_plus(self, hw)
+    }
+}

@@ -1,0 +1,214 @@
+//! The few layers the models are built from: a dense conv (optional bias), a depthwise conv,
+//! BatchNorm, and the PyTorch weight initialisations the models use. The convs run on
+//! `advent_nn::conv` (gemm backward on CPU, no input gradient for the image); BatchNorm is
+//! candle's (`candle_nn::batch_norm`, which trains and updates its running statistics like
+//! PyTorch, `shared/design/CANDLE.md`). Parameter names are PyTorch's (`weight`, `bias`,
+//! `running_mean`, `running_var`), so a state_dict loads by name. Nothing here knows which
+//! model it belongs to.
+
+use advent_nn::conv::{conv2d, depthwise_conv2d, ConvParams};
+use candle_core::{Result, Tensor};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
+
+/// How a conv weight is initialised (PyTorch's, per model part).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum WeightInit {
+    /// torchvision's ResNet: `kaiming_normal_(mode="fan_out", nonlinearity="relu")`,
+    /// N(0, 2 / (Cout·k²)).
+    KaimingNormalFanOut,
+    /// smp's `initialize_decoder`: `kaiming_uniform_(mode="fan_in", nonlinearity="relu")`,
+    /// U(±sqrt(6 / (Cin/groups·k²))).
+    KaimingUniformFanIn,
+    /// smp's `initialize_head`: `xavier_uniform_`, U(±sqrt(6 / ((Cin/groups + Cout)·k²))).
+    XavierUniform,
+}
+
+impl WeightInit {
+    /// The candle initialiser for a weight of shape (Cout, Cin/groups, k, k).
+    fn init(self, cout: usize, cin_per_group: usize, k: usize) -> Init {
+        let k2 = (k * k) as f64;
+        match self {
+            WeightInit::KaimingNormalFanOut => Init::Randn { mean: 0.0, stdev: (2.0 / (cout as f64 * k2)).sqrt() },
+            WeightInit::KaimingUniformFanIn => {
+                let bound = (6.0 / (cin_per_group as f64 * k2)).sqrt();
+                Init::Uniform { lo: -bound, up: bound }
+            }
+            WeightInit::XavierUniform => {
+                let bound = (6.0 / ((cin_per_group + cout) as f64 * k2)).sqrt();
+                Init::Uniform { lo: -bound, up: bound }
+            }
+        }
+    }
+}
+
+/// `nn.Conv2d(cin, cout, k, stride, padding, dilation, groups=1, bias)`: weight
+/// (Cout, Cin, k, k), optional bias (Cout,).
+#[derive(Clone, Debug)]
+pub(crate) struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    params: ConvParams,
+}
+
+impl Conv2d {
+    /// A square conv; a bias (initialised to 0, as smp does) when `bias`.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        params: ConvParams,
+        bias: bool,
+        init: WeightInit,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints((cout, cin, k, k), "weight", init.init(cout, cin, k))?;
+        let bias = if bias { Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?) } else { None };
+        Ok(Self { weight, bias, params })
+    }
+
+    /// (B, Cin, H, W) → (B, Cout, Ho, Wo).
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = conv2d(x, &self.weight, self.params)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+/// `nn.Conv2d(c, c, k, stride, padding, dilation, groups=c, bias=False)`: weight (C, 1, k, k).
+#[derive(Clone, Debug)]
+pub(crate) struct DepthwiseConv2d {
+    weight: Tensor,
+    params: ConvParams,
+}
+
+impl DepthwiseConv2d {
+    /// A square depthwise conv without bias.
+    pub(crate) fn new(c: usize, k: usize, params: ConvParams, init: WeightInit, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints((c, 1, k, k), "weight", init.init(c, 1, k))?;
+        Ok(Self { weight, params })
+    }
+
+    /// (B, C, H, W) → (B, C, Ho, Wo).
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        depthwise_conv2d(x, &self.weight, self.params)
+    }
+}
+
+/// `nn.BatchNorm2d(c)` with PyTorch's defaults: eps 1e-5, momentum 0.1, affine; weight 1,
+/// bias 0, running mean 0, running variance 1. (PyTorch's `num_batches_tracked` counter is
+/// not kept: with a fixed momentum it is never read.)
+pub(crate) fn batch_norm(c: usize, vb: VarBuilder) -> Result<BatchNorm> {
+    let cfg = BatchNormConfig { eps: 1e-5, remove_mean: true, affine: true, momentum: 0.1 };
+    candle_nn::batch_norm(c, cfg, vb)
+}
+
+/// Conv → BatchNorm → ReLU, the unit smp's decoder repeats (`Sequential(conv, bn, relu)`,
+/// named `0` and `1` inside its parent).
+#[derive(Clone, Debug)]
+pub(crate) struct ConvBnRelu {
+    conv: Conv2d,
+    bn: BatchNorm,
+}
+
+impl ConvBnRelu {
+    /// `Sequential(Conv2d(cin, cout, k, ..., bias=False), BatchNorm2d(cout), ReLU())` with the
+    /// conv under `{vb}.0` and the BatchNorm under `{vb}.{bn_index}`.
+    pub(crate) fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        params: ConvParams,
+        conv_vb: VarBuilder,
+        bn_vb: VarBuilder,
+    ) -> Result<Self> {
+        let conv = Conv2d::new(cin, cout, k, params, false, WeightInit::KaimingUniformFanIn, conv_vb)?;
+        Ok(Self { conv, bn: batch_norm(cout, bn_vb)? })
+    }
+
+    /// (B, Cin, H, W) → (B, Cout, Ho, Wo).
+    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
+    }
+}
+
+/// smp's `SeparableConv2d` without bias: `Sequential(depthwise k×k, pointwise 1×1)`, named
+/// `0` and `1`.
+#[derive(Clone, Debug)]
+pub(crate) struct SeparableConv2d {
+    depthwise: DepthwiseConv2d,
+    pointwise: Conv2d,
+}
+
+impl SeparableConv2d {
+    /// Depthwise `k×k` at `dilation` with padding `dilation·(k/2)` (smp passes
+    /// `padding=dilation` for its 3×3), then a 1×1 to `cout`, both without bias.
+    pub(crate) fn new(cin: usize, cout: usize, k: usize, dilation: usize, vb: VarBuilder) -> Result<Self> {
+        let params = ConvParams { stride: 1, padding: dilation * (k / 2), dilation };
+        let init = WeightInit::KaimingUniformFanIn;
+        let depthwise = DepthwiseConv2d::new(cin, k, params, init, vb.pp("0"))?;
+        let pointwise = Conv2d::new(cin, cout, 1, ConvParams::default(), false, init, vb.pp("1"))?;
+        Ok(Self { depthwise, pointwise })
+    }
+
+    /// (B, Cin, H, W) → (B, Cout, H, W).
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.pointwise.forward(&self.depthwise.forward(x)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    fn ramp(shape: (usize, usize, usize, usize), dev: &Device) -> Result<Tensor> {
+        let n = shape.0 * shape.1 * shape.2 * shape.3;
+        Tensor::arange(0.0f64, n as f64, dev)?.affine(0.1, -1.0)?.reshape(shape)
+    }
+
+    /// A 3×3 depthwise conv at dilation 12 (padding 12) on a 4×6 map: every off-centre tap
+    /// reads padding, so the output is the input times the centre weight, and the gradient of
+    /// its sum is the centre weight everywhere (by hand).
+    #[test]
+    fn depthwise_dilation_wider_than_map() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&ramp((2, 3, 4, 6), &dev)?)?;
+        let weight = Tensor::arange(1.0f64, 28.0, &dev)?.reshape((3, 1, 3, 3))?;
+        let centre = weight.narrow(2, 1, 1)?.narrow(3, 1, 1)?.reshape((1, 3, 1, 1))?; // 5, 14, 23
+        let conv = DepthwiseConv2d { weight, params: ConvParams { stride: 1, padding: 12, dilation: 12 } };
+        let y = conv.forward(x.as_tensor())?;
+        assert_eq!(y.dims(), &[2, 3, 4, 6]);
+        let want = x.as_tensor().broadcast_mul(&centre)?;
+        assert_eq!((y - &want)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?, 0.0);
+        let g = conv.forward(x.as_tensor())?.sum_all()?.backward()?;
+        let gx = g.get(x.as_tensor()).expect("input gradient");
+        let ones = Tensor::ones((2, 3, 4, 6), DType::F64, &dev)?.broadcast_mul(&centre)?;
+        assert_eq!((gx - ones)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?, 0.0);
+        Ok(())
+    }
+
+    /// A dense 3×3 conv at dilation 2 (padding 2) on a 3×2 map (layer4's geometry on a tiny
+    /// input), ones as input and weight, 2 channels. Columns: only the middle tap column is
+    /// inside the 2 wide map. Rows: output row 0 reads rows {0, 2}, row 1 reads {1}, row 2
+    /// reads {0, 2}; so the outputs are 2·2, 2·1, 2·2, and the gradient of their sum at input
+    /// row r is the number of output rows that read it: 2, 1, 2.
+    #[test]
+    fn dense_dilation_wider_than_map() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::ones((1, 2, 3, 2), DType::F64, &dev)?)?;
+        let weight = Tensor::ones((1, 2, 3, 3), DType::F64, &dev)?;
+        let conv = Conv2d { weight, bias: None, params: ConvParams { stride: 1, padding: 2, dilation: 2 } };
+        let y = conv.forward(x.as_tensor())?;
+        // Row 0 reads rows 0, 2; row 1 reads row 1; row 2 reads rows 0, 2. Two channels.
+        assert_eq!(y.flatten_all()?.to_vec1::<f64>()?, vec![4.0, 4.0, 2.0, 2.0, 4.0, 4.0]);
+        let g = conv.forward(x.as_tensor())?.sum_all()?.backward()?;
+        // d sum / d x[r, c] = number of outputs that read (r, c): rows 0, 2 are read by 2
+        // output rows, row 1 by 1; each column only by its own output column.
+        let gx = g.get(x.as_tensor()).expect("input gradient").flatten_all()?.to_vec1::<f64>()?;
+        assert_eq!(gx, vec![2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0]);
+        Ok(())
+    }
+}

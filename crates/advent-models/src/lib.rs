@@ -1,0 +1,69 @@
+//! The networks: ResNet-18/34/50 backbones with torchvision's layout and parameter names, and
+//! DeepLabv3+ exactly as segmentation_models.pytorch (smp 0.6.0) builds `DeepLabV3Plus`, with
+//! its state_dict names, so that a state_dict exported from smp to safetensors loads as it is
+//! (`shared/design/SPEC.md` §4). Both take a width multiplier and any number of input
+//! channels; [`count`] gives parameters and FLOPs of any configuration without building it.
+//! Training ops come from `advent-nn` (max pool, bilinear resize, gemm-backward convs,
+//! depthwise conv); BatchNorm and dropout from `candle_nn`. This crate knows nothing of data,
+//! LSM fusion or the training loop.
+//!
+//! ```
+//! use candle_core::{DType, Device, Tensor};
+//! use candle_nn::{VarBuilder, VarMap};
+//!
+//! # fn main() -> candle_core::Result<()> {
+//! let dev = Device::Cpu;
+//! let varmap = VarMap::new();
+//! let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+//! let cfg = advent_models::DeepLabV3PlusConfig {
+//!     backbone: advent_models::Backbone::ResNet18,
+//!     in_channels: 3,
+//!     num_classes: 23,
+//!     width: 0.125, // 1.0 is smp's network
+//! };
+//! let model = advent_models::DeepLabV3Plus::new(&cfg, vb)?;
+//! let x = Tensor::zeros((2, 3, 64, 64), DType::F32, &dev)?; // (B, C, H, W)
+//! let logits = model.forward_t(&x, /*train=*/ false)?; // (B, classes, H, W)
+//! assert_eq!(logits.dims(), &[2, 23, 64, 64]);
+//!
+//! // The backbone alone: six feature maps, strides 1, 2, 4, 8, 16, 32.
+//! let enc_cfg = advent_models::ResNetConfig::new(advent_models::Backbone::ResNet18);
+//! let enc = advent_models::ResNet::new(&enc_cfg, VarBuilder::zeros(DType::F32, &dev))?;
+//! let feats = enc.forward_features(&x, false)?;
+//! assert_eq!(feats[5].dims(), &[2, 512, 2, 2]);
+//!
+//! // Counting, analytic (smp's DeepLabV3Plus ResNet-18 at 128×256, 23 classes):
+//! let full = advent_models::DeepLabV3PlusConfig { width: 1.0, ..cfg };
+//! let c = full.counts((128, 256));
+//! assert_eq!(c.params, 12_334_951);
+//! # Ok(())
+//! # }
+//! ```
+
+pub mod count;
+mod deeplab;
+mod layers;
+mod resnet;
+
+pub use count::Counts;
+pub use deeplab::{
+    DeepLabV3Plus, DeepLabV3PlusConfig, ASPP_DROPOUT, ATROUS_RATES, DECODER_CHANNELS, HIGHRES_CHANNELS, OUTPUT_STRIDE,
+};
+pub use resnet::{Backbone, BlockSpec, ResNet, ResNetConfig};
+
+/// A model configuration that cannot be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// The width multiplier is not a positive finite number.
+    #[error("width multiplier must be positive and finite, is {0}")]
+    Width(f64),
+    /// No input channels.
+    #[error("in_channels must be at least 1")]
+    InChannels,
+    /// No classes.
+    #[error("num_classes must be at least 1")]
+    NumClasses,
+    /// An output stride other than 8, 16 or 32.
+    #[error("output_stride must be 8, 16 or 32, is {0}")]
+    OutputStride(usize),
+}

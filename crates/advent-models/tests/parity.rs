@@ -1,0 +1,142 @@
+//! Parity with segmentation_models.pytorch: smp 0.6.0's `DeepLabV3Plus("resnet18",
+//! encoder_weights=None, in_channels=3, classes=5)` with every weight set by a formula
+//! (described in data-fixtures/make_deeplab_parity.py, implemented again here), run by
+//! PyTorch 2.15 in float64 and eval mode on two fixed batches, (2, 3, 64, 96) and
+//! (2, 3, 32, 640). The fixture (data-fixtures/parity/deeplabv3plus_resnet18.safetensors, made
+//! by that script) holds the first input, both batches' logits and, as metadata, smp's
+//! state_dict names and shapes. Our model, built with the same names and filled by the same
+//! formula, must give the same logits to 1e-4 (max abs) in f32, and far closer in f64.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use advent_models::{Backbone, DeepLabV3Plus};
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use common::{deeplab, max_abs_diff, names_and_shapes};
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/parity/deeplabv3plus_resnet18.safetensors")
+}
+
+/// The JSON metadata of a safetensors file (`__metadata__` of its header).
+fn metadata(path: &PathBuf) -> BTreeMap<String, String> {
+    let bytes = std::fs::read(path).expect("parity fixture");
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).expect("header JSON");
+    serde_json::from_value(header["__metadata__"].clone()).expect("metadata")
+}
+
+fn fnv1a64(name: &str) -> u64 {
+    name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
+}
+
+/// u_i in [-1, 1) for the tensor `name`, i in 0..n (the script's formula).
+fn uniform(name: &str, n: usize) -> Vec<f64> {
+    let seed = fnv1a64(name);
+    (1..=n as u64)
+        .map(|i| {
+            let mut z = seed.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            z ^= z >> 30;
+            z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z ^= z >> 27;
+            z = z.wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 * 2f64.powi(-53) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// The script's value for every element of `name`, rounded to f32.
+fn value(name: &str, shape: &[usize]) -> Vec<f32> {
+    let u = uniform(name, shape.iter().product());
+    let f: Box<dyn Fn(f64) -> f64> = if name.ends_with("running_var") {
+        Box::new(|u| 1.0 + u / 4.0)
+    } else if name.ends_with("running_mean") {
+        Box::new(|u| u / 10.0)
+    } else if shape.len() == 1 && name.ends_with("weight") {
+        Box::new(|u| 1.0 + u / 4.0)
+    } else if shape.len() == 1 && name.ends_with("bias") {
+        Box::new(|u| u / 10.0)
+    } else if shape.len() == 4 {
+        let fan_in = (shape[1] * shape[2] * shape[3]) as f64;
+        Box::new(move |u| u * (4.5 / fan_in).sqrt())
+    } else {
+        panic!("no formula for {name} {shape:?}")
+    };
+    u.into_iter().map(|u| f(u) as f32).collect()
+}
+
+fn filled_model(dtype: DType, dev: &Device) -> Result<(VarMap, DeepLabV3Plus)> {
+    let vm = VarMap::new();
+    let model = DeepLabV3Plus::new(&deeplab(Backbone::ResNet18, 3, 5, 1.0), VarBuilder::from_varmap(&vm, dtype, dev))?;
+    for (name, var) in vm.data().lock().expect("VarMap lock").iter() {
+        let t = Tensor::from_vec(value(name, var.dims()), var.dims(), dev)?.to_dtype(dtype)?;
+        var.set(&t)?;
+    }
+    Ok((vm, model))
+}
+
+/// Our VarMap holds exactly smp's state_dict entries (less `num_batches_tracked`), with
+/// smp's shapes.
+#[test]
+fn names_and_shapes_are_smps() -> Result<()> {
+    let meta = metadata(&fixture());
+    let smp: Vec<(String, Vec<usize>)> = serde_json::from_str(&meta["state_dict"]).expect("state_dict list");
+    assert_eq!(smp.len(), 152);
+    let smp: BTreeMap<String, Vec<usize>> = smp.into_iter().collect();
+    let vm = VarMap::new();
+    DeepLabV3Plus::new(
+        &deeplab(Backbone::ResNet18, 3, 5, 1.0),
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+    )?;
+    assert_eq!(names_and_shapes(&vm), smp);
+    Ok(())
+}
+
+fn formula_input(name: &str, shape: (usize, usize, usize, usize), dev: &Device) -> Result<Tensor> {
+    let u: Vec<f32> = uniform(name, shape.0 * shape.1 * shape.2 * shape.3).into_iter().map(|u| u as f32).collect();
+    Tensor::from_vec(u, shape, dev)
+}
+
+fn max_abs(t: &Tensor) -> Result<f64> {
+    t.abs()?.flatten_all()?.max(0)?.to_dtype(DType::F64)?.to_scalar::<f64>()
+}
+
+/// Our logits against PyTorch's for `x`, in f32 and f64, each within its tolerance.
+fn check(name: &str, x: &Tensor, want: &Tensor, tols: [(DType, f64); 2], dev: &Device) -> Result<()> {
+    let scale = max_abs(want)?;
+    assert!(scale > 1.0, "{name}: logits too small to test anything: max |logit| {scale}");
+    for (dtype, tol) in tols {
+        let (_, model) = filled_model(dtype, dev)?;
+        let got = model.forward_t(&x.to_dtype(dtype)?, false)?;
+        assert_eq!(got.dims(), want.dims());
+        let err = max_abs_diff(&got, want)?;
+        eprintln!("parity {name} {dtype:?}: max abs error {err:e} (max |logit| {scale:.3})");
+        assert!(err < tol, "{name} {dtype:?}: max abs error {err:e} ≥ {tol:e}");
+    }
+    Ok(())
+}
+
+/// (2, 3, 64, 96): the input is the formula's u_i of "input" (checked against the fixture's
+/// copy); the logits (f64 in the fixture) match to 1e-4 in f32 and 1e-9 in f64. The
+/// stride-16 map is 4×6, narrower than every ASPP rate, so only centre taps count there.
+fn case_logits_match_pytorch(dev: &Device) -> Result<()> {
+    let tensors = candle_core::safetensors::load(fixture(), dev)?;
+    let (x, want) = (&tensors["input"], &tensors["logits"]);
+    assert_eq!(max_abs_diff(x, &formula_input("input", (2, 3, 64, 96), dev)?)?, 0.0, "input formula");
+    check("64x96", x, want, [(DType::F32, 1e-4), (DType::F64, 1e-9)], dev)
+}
+
+/// (2, 3, 32, 640): a 2×40 stride-16 map, so the ASPP's dilated taps at 12, 24 and 36 all
+/// reach real cells. The fixture's logits are f32 (rounding ≤ 3e-7 at |logit| < 5), so the
+/// f64 model is held to 1e-6.
+fn case_wide_logits_match_pytorch(dev: &Device) -> Result<()> {
+    let tensors = candle_core::safetensors::load(fixture(), dev)?;
+    let x = formula_input("wide_input", (2, 3, 32, 640), dev)?;
+    check("32x640", &x, &tensors["wide_logits"], [(DType::F32, 1e-4), (DType::F64, 1e-6)], dev)
+}
+
+device_tests!(case_logits_match_pytorch, case_wide_logits_match_pytorch);
