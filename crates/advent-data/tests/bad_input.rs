@@ -154,6 +154,15 @@ fn check_found_on_read(case: &Case, root: &Path) {
     }
 }
 
+/// ApolloScape after skipping Camera 5's middle frame (rank 1): its sequence falls into two
+/// parts around the hole; the other sequences are whole.
+const CAM5_MIDDLE_DROPPED: &[Part] = &[
+    ("road02_ins/Record001/Camera 5@000000", 0, 0),
+    ("road02_ins/Record001/Camera 5@000002", 2, 2),
+    (CAM6, 0, 1),
+    (ROAD3, 0, 1),
+];
+
 const CASES: &[Case] = &[
     // --- CARLA -----------------------------------------------------------------------
     Case {
@@ -297,12 +306,7 @@ const CASES: &[Case] = &[
         damage: Damage::Corrupt,
         kind: Kind::Corrupt,
         names: "",
-        after_skip: &[
-            ("road02_ins/Record001/Camera 5@000000", 0, 0),
-            ("road02_ins/Record001/Camera 5@000002", 2, 2),
-            (CAM6, 0, 1),
-            (ROAD3, 0, 1),
-        ],
+        after_skip: CAM5_MIDDLE_DROPPED,
     },
     Case {
         fixture: Fixture::Apollo,
@@ -310,12 +314,7 @@ const CASES: &[Case] = &[
         damage: Damage::Truncate,
         kind: Kind::Corrupt,
         names: "",
-        after_skip: &[
-            ("road02_ins/Record001/Camera 5@000000", 0, 0),
-            ("road02_ins/Record001/Camera 5@000002", 2, 2),
-            (CAM6, 0, 1),
-            (ROAD3, 0, 1),
-        ],
+        after_skip: CAM5_MIDDLE_DROPPED,
     },
     Case {
         fixture: Fixture::Apollo,
@@ -331,12 +330,7 @@ const CASES: &[Case] = &[
         damage: Damage::Resize,
         kind: Kind::Size,
         names: "",
-        after_skip: &[
-            ("road02_ins/Record001/Camera 5@000000", 0, 0),
-            ("road02_ins/Record001/Camera 5@000002", 2, 2),
-            (CAM6, 0, 1),
-            (ROAD3, 0, 1),
-        ],
+        after_skip: CAM5_MIDDLE_DROPPED,
     },
     // 7 is no id of labels_apollo.py.
     Case {
@@ -345,12 +339,7 @@ const CASES: &[Case] = &[
         damage: Damage::Value(7),
         kind: Kind::Value,
         names: "",
-        after_skip: &[
-            ("road02_ins/Record001/Camera 5@000000", 0, 0),
-            ("road02_ins/Record001/Camera 5@000002", 2, 2),
-            (CAM6, 0, 1),
-            (ROAD3, 0, 1),
-        ],
+        after_skip: CAM5_MIDDLE_DROPPED,
     },
     Case {
         fixture: Fixture::Apollo,
@@ -358,12 +347,7 @@ const CASES: &[Case] = &[
         damage: Damage::Remove,
         kind: Kind::Missing,
         names: "road02_ins/ColorImage/Record001/Camera 5/170927_063811892_Camera_5.jpg",
-        after_skip: &[
-            ("road02_ins/Record001/Camera 5@000000", 0, 0),
-            ("road02_ins/Record001/Camera 5@000002", 2, 2),
-            (CAM6, 0, 1),
-            (ROAD3, 0, 1),
-        ],
+        after_skip: CAM5_MIDDLE_DROPPED,
     },
     Case {
         fixture: Fixture::Apollo,
