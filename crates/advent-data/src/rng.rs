@@ -85,13 +85,6 @@ impl SplitMix64 {
     pub fn chance(&mut self, p: f64) -> bool {
         self.f64() < p
     }
-
-    /// A standard normal deviate (Box–Muller).
-    pub fn normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.f64();
-        let u2 = self.f64();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
 }
 
 #[cfg(test)]
