@@ -98,6 +98,14 @@ fn main() -> Result<()> {
 
 fn synth(out: &std::path::Path, cfg: &advent_data::synth::SynthConfig) -> Result<()> {
     let plan = cfg.plan()?;
+    if advent_data::synth::is_generated(out, cfg) {
+        // Same generator version, seed and arguments: the files would be byte-identical.
+        println!(
+            "{} already holds this weather world (same generator, seed and arguments); nothing to do",
+            out.display()
+        );
+        return Ok(());
+    }
     let total = plan.len() * cfg.frames;
     let bar = progress::Progress::new(total as u64, "frames", std::io::stderr().is_terminal());
     let start = Instant::now();

@@ -20,6 +20,14 @@ fn synth_then_check_reports_every_split_and_weather() {
         cli(&["data", "synth", "--out", out_s, "--sequences", "3", "--frames", "2", "--size", "32x64", "--seed", "4"]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("wrote 3 sequences x 2 frames (32x64)"), "{}", text(&o));
+    // Again with the same arguments: nothing to do (the files would be byte-identical).
+    let o =
+        cli(&["data", "synth", "--out", out_s, "--sequences", "3", "--frames", "2", "--size", "32x64", "--seed", "4"]);
+    assert!(o.status.success() && text(&o).contains("nothing to do"), "{}", text(&o));
+    // With other arguments into the same folder: refused, by name.
+    let o =
+        cli(&["data", "synth", "--out", out_s, "--sequences", "3", "--frames", "2", "--size", "32x64", "--seed", "5"]);
+    assert!(!o.status.success() && text(&o).contains("not empty"), "{}", text(&o));
     let o = cli(&["data", "check", out_s]);
     assert!(o.status.success(), "{}", text(&o));
     let t = text(&o);
