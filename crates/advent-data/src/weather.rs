@@ -95,7 +95,7 @@ impl WeatherParameters {
         if !(-90.0..=90.0).contains(&self.sun_altitude_angle) {
             return Err(DataError::invalid("weather.sun_altitude_angle", "outside -90..=90"));
         }
-        if !(self.fog_distance >= 0.0) {
+        if self.fog_distance.is_nan() || self.fog_distance < 0.0 {
             return Err(DataError::invalid("weather.fog_distance", "must be >= 0"));
         }
         Ok(())
@@ -300,6 +300,21 @@ mod tests {
         assert_eq!(p.fog_density, 45.0);
         assert_eq!(p.sun_altitude_angle, -90.0);
         assert_eq!(c.to_string(), "HardRainNoon+FogNight");
+    }
+
+    #[test]
+    fn out_of_range_parameters_are_named() {
+        let base = preset("ClearNoon").unwrap();
+        let cases: [(WeatherParameters, &str); 4] = [
+            (WeatherParameters { precipitation: 101.0, ..base }, "weather.precipitation"),
+            (WeatherParameters { snow: -1.0, ..base }, "weather.snow"),
+            (WeatherParameters { fog_distance: f64::NAN, ..base }, "weather.fog_distance"),
+            (WeatherParameters { sun_altitude_angle: 95.0, ..base }, "weather.sun_altitude_angle"),
+        ];
+        for (p, key) in cases {
+            let e = p.validate().unwrap_err().to_string();
+            assert!(e.contains(key), "{key}: {e}");
+        }
     }
 
     #[test]

@@ -175,7 +175,7 @@ impl Road {
     }
 
     /// World (x, z) → road (u, s).
-    fn to_road(&self, x: f64, z: f64) -> (f64, f64) {
+    fn to_road(self, x: f64, z: f64) -> (f64, f64) {
         if self.kappa == 0.0 {
             return (x, z);
         }
@@ -186,7 +186,7 @@ impl Road {
     }
 
     /// Road (u, s) → world (x, z).
-    fn to_world(&self, u: f64, s: f64) -> (f64, f64) {
+    fn to_world(self, u: f64, s: f64) -> (f64, f64) {
         if self.kappa == 0.0 {
             return (u, s);
         }

@@ -62,7 +62,7 @@ fn output_follows_the_carla_layout_with_a_manifest() {
         }
         let w: WeatherFile =
             toml::from_str(std::str::from_utf8(&all[&format!("{seq}/weather.toml")]).unwrap()).unwrap();
-        assert!(w.parameters.is_some() != !w.frames.is_empty(), "constant or per-frame, not both");
+        assert!(w.parameters.is_some() == w.frames.is_empty(), "constant or per-frame, not both");
     }
     let m = advent_data::manifest::Manifest::read(&dir.path().join("manifest.toml")).unwrap();
     let g = m.generator.unwrap();
