@@ -4,6 +4,7 @@
 //! and the errors.
 
 mod common;
+use advent_testkit::device_tests;
 
 use advent_models::{Backbone, DeepLabV3Plus, DeepLabV3PlusConfig, ResNet, ResNetConfig};
 use candle_core::{DType, Device, Result, Tensor};

@@ -5,6 +5,7 @@
 //! 128×256 is `examples/overfit.rs`.
 
 mod common;
+use advent_testkit::device_tests;
 
 use advent_models::{Backbone, DeepLabV3Plus};
 use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};

@@ -8,6 +8,7 @@
 //! formula, must give the same logits to 1e-4 (max abs) in f32, and far closer in f64.
 
 mod common;
+use advent_testkit::device_tests;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;

@@ -3,7 +3,8 @@
 //! candle fixed that gap and the workaround named in its comment may go. They also show that
 //! the finite-difference check catches a wrong gradient.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use common::{distinct_tensor, grad_error, rand_tensor};

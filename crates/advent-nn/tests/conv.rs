@@ -2,7 +2,8 @@
 //! finite differences (non-square maps, stride 2, dilation), agreement with candle's own
 //! conv2d, and the skipped input gradient.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_nn::conv::{conv2d, conv2d_portable, conv2d_taps, depthwise_conv2d, depthwise_conv2d_portable, ConvParams};
 

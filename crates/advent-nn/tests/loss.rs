@@ -2,7 +2,8 @@
 //! softmaxes, the ignore index, class weights, stability, the empty case, and gradients
 //! against central finite differences.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_nn::loss::{cross_entropy2d, cross_entropy2d_portable, IGNORE_INDEX};
 

@@ -2,7 +2,8 @@
 //! parameter groups, the decay split of a VarMap, exact resumption through a saved state, and
 //! the learning-rate schedules.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_nn::optim::{split_decay, wants_decay, Adam, AdamConfig, LrSchedule, ParamGroup};
 use candle_core::{DType, Device, Result, Tensor, Var};

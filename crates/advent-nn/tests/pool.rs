@@ -1,7 +1,8 @@
 //! Tests of `advent_nn::pool`: forward values derived by hand (PyTorch semantics) and every
 //! gradient against central finite differences.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_nn::pool::{
     avg_pool2d, avg_pool2d_portable, global_avg_pool2d, max_pool2d, max_pool2d_with_indices,

@@ -1,7 +1,8 @@
 //! Tests of `advent_nn::resize`: bilinear values derived by hand from PyTorch's source-index
 //! rule, nearest upsampling, and gradients against central finite differences.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_nn::resize::{
     linear_taps, resize_bilinear, resize_bilinear_portable, upsample_nearest, upsample_nearest_portable,

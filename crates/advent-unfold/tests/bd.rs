@@ -2,7 +2,8 @@
 //! autograd against finite differences, and the closed-form `G_BD` against
 //! `B′ · N_b · ∂bd_loss/∂x`, with ignored pixels, an all-ignored image and a one-class image.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_unfold::{bd_grad, bd_loss};
 use candle_core::{DType, Device, Result, Tensor, Var};

@@ -2,7 +2,8 @@
 //! against a test-side reference (a plain per-anchor loop with raw `exp`, keys detached),
 //! finite differences, and finiteness at large logits.
 
-mod common;
+use advent_testkit as common;
+use advent_testkit::device_tests;
 
 use advent_unfold::{info_nce_grad, info_nce_loss, sample_anchors, ContrastConfig, ImageAnchors};
 use candle_core::{DType, Device, Result, Tensor, Var};

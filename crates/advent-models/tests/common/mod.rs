@@ -1,5 +1,5 @@
 //! Shared test helpers: tiny model configurations, deterministic inputs, the VarMap's names
-//! and shapes, and the per-device test macro.
+//! and shapes (the per-device test macro is advent-testkit's).
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
@@ -50,29 +50,4 @@ pub fn trainable_params(varmap: &VarMap) -> u64 {
 /// Max |a − b| over two tensors of one shape.
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
     (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()
-}
-
-/// Expands `case(dev: &Device) -> Result<()>` functions into one test per device: CPU always,
-/// CUDA under the `cuda` feature.
-#[macro_export]
-macro_rules! device_tests {
-    ($($case:ident),* $(,)?) => {
-        mod cpu {
-            $(
-                #[test]
-                fn $case() -> candle_core::Result<()> {
-                    super::$case(&candle_core::Device::Cpu)
-                }
-            )*
-        }
-        #[cfg(feature = "cuda")]
-        mod cuda {
-            $(
-                #[test]
-                fn $case() -> candle_core::Result<()> {
-                    super::$case(&candle_core::Device::new_cuda(0)?)
-                }
-            )*
-        }
-    };
 }

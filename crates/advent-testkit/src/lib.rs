@@ -1,7 +1,9 @@
-//! Shared test helpers: deterministic inputs, closeness checks and the one finite-difference
-//! gradient check that every regularizer of this crate goes through.
-#![allow(dead_code)]
+//! Test helpers shared by the tensor crates (advent-nn, advent-unfold, advent-models):
+//! deterministic inputs, closeness checks, the one finite-difference gradient check that
+//! every op and closed-form gradient goes through, and the per-device test macro. A
+//! dev-dependency only; nothing here is used outside tests.
 
+pub use candle_core;
 use candle_core::{DType, Device, Result, Tensor, Var};
 
 /// A deterministic pseudo-random tensor in f64 with values in [-1, 1) (a 64-bit LCG, so the
@@ -90,15 +92,16 @@ pub fn check_grad(f: impl Fn(&Tensor) -> Result<Tensor>, x: &Tensor, tol: f64) -
 }
 
 /// Expands `case(dev: &Device) -> Result<()>` functions of the enclosing module into one
-/// `#[test]` each on `Device::Cpu`, and with the `cuda` feature one more each on CUDA device 0.
+/// `#[test]` each on `Device::Cpu`, and with the calling crate's `cuda` feature one more
+/// each on CUDA device 0.
 #[macro_export]
 macro_rules! device_tests {
     ($($case:ident),* $(,)?) => {
         mod cpu {
             $(
                 #[test]
-                fn $case() -> candle_core::Result<()> {
-                    super::$case(&candle_core::Device::Cpu)
+                fn $case() -> $crate::candle_core::Result<()> {
+                    super::$case(&$crate::candle_core::Device::Cpu)
                 }
             )*
         }
@@ -106,8 +109,8 @@ macro_rules! device_tests {
         mod cuda {
             $(
                 #[test]
-                fn $case() -> candle_core::Result<()> {
-                    super::$case(&candle_core::Device::new_cuda(0)?)
+                fn $case() -> $crate::candle_core::Result<()> {
+                    super::$case(&$crate::candle_core::Device::new_cuda(0)?)
                 }
             )*
         }
