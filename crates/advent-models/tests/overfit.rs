@@ -29,10 +29,33 @@ fn labels(b: usize, h: usize, w: usize, dev: &Device) -> Result<Tensor> {
     Tensor::from_vec(v, (b, h, w), dev)
 }
 
+/// Replaces every randomly initialised variable by seeded values of the same standard
+/// deviation (uniform, so scaled by √3), because candle's CPU generator cannot be seeded:
+/// the start of training is then the same on every run. Constant tensors (BatchNorm weights
+/// and biases, running statistics) are left as they are.
+fn reseed(vm: &VarMap, dev: &Device) -> Result<()> {
+    let data = vm.data().lock().expect("VarMap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for (k, name) in names.into_iter().enumerate() {
+        let var = &data[name];
+        let t = var.as_tensor().to_dtype(DType::F64)?;
+        let n = t.elem_count() as f64;
+        let mean = t.sum_all()?.to_scalar::<f64>()? / n;
+        let std = ((t.sqr()?.sum_all()?.to_scalar::<f64>()? / n) - mean * mean).max(0.0).sqrt();
+        if std > 0.0 {
+            let fresh = (rand_tensor(t.dims(), 1000 + k as u64, dev)? * (std * 3f64.sqrt()))?;
+            var.set(&fresh.to_dtype(var.dtype())?)?;
+        }
+    }
+    Ok(())
+}
+
 fn case_overfits_fixed_batch(dev: &Device) -> Result<()> {
     let vm = VarMap::new();
     let model =
         DeepLabV3Plus::new(&deeplab(Backbone::ResNet18, 3, 5, 0.125), VarBuilder::from_varmap(&vm, DType::F32, dev))?;
+    reseed(&vm, dev)?;
     let x = rand_tensor(&[2, 3, 64, 64], 7, dev)?;
     let y = labels(2, 64, 64, dev)?;
     let mut opt = Adam::new(split_decay(&vm, 0.0)?.to_vec(), AdamConfig::adam(1e-2))?;
@@ -45,8 +68,9 @@ fn case_overfits_fixed_batch(dev: &Device) -> Result<()> {
     // The last five losses, averaged against dropout's noise.
     let (first, last) = (losses[0], losses[losses.len() - 5..].iter().sum::<f64>() / 5.0);
     eprintln!("overfit: loss {first:.4} → {last:.4}");
-    // ln 5 ≈ 1.61 at chance; memorised means a fifth of the first loss or less (5 runs gave
-    // 1.70–2.08 → 0.14–0.17; candle's CPU generator cannot be seeded, so init and dropout vary).
+    // ln 5 ≈ 1.61 at chance; memorised means a fifth of the first loss or less. The weights
+    // start from seeded values (`reseed`); only the ASPP dropout still draws from candle's
+    // unseedable generator.
     assert!(first > 1.0 && last < 0.2 * first, "losses {losses:?}");
     Ok(())
 }
