@@ -6,10 +6,12 @@
 //! differentiable ops (the `*_portable` functions), which is what non-CPU devices run; where
 //! that is slow on CPU, a custom op with its own backward (module `cpu`, and `conv`) takes
 //! over for CPU tensors in f32/f64. Both paths have finite-difference gradient tests in
-//! `tests/`. This crate knows nothing of models, data or the training loop.
+//! `tests/`. Dropout draws its mask on the host from a seed (`dropout`), so that training is
+//! reproducible. This crate knows nothing of models, data or the training loop.
 
 pub mod conv;
 mod cpu;
+pub mod dropout;
 pub mod loss;
 pub mod optim;
 pub mod pool;

@@ -1,0 +1,75 @@
+//! Seeded inverted dropout: the same `(x, p, seed)` gives the same output on every run, every
+//! machine and every device, which candle's `Dropout` (unseedable on CPU) cannot promise, and
+//! which training needs to be bit-reproducible and resumable (`shared/design/SPEC.md` §7: the
+//! dropout generator is part of a checkpoint; here its whole state is the seed).
+//!
+//! The keep-mask is drawn on the host from a SplitMix64 stream keyed by the seed, in the
+//! row-major (logical) order of `x`'s elements, then sent to `x`'s device as one tensor of its
+//! dtype, so the op is `x · mask` with a constant mask and its gradient is the mask. The rule,
+//! with `mix` the SplitMix64 finaliser (Steele, Lea and Flood 2014; the constants of
+//! `java.util.SplittableRandom`) and `γ = 0x9E3779B97F4A7C15`:
+//!
+//! ```text
+//! key   = mix(seed + γ)                       (the seed hashed once, so seeds that differ by
+//!                                              a multiple of γ do not give shifted masks)
+//! u_i   = (mix(key + (i + 1)·γ) >> 11) · 2⁻⁵³   in [0, 1), i = 0 .. numel − 1 (wrapping adds)
+//! keep_i = u_i ≥ p
+//! out_i = x_i · keep_i / (1 − p)
+//! ```
+//!
+//! so `u_i` is the i-th output of a SplitMix64 generator started at state `key`. The mask
+//! depends on the element count and the seed only, not on the shape. This module does not
+//! choose seeds: a caller derives one per step (and per layer) itself.
+
+use candle_core::{bail, DType, Result, Tensor};
+
+/// SplitMix64's increment, the golden ratio in 64-bit fixed point.
+const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// SplitMix64's output function (its finaliser).
+fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The keep decisions of `n` elements for drop probability `p` and `seed` (the rule of the
+/// module docs): `true` where the element is kept.
+pub fn keep_mask(n: usize, p: f32, seed: u64) -> Vec<bool> {
+    let key = mix(seed.wrapping_add(GAMMA));
+    let p = p as f64;
+    (1..=n as u64)
+        .map(|i| {
+            let u = (mix(key.wrapping_add(i.wrapping_mul(GAMMA))) >> 11) as f64 * 2f64.powi(-53);
+            u >= p
+        })
+        .collect()
+}
+
+/// Inverted dropout of `x` (any shape, float dtype, any device) with drop probability `p` and
+/// a mask drawn from `seed`: each element is kept with probability `1 − p` and scaled by
+/// `1/(1 − p)`, or set to 0. `p = 0` returns `x` itself; `p` outside `[0, 1)` (or NaN) is an
+/// error. The mask is one constant tensor on `x`'s device and dtype, so the gradient with
+/// respect to `x` is `mask / (1 − p)`.
+pub fn dropout(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
+    if !(0.0..1.0).contains(&p) {
+        bail!("dropout: drop probability must be in [0, 1), is {p}")
+    }
+    if p == 0.0 {
+        return Ok(x.clone());
+    }
+    let keep = keep_mask(x.elem_count(), p, seed);
+    let scale = 1.0 / (1.0 - p as f64);
+    let mask = match x.dtype() {
+        DType::F64 => {
+            let v: Vec<f64> = keep.iter().map(|&k| if k { scale } else { 0.0 }).collect();
+            Tensor::from_vec(v, x.shape(), x.device())?
+        }
+        DType::F32 | DType::F16 | DType::BF16 => {
+            let v: Vec<f32> = keep.iter().map(|&k| if k { scale as f32 } else { 0.0 }).collect();
+            Tensor::from_vec(v, x.shape(), x.device())?.to_dtype(x.dtype())?
+        }
+        dt => bail!("dropout: wants a float tensor, got {dt:?}"),
+    };
+    x.mul(&mask)
+}
