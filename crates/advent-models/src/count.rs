@@ -24,6 +24,21 @@ pub struct Counts {
     pub flops: u64,
 }
 
+impl std::ops::Add for Counts {
+    type Output = Counts;
+
+    /// The counts of two parts together.
+    fn add(self, other: Counts) -> Counts {
+        Counts { params: self.params + other.params, flops: self.flops + other.flops }
+    }
+}
+
+impl std::ops::AddAssign for Counts {
+    fn add_assign(&mut self, other: Counts) {
+        *self = *self + other;
+    }
+}
+
 impl Counts {
     /// Adds a conv of `cin → cout` channels, square kernel `k`, `groups`, optional bias, on a
     /// `(h, w)` input, and returns its output size.
@@ -95,6 +110,20 @@ fn resnet_walk(cfg: &ResNetConfig, hw: (usize, usize)) -> (Counts, [(usize, usiz
         sizes[block.stage + 2] = cur;
     }
     (c, sizes)
+}
+
+/// The `(height, width)` of the six feature maps [`crate::ResNet::forward_features`] returns on
+/// an `(h, w)` input (input, stem, layer1..layer4).
+pub fn resnet_feature_sizes(cfg: &ResNetConfig, hw: (usize, usize)) -> [(usize, usize); 6] {
+    resnet_walk(cfg, hw).1
+}
+
+/// Counts of a [`crate::ConvBnRelu`]: a `k×k` conv `cin → cout` without bias with `params`,
+/// then BatchNorm (ReLU costs nothing), on a `(h, w)` input.
+pub fn conv_bn(cin: usize, cout: usize, k: usize, params: ConvParams, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    c.conv_bn(cin, cout, k, params, hw);
+    c
 }
 
 /// Counts of the ResNet encoder alone (no `fc`) on one `(h, w)` image.

@@ -27,7 +27,13 @@
 //! `nn.UpsamplingBilinear2d`, the same op.) Every conv but the head's has no bias. The decoder takes smp's `features[-1]` (layer4) and
 //! `features[2]` (layer1, stride 4). A width multiplier below 1 scales the decoder's 256 and
 //! 48 channels like the encoder's (`max(1, round(c · width))`); at width 1 the model is smp's.
-//! This module knows nothing of data, LSM fusion or training.
+//!
+//! Two ways to run it in training: `forward_t(x, train)` (and `ModuleT`) with candle's
+//! unseeded dropout, and `forward_mode(x, Mode::Train { dropout_seed })`, whose ASPP dropout
+//! mask is drawn from the seed (`advent_nn::dropout`), so that a step is reproducible; both
+//! compute the same network. `decode` runs the decoder and head alone on given layer1 and
+//! layer4 maps, for models that fuse several encoders. This module knows nothing of data, LSM
+//! fusion or training.
 
 use advent_nn::conv::ConvParams;
 use advent_nn::resize::resize_bilinear;
@@ -123,8 +129,8 @@ impl Aspp {
         Ok(Self { branch0, separable, pooling, project, dropout: Dropout::new(ASPP_DROPOUT) })
     }
 
-    /// (B, Cin, h, w) → (B, Cout, h, w).
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// (B, Cin, h, w) → (B, Cout, h, w), the dropout as `dropout` says.
+    fn forward(&self, x: &Tensor, train: bool, dropout: AsppDropout) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         let mut branches = Vec::with_capacity(5);
         branches.push(self.branch0.forward_t(x, train)?);
@@ -139,7 +145,54 @@ impl Aspp {
         branches.push(resize_bilinear(&pooled, (h, w), false)?);
         // (B, 5·Cout, h, w)
         let cat = Tensor::cat(&branches, 1)?;
-        self.dropout.forward_t(&self.project.forward_t(&cat, train)?, train)
+        let y = self.project.forward_t(&cat, train)?;
+        match dropout {
+            AsppDropout::Off => Ok(y),
+            AsppDropout::Unseeded => self.dropout.forward_t(&y, true),
+            AsppDropout::Seeded(seed) => advent_nn::dropout::dropout(&y, ASPP_DROPOUT, seed),
+        }
+    }
+}
+
+/// Which dropout the ASPP projection applies.
+#[derive(Clone, Copy, Debug)]
+enum AsppDropout {
+    /// None (evaluation).
+    Off,
+    /// candle's `Dropout`, from its unseeded generator ([`DeepLabV3Plus::forward_t`]).
+    Unseeded,
+    /// `advent_nn::dropout` from this seed ([`DeepLabV3Plus::forward_mode`]).
+    Seeded(u64),
+}
+
+/// How a forward pass runs: evaluation, or training with a seeded dropout.
+///
+/// `Train` selects BatchNorm's batch statistics (updating the running ones) and applies the
+/// ASPP dropout with a mask drawn from `dropout_seed` (`advent_nn::dropout`), so that a
+/// training step is reproducible: a trainer derives one seed per step and saves it with its
+/// checkpoint. `Eval` uses the running statistics and no dropout.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Evaluation and prediction.
+    Eval,
+    /// Training, with the seed of the step's dropout masks.
+    Train {
+        /// Seed of the ASPP dropout mask.
+        dropout_seed: u64,
+    },
+}
+
+impl Mode {
+    /// Whether this is `Train`.
+    pub fn is_train(self) -> bool {
+        matches!(self, Mode::Train { .. })
+    }
+
+    fn aspp_dropout(self) -> AsppDropout {
+        match self {
+            Mode::Eval => AsppDropout::Off,
+            Mode::Train { dropout_seed } => AsppDropout::Seeded(dropout_seed),
+        }
     }
 }
 
@@ -205,20 +258,71 @@ impl DeepLabV3Plus {
     /// (smp's `check_input_shape` asks the same). `train` selects BatchNorm's batch
     /// statistics (updating the running ones) and the ASPP dropout; BatchNorm in training
     /// needs more than one value per channel, so the ASPP pooling branch needs B > 1 then.
+    ///
+    /// In training the dropout mask comes from candle's unseeded generator, so two runs
+    /// differ: trainers use [`DeepLabV3Plus::forward_mode`], whose dropout is seeded. This
+    /// (and the [`ModuleT`] impl) is kept for evaluation and for code generic over `ModuleT`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let dropout = if train { AsppDropout::Unseeded } else { AsppDropout::Off };
+        let feats = self.encode(x, train)?;
+        self.decode_with(&feats[2], &feats[5], train, dropout)
+    }
+
+    /// Logits (B, classes, H, W) of images (B, in_channels, H, W), H and W multiples of 16:
+    /// the encoder's features, then [`DeepLabV3Plus::decode`]. The same network as
+    /// [`DeepLabV3Plus::forward_t`], but `Mode::Train` draws the ASPP dropout mask from its
+    /// seed, so a training step is reproducible; what trainers call.
+    pub fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let feats = self.encode(x, mode.is_train())?;
+        self.decode(&feats[2], &feats[5], mode)
+    }
+
+    /// The decoder and the segmentation head alone, on the encoder's layer1 map
+    /// (B, c₁, h, w) at stride 4 and its layer4 map (B, c₄, h/4, w/4) at stride 16 (`feats[2]`
+    /// and `feats[5]` of [`ResNet::forward_features`], c₁ and c₄ the encoder's
+    /// `out_channels()[2]` and `[5]`): logits (B, classes, 4h, 4w). A model that makes these
+    /// two maps otherwise (the LSM's feature fusion of three encoders) shares the head this
+    /// way.
+    pub fn decode(&self, layer1: &Tensor, layer4: &Tensor, mode: Mode) -> Result<Tensor> {
+        let ch = self.cfg.encoder().out_channels();
+        let (b1, c1, h1, w1) = layer1.dims4()?;
+        let (b4, c4, h4, w4) = layer4.dims4()?;
+        if c1 != ch[2] || c4 != ch[5] {
+            bail!(
+                "DeepLabV3Plus::decode: wants layer1 with {} and layer4 with {} channels, got {c1} and {c4}",
+                ch[2],
+                ch[5]
+            )
+        }
+        if b1 != b4 || h1 != 4 * h4 || w1 != 4 * w4 {
+            bail!(
+                "DeepLabV3Plus::decode: layer1 {:?} must be the batch of layer4 {:?} at 4× its height and width",
+                layer1.dims(),
+                layer4.dims()
+            )
+        }
+        self.decode_with(layer1, layer4, mode.is_train(), mode.aspp_dropout())
+    }
+
+    /// The six feature maps of the encoder, after the input size check.
+    fn encode(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let (_, _, h, w) = x.dims4()?;
         if h % OUTPUT_STRIDE != 0 || w % OUTPUT_STRIDE != 0 {
             bail!("DeepLabV3Plus: input {h}×{w} is not a multiple of the output stride {OUTPUT_STRIDE}")
         }
-        let feats = self.encoder.forward_features(x, train)?;
+        self.encoder.forward_features(x, train)
+    }
+
+    /// Decoder and head on layer1 (B, c₁, h, w) and layer4 (B, c₄, h/4, w/4).
+    fn decode_with(&self, layer1: &Tensor, layer4: &Tensor, train: bool, dropout: AsppDropout) -> Result<Tensor> {
         // (B, 256, H/16, W/16)
-        let y = self.aspp.forward_t(&feats[5], train)?;
+        let y = self.aspp.forward(layer4, train, dropout)?;
         let y = self.aspp_bn.forward_t(&self.aspp_sep.forward(&y)?, train)?.relu()?;
         // decoder.up: (B, 256, H/4, W/4)
         let (_, _, yh, yw) = y.dims4()?;
         let y = resize_bilinear(&y, (4 * yh, 4 * yw), true)?;
         // (B, 48, H/4, W/4)
-        let skip = self.block1.forward_t(&feats[2], train)?;
+        let skip = self.block1.forward_t(layer1, train)?;
         let y = Tensor::cat(&[&y, &skip], 1)?;
         let y = self.block2_bn.forward_t(&self.block2_sep.forward(&y)?, train)?.relu()?;
         // (B, classes, H/4, W/4) → ×4 (segmentation_head.1) → (B, classes, H, W)

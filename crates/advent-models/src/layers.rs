@@ -106,17 +106,19 @@ pub(crate) fn batch_norm(c: usize, vb: VarBuilder) -> Result<BatchNorm> {
 }
 
 /// Conv → BatchNorm → ReLU, the unit smp's decoder repeats (`Sequential(conv, bn, relu)`,
-/// named `0` and `1` inside its parent).
+/// named `0` and `1` inside its parent). The conv has no bias and is initialised as smp's
+/// decoder (`kaiming_uniform_(fan_in, relu)`); BatchNorm weight 1, bias 0.
 #[derive(Clone, Debug)]
-pub(crate) struct ConvBnRelu {
+pub struct ConvBnRelu {
     conv: Conv2d,
     bn: BatchNorm,
 }
 
 impl ConvBnRelu {
     /// `Sequential(Conv2d(cin, cout, k, ..., bias=False), BatchNorm2d(cout), ReLU())` with the
-    /// conv under `{vb}.0` and the BatchNorm under `{vb}.{bn_index}`.
-    pub(crate) fn new(
+    /// conv's `weight` under `conv_vb` and the BatchNorm's `weight`, `bias`, `running_mean`
+    /// and `running_var` under `bn_vb` (smp's `{parent}.0` and `{parent}.1`).
+    pub fn new(
         cin: usize,
         cout: usize,
         k: usize,
@@ -128,8 +130,9 @@ impl ConvBnRelu {
         Ok(Self { conv, bn: batch_norm(cout, bn_vb)? })
     }
 
-    /// (B, Cin, H, W) → (B, Cout, Ho, Wo).
-    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// (B, Cin, H, W) → (B, Cout, Ho, Wo). `train` selects BatchNorm's batch statistics
+    /// (updating the running ones).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
     }
 }

@@ -4,7 +4,9 @@
 //! (`shared/design/SPEC.md` §4). Both take a width multiplier and any number of input
 //! channels; [`count`] gives parameters and FLOPs of any configuration without building it.
 //! Training ops come from `advent-nn` (max pool, bilinear resize, gemm-backward convs,
-//! depthwise conv); BatchNorm and dropout from `candle_nn`. This crate knows nothing of data,
+//! depthwise conv, seeded dropout); BatchNorm from `candle_nn`. Trainers call
+//! [`DeepLabV3Plus::forward_mode`], whose dropout is reproducible; [`ConvBnRelu`] is public
+//! for models that fuse feature maps. This crate knows nothing of data,
 //! LSM fusion or the training loop.
 //!
 //! ```
@@ -25,6 +27,17 @@
 //! let x = Tensor::zeros((2, 3, 64, 64), DType::F32, &dev)?; // (B, C, H, W)
 //! let logits = model.forward_t(&x, /*train=*/ false)?; // (B, classes, H, W)
 //! assert_eq!(logits.dims(), &[2, 23, 64, 64]);
+//!
+//! // Training: the ASPP dropout mask is drawn from the seed, so the step is reproducible.
+//! let mode = advent_models::Mode::Train { dropout_seed: 7 };
+//! let a = model.forward_mode(&x, mode)?;
+//! let b = model.forward_mode(&x, mode)?;
+//! assert_eq!((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
+//!
+//! // The decoder and head alone, on layer1 (stride 4) and layer4 (stride 16) maps.
+//! let feats = model.encoder().forward_features(&x, false)?;
+//! let same = model.decode(&feats[2], &feats[5], advent_models::Mode::Eval)?;
+//! assert_eq!(same.dims(), logits.dims());
 //!
 //! // The backbone alone: six feature maps, strides 1, 2, 4, 8, 16, 32.
 //! let enc_cfg = advent_models::ResNetConfig::new(advent_models::Backbone::ResNet18);
@@ -47,8 +60,10 @@ mod resnet;
 
 pub use count::Counts;
 pub use deeplab::{
-    DeepLabV3Plus, DeepLabV3PlusConfig, ASPP_DROPOUT, ATROUS_RATES, DECODER_CHANNELS, HIGHRES_CHANNELS, OUTPUT_STRIDE,
+    DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ASPP_DROPOUT, ATROUS_RATES, DECODER_CHANNELS, HIGHRES_CHANNELS,
+    OUTPUT_STRIDE,
 };
+pub use layers::ConvBnRelu;
 pub use resnet::{Backbone, BlockSpec, ResNet, ResNetConfig};
 
 /// A model configuration that cannot be built.
