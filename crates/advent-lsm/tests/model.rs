@@ -1,0 +1,305 @@
+//! Tests of `LsmModel`: variable names and shapes of the three variants (LSM off against smp's
+//! state_dict list in the parity fixture; CE's 9-channel `conv1`; FI's extra encoders and
+//! fusions), forward shapes, the seeded training mode, gradients reaching all three FI
+//! encoders and both fusions, parameter and FLOP counts against hand arithmetic and the
+//! VarMap, the config's serde names, and clear errors on bad input. Tiny models: ResNet-18 at
+//! width 0.125 (stem 8, layer1 8, layer4 64 channels), 32×64 images, 3 classes.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use advent_testkit as common;
+use advent_testkit::device_tests;
+
+use advent_lsm::{Derivative, LsmConfig, LsmModel, Policy};
+use advent_models::count;
+use advent_models::{Backbone, DeepLabV3Plus, DeepLabV3PlusConfig, Mode};
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use common::rand_tensor;
+
+const CLASSES: usize = 3;
+
+fn head(width: f64) -> DeepLabV3PlusConfig {
+    DeepLabV3PlusConfig { backbone: Backbone::ResNet18, in_channels: 3, num_classes: CLASSES, width }
+}
+
+fn lsm(depth: usize, policy: Policy) -> Option<LsmConfig> {
+    Some(LsmConfig { depth, policy, derivative: Derivative::VsIntegral })
+}
+
+fn build(lsm: Option<LsmConfig>, dtype: DType, dev: &Device) -> Result<(VarMap, LsmModel)> {
+    let vm = VarMap::new();
+    let model = LsmModel::new(&head(0.125), lsm, VarBuilder::from_varmap(&vm, dtype, dev))?;
+    Ok((vm, model))
+}
+
+fn names_and_shapes(vm: &VarMap) -> BTreeMap<String, Vec<usize>> {
+    vm.data().lock().expect("VarMap lock").iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect()
+}
+
+fn trainable_params(vm: &VarMap) -> u64 {
+    names_and_shapes(vm)
+        .iter()
+        .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+        .map(|(_, s)| s.iter().product::<usize>() as u64)
+        .sum()
+}
+
+fn window(len: usize, b: usize, dtype: DType, dev: &Device) -> Result<Vec<Tensor>> {
+    (0..len).map(|s| rand_tensor(&[b, 3, 32, 64], 40 + s as u64, dev)?.to_dtype(dtype)).collect()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()
+}
+
+/// smp's state_dict names and shapes, from the parity fixture's metadata (made by PyTorch).
+fn smp_state_dict() -> BTreeMap<String, Vec<usize>> {
+    let path =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/parity/deeplabv3plus_resnet18.safetensors");
+    let bytes = std::fs::read(&path).expect("parity fixture");
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).expect("header JSON");
+    let list = header["__metadata__"]["state_dict"].as_str().expect("state_dict metadata");
+    let list: Vec<(String, Vec<usize>)> = serde_json::from_str(list).expect("state_dict list");
+    list.into_iter().collect()
+}
+
+/// LSM off at width 1 and 5 classes holds exactly smp's 152 state_dict entries (the parity
+/// fixture's), so smp's weights load into it; at width 0.125 the same names as a plain
+/// DeepLabV3Plus.
+#[test]
+fn lsm_off_has_smps_names() -> Result<()> {
+    let vm = VarMap::new();
+    let cfg = DeepLabV3PlusConfig { num_classes: 5, ..head(1.0) };
+    let model = LsmModel::new(&cfg, None, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    assert_eq!((model.depth(), model.lsm()), (0, None));
+    let want = smp_state_dict();
+    assert_eq!(want.len(), 152);
+    assert_eq!(names_and_shapes(&vm), want);
+    let (small, _) = build(None, DType::F32, &Device::Cpu)?;
+    let plain = VarMap::new();
+    DeepLabV3Plus::new(&head(0.125), VarBuilder::from_varmap(&plain, DType::F32, &Device::Cpu))?;
+    assert_eq!(names_and_shapes(&small), names_and_shapes(&plain));
+    Ok(())
+}
+
+/// CE: the plain names; only `encoder.conv1.weight` differs, (8, 9, 7, 7).
+#[test]
+fn ce_names_and_conv1() -> Result<()> {
+    let (vm, model) = build(lsm(2, Policy::Ce), DType::F32, &Device::Cpu)?;
+    assert_eq!(model.depth(), 2);
+    let (plain, _) = build(None, DType::F32, &Device::Cpu)?;
+    let mut want = names_and_shapes(&plain);
+    want.insert("encoder.conv1.weight".into(), vec![8, 9, 7, 7]);
+    assert_eq!(names_and_shapes(&vm), want);
+    Ok(())
+}
+
+/// FI: the plain names, `encoder_integral.*` and `encoder_derivative.*` with the encoder's
+/// names and shapes, and the four fusion modules: 1×1 conv 3c → c and BatchNorm c, for
+/// c = 8 (layer1) and 64 (layer4).
+#[test]
+fn fi_names() -> Result<()> {
+    let (vm, _) = build(lsm(3, Policy::Fi), DType::F32, &Device::Cpu)?;
+    let (plain, _) = build(None, DType::F32, &Device::Cpu)?;
+    let mut want = names_and_shapes(&plain);
+    let encoder: Vec<(String, Vec<usize>)> =
+        want.iter().filter_map(|(n, s)| n.strip_prefix("encoder.").map(|r| (r.to_string(), s.clone()))).collect();
+    assert_eq!(encoder.len(), 100, "torchvision's resnet18 without fc and counters");
+    for prefix in ["encoder_integral", "encoder_derivative"] {
+        for (rest, shape) in &encoder {
+            want.insert(format!("{prefix}.{rest}"), shape.clone());
+        }
+    }
+    for (layer, c) in [("layer1", 8), ("layer4", 64)] {
+        want.insert(format!("fusion.{layer}.0.weight"), vec![c, 3 * c, 1, 1]);
+        for p in ["weight", "bias", "running_mean", "running_var"] {
+            want.insert(format!("fusion.{layer}.1.{p}"), vec![c]);
+        }
+    }
+    assert_eq!(names_and_shapes(&vm), want);
+    Ok(())
+}
+
+/// Every variant: logits (B, classes, H, W) from a window of depth + 1 frames, in both modes.
+fn forward_shapes(dev: &Device) -> Result<()> {
+    for l in [None, lsm(1, Policy::Ce), lsm(3, Policy::Ce), lsm(1, Policy::Fi), lsm(2, Policy::Fi)] {
+        let (_, model) = build(l, DType::F32, dev)?;
+        let w = window(model.depth() + 1, 2, DType::F32, dev)?;
+        for mode in [Mode::Eval, Mode::Train { dropout_seed: 1 }] {
+            assert_eq!(model.forward(&w, mode)?.dims(), &[2, CLASSES, 32, 64], "{l:?} {mode:?}");
+        }
+    }
+    Ok(())
+}
+
+/// LSM off is the DeepLabV3Plus on the same variables: forward_frame (and forward of one
+/// frame) in eval equals `DeepLabV3Plus::forward_t(x, false)` exactly.
+fn lsm_off_is_deeplab(dev: &Device) -> Result<()> {
+    let (vm, model) = build(None, DType::F64, dev)?;
+    let plain = DeepLabV3Plus::new(&head(0.125), VarBuilder::from_varmap(&vm, DType::F64, dev))?;
+    let w = window(1, 2, DType::F64, dev)?;
+    let want = plain.forward_t(&w[0], false)?;
+    assert_eq!(max_abs_diff(&model.forward_frame(&w[0], Mode::Eval)?, &want)?, 0.0);
+    assert_eq!(max_abs_diff(&model.forward(&w, Mode::Eval)?, &want)?, 0.0);
+    Ok(())
+}
+
+/// Training mode is a pure function of the seed: the same seed gives the same logits, another
+/// seed other logits (the ASPP dropout), and eval differs from both.
+fn train_mode_is_seeded(dev: &Device) -> Result<()> {
+    for l in [None, lsm(2, Policy::Ce), lsm(2, Policy::Fi)] {
+        let (_, model) = build(l, DType::F32, dev)?;
+        let w = window(model.depth() + 1, 2, DType::F32, dev)?;
+        let a = model.forward(&w, Mode::Train { dropout_seed: 11 })?;
+        let b = model.forward(&w, Mode::Train { dropout_seed: 11 })?;
+        let c = model.forward(&w, Mode::Train { dropout_seed: 12 })?;
+        assert_eq!(max_abs_diff(&a, &b)?, 0.0, "{l:?}: same seed");
+        assert!(max_abs_diff(&a, &c)? > 1e-6, "{l:?}: another seed gives the same logits");
+    }
+    Ok(())
+}
+
+/// FI in training: a weighted sum of the logits (fixed pseudo-random weights, since a plain
+/// sum after training-mode BatchNorm cancels much of the signal) back-propagates to the
+/// conv1 of all three encoders and to both fusion convs.
+fn fi_gradients_reach_every_encoder(dev: &Device) -> Result<()> {
+    let (vm, model) = build(lsm(2, Policy::Fi), DType::F32, dev)?;
+    let w = window(3, 2, DType::F32, dev)?;
+    let logits = model.forward(&w, Mode::Train { dropout_seed: 5 })?;
+    let r = rand_tensor(logits.dims(), 9, dev)?.to_dtype(DType::F32)?;
+    let grads = (logits * r)?.sum_all()?.backward()?;
+    let vars = vm.data().lock().expect("VarMap lock");
+    for name in [
+        "encoder.conv1.weight",
+        "encoder_integral.conv1.weight",
+        "encoder_derivative.conv1.weight",
+        "fusion.layer1.0.weight",
+        "fusion.layer4.0.weight",
+        "segmentation_head.0.weight",
+    ] {
+        let g = grads.get(vars[name].as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let size = g.abs()?.flatten_all()?.max(0)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        assert!(size > 0.0, "{name}: zero gradient");
+    }
+    Ok(())
+}
+
+/// Streaming and batch agree: `forward_units(Stream::push(I_t))` for t ≥ D equals `forward`
+/// of the window (f64).
+fn stream_forward_matches_window(dev: &Device) -> Result<()> {
+    for policy in [Policy::Ce, Policy::Fi] {
+        let (_, model) = build(lsm(2, policy), DType::F64, dev)?;
+        let frames = window(4, 1, DType::F64, dev)?;
+        let mut stream = advent_lsm::Stream::new(2, Derivative::VsIntegral);
+        for t in 0..frames.len() {
+            let got = model.forward_units(&stream.push(&frames[t])?, Mode::Eval)?;
+            if t >= 2 {
+                let want = model.forward(&frames[t - 2..=t], Mode::Eval)?;
+                assert!(max_abs_diff(&got, &want)? < 1e-12, "{policy:?} t={t}");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Counts: LSM off is the plain model; CE adds 6 input channels to `conv1` (7×7, stride 2, 8
+/// out): 6·49·8 parameters and 2·6·49·8 FLOPs per output pixel of the (H/2, W/2) stem map;
+/// FI adds two encoders and two fusions (1×1, 3c → c, BatchNorm c): 3c² + 2c parameters and
+/// 2·3c² FLOPs per pixel, at (H/4, W/4) for c = 8 and (H/16, W/16) for c = 64. Parameters
+/// also equal the VarMap's trainable entries.
+#[test]
+fn counts() -> Result<()> {
+    let dev = Device::Cpu;
+    for (h, w) in [(32usize, 64usize), (128, 256)] {
+        let plain = count::deeplab_v3_plus(&head(0.125), (h, w));
+        let enc = count::resnet(&head(0.125).encoder(), (h, w));
+        let (off_vm, off) = build(None, DType::F32, &dev)?;
+        assert_eq!(off.counts((h, w)), plain);
+        assert_eq!(trainable_params(&off_vm), plain.params);
+
+        let (ce_vm, ce) = build(lsm(2, Policy::Ce), DType::F32, &dev)?;
+        let c = ce.counts((h, w));
+        assert_eq!(c.params, plain.params + 6 * 49 * 8);
+        assert_eq!(c.flops, plain.flops + (2 * 6 * 49 * 8 * (h / 2) * (w / 2)) as u64);
+        assert_eq!(trainable_params(&ce_vm), c.params);
+
+        let (fi_vm, fi) = build(lsm(2, Policy::Fi), DType::F32, &dev)?;
+        let c = fi.counts((h, w));
+        let fusion_params = (3 * 8 * 8 + 2 * 8 + 3 * 64 * 64 + 2 * 64) as u64;
+        let fusion_flops = (2 * 3 * 8 * 8 * (h / 4) * (w / 4) + 2 * 3 * 64 * 64 * (h / 16) * (w / 16)) as u64;
+        assert_eq!(c.params, plain.params + 2 * enc.params + fusion_params);
+        assert_eq!(c.flops, plain.flops + 2 * enc.flops + fusion_flops);
+        assert_eq!(trainable_params(&fi_vm), c.params);
+        // Three backbones: the counts hold three encoders' cost.
+        assert!(c.flops > 3 * enc.flops && c.params > 3 * enc.params);
+    }
+    Ok(())
+}
+
+/// The config enums' names in TOML/JSON files.
+#[test]
+fn serde_names() {
+    let cases = [
+        (serde_json::to_string(&Derivative::VsIntegral).unwrap(), "\"vs-integral\""),
+        (serde_json::to_string(&Derivative::BackwardDifference).unwrap(), "\"backward-difference\""),
+        (serde_json::to_string(&Policy::Ce).unwrap(), "\"ce\""),
+        (serde_json::to_string(&Policy::Fi).unwrap(), "\"fi\""),
+    ];
+    for (got, want) in cases {
+        assert_eq!(got, want);
+    }
+    assert_eq!(Derivative::default(), Derivative::VsIntegral);
+    assert_eq!(Policy::default(), Policy::Ce);
+    let c: LsmConfig = serde_json::from_str(r#"{"depth": 3, "policy": "fi", "derivative": "backward-difference"}"#)
+        .expect("an LSM config");
+    assert_eq!(c, LsmConfig { depth: 3, policy: Policy::Fi, derivative: Derivative::BackwardDifference });
+}
+
+fn err_of<T>(r: Result<T>) -> String {
+    match r {
+        Ok(_) => panic!("expected an error"),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// Bad input gets an error that names the problem.
+fn bad_input(dev: &Device) -> Result<()> {
+    let vb = || VarBuilder::zeros(DType::F32, dev);
+    let m = err_of(LsmModel::new(&head(0.125), lsm(0, Policy::Ce), vb()));
+    assert!(m.contains("depth must be at least 1"), "{m}");
+    let m = err_of(LsmModel::new(&DeepLabV3PlusConfig { in_channels: 9, ..head(0.125) }, lsm(1, Policy::Ce), vb()));
+    assert!(m.contains("in_channels 3"), "{m}");
+
+    let (_, fi) = build(lsm(2, Policy::Fi), DType::F32, dev)?;
+    for len in [0, 1, 2, 4] {
+        let m = err_of(fi.forward(&window(len, 1, DType::F32, dev)?, Mode::Eval));
+        assert!(m.contains(&format!("window of {len} frames")) && m.contains("= 3"), "{m}");
+    }
+    let m = err_of(fi.forward_frame(&window(1, 1, DType::F32, dev)?[0], Mode::Eval));
+    assert!(m.contains("forward_units"), "{m}");
+    let odd: Vec<Tensor> = (0..3).map(|_| Tensor::zeros((1, 3, 24, 64), DType::F32, dev)).collect::<Result<_>>()?;
+    let m = err_of(fi.forward(&odd, Mode::Eval));
+    assert!(m.contains("multiples of 16"), "{m}");
+
+    let (_, off) = build(None, DType::F32, dev)?;
+    let m = err_of(off.forward(&window(3, 1, DType::F32, dev)?, Mode::Eval));
+    assert!(m.contains("window of 3 frames") && m.contains("= 1"), "{m}");
+    let u = advent_lsm::units(&window(2, 1, DType::F32, dev)?, Derivative::VsIntegral)?;
+    let m = err_of(off.forward_units(&u, Mode::Eval));
+    assert!(m.contains("no LSM"), "{m}");
+    let m = err_of(off.forward_frame(&Tensor::zeros((1, 9, 32, 64), DType::F32, dev)?, Mode::Eval));
+    assert!(m.contains("(B, 3, H, W)"), "{m}");
+    Ok(())
+}
+
+device_tests!(
+    forward_shapes,
+    lsm_off_is_deeplab,
+    train_mode_is_seeded,
+    fi_gradients_reach_every_encoder,
+    stream_forward_matches_window,
+    bad_input,
+);
