@@ -116,6 +116,7 @@ pub struct Batch {
 pub struct Batcher {
     cfg: BatchConfig,
     depth: usize,
+    padded: bool,
 }
 
 /// An f32 image in planar layout `(3, height, width)`, channels R, G, B. Values are on the
@@ -163,7 +164,17 @@ impl Batcher {
     /// A batcher for windows of `depth + 1` frames; checks the config.
     pub fn new(cfg: BatchConfig, depth: usize) -> Result<Self> {
         cfg.validate()?;
-        Ok(Batcher { cfg, depth })
+        Ok(Batcher { cfg, depth, padded: false })
+    }
+
+    /// The same batcher, but accepting segments with `t < depth`: their windows are padded
+    /// at the start by repeating frame 0 of the sequence (window position `j` holds frame
+    /// `max(t − depth + j, 0)`), exactly as a stream pads its first frames (SPEC §1). This is
+    /// how evaluation scores every labelled frame whatever the LSM depth, so that models of
+    /// different depths are scored on the same frames.
+    pub fn padded(mut self) -> Self {
+        self.padded = true;
+        self
     }
 
     /// The config.
@@ -183,7 +194,7 @@ impl Batcher {
     /// [`splitmix64`]), and the same flip and crop apply to every frame of its window and
     /// to its label. Every distinct file of the batch is decoded once, in parallel.
     ///
-    /// Errors: an empty `segs`, a segment outside the data set or with `t < depth`
+    /// Errors: an empty `segs`, a segment outside the data set or with `t < depth` (unless [`Batcher::padded`])
     /// ([`DataError::Invalid`], key `segment`); any decoding error of
     /// [`Dataset::read_rgb`] / [`Dataset::read_label`]; a label whose size differs from its
     /// frame ([`DataError::SizeMismatch`]); a window frame whose size differs from the
@@ -265,7 +276,7 @@ impl Batcher {
             .collect();
         jobs.into_par_iter().for_each(|(j, b, out)| {
             let seg = segs[b];
-            let rgb = rgb_of(seg.seq, seg.t - depth + j);
+            let rgb = rgb_of(seg.seq, (seg.t + j).saturating_sub(depth));
             self.render_frame(rgb, plans[b], out);
         });
         // (B, H, W)
@@ -295,7 +306,7 @@ impl Batcher {
                 format!("frame {} of sequence `{}` does not exist ({} frames)", seg.t, sq.name, sq.frames.len()),
             ));
         }
-        if seg.t < self.depth {
+        if seg.t < self.depth && !self.padded {
             return Err(DataError::invalid(
                 "segment",
                 format!("frame {} of sequence `{}` has fewer than {} frames before it", seg.t, sq.name, self.depth),

@@ -411,6 +411,24 @@ fn window_order_and_labels() {
     check_window_order(2, &[4, 4]);
 }
 
+/// A padded batcher repeats frame 0 before the start: position `j` of current frame `t`
+/// holds frame `max(t − depth + j, 0)`; an unpadded one refuses `t < depth`.
+#[test]
+fn padded_windows_repeat_the_first_frame() {
+    let fx = uniform_frames();
+    let s = segs(0, [0, 1, 4]);
+    let b = Batcher::new(cfg(32, 32), 3).unwrap().padded().batch(&fx.ds, &s, None, &Device::Cpu).unwrap();
+    let host = Host::new(&b, 3, 3, 32, 32);
+    // (t, the frame each of the four positions must hold), counted by hand.
+    for (bi, (t, want)) in [(0, [0, 0, 0, 0]), (1, [0, 0, 0, 1]), (4, [1, 2, 3, 4])].into_iter().enumerate() {
+        for (j, k) in want.into_iter().enumerate() {
+            assert_eq!(host.px(j, bi, 0, 7, 7), 10 + 40 * k, "t {t}, position {j}");
+        }
+        assert_eq!(host.label(bi, 3, 9), t + 1);
+    }
+    check_fails(&fx, cfg(32, 32), 3, &segs(0, [1]), invalid_segment);
+}
+
 #[test]
 fn normalised_values_in_a_batch() {
     let fx = uniform_frames();
