@@ -1,0 +1,432 @@
+//! The K-layer unfolding of SPEC §3.3 (paper Algorithm 1, eq. 4) and the vanilla
+//! regularizers (VRs) of the ablation.
+//!
+//! `x⁽ᵏ⁾ = x⁽ᵏ⁻¹⁾ − η_k (α_k G_BD(x⁽ᵏ⁻¹⁾, ŷ) + γ_k G_con(x⁽ᵏ⁻¹⁾, ŷ))`, output `x⁽⁰⁾ + x⁽ᴷ⁾`.
+//! Each layer computes exactly the `G_BD` of [`crate::bd_grad`] and the `G_con` of
+//! [`crate::info_nce_grad`] (the tests hold it to them), but fused for speed: one softmax per
+//! layer shared by both, `P_Y` and the class buckets of the labels computed once per call,
+//! the anchors of the whole batch gathered with one `index_select`, the `U_a` softmaxes done
+//! per class block rather than on the full anchor-by-anchor matrix, and `G_con` scattered
+//! straight into the layer's output with one `index_add`.
+//!
+//! Invariants: the labels ŷ (ground truth, or `argmax_C x⁽⁰⁾` in label-free mode) are fixed
+//! for the whole call; the anchors of layer k depend only on ŷ, the configuration and
+//! `(seed, k)` — never on the logits beyond ŷ. Everything from the logits and the learnable
+//! scalars to the output is differentiable tensor ops. This module reads no ground truth in
+//! [`RegLabels::Predicted`] mode, and knows nothing of models or training.
+
+use candle_core::{DType, Result, Tensor, Var};
+use candle_nn::{Init, VarBuilder};
+
+use crate::contrast::{bucket_by_class, draw_anchors, splitmix64, ClassPixels, ImageAnchors};
+use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, spread_c, ContrastConfig};
+use crate::{BC_FLOOR, NEG_BIG, PX_FLOOR};
+
+/// Settings of the unfolding (SPEC §3.3): the number of layers and the initial values of
+/// the learnable scalars, shared by every layer, plus the InfoNCE settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnfoldConfig {
+    /// K, the number of unfolded layers (≥ 1; the paper uses 2 and 5).
+    pub layers: usize,
+    /// Initial α_k, the weight of `G_BD` (SPEC default 1).
+    pub alpha: f64,
+    /// Initial γ_k, the weight of `G_con` (SPEC default 1).
+    pub gamma: f64,
+    /// Initial η_k, the step size (SPEC default 0.1).
+    pub eta: f64,
+    /// τ, M, the ignore index (also the one `G_BD` uses in [`RegLabels::Truth`] mode) and a
+    /// base seed that [`layer_seed`] mixes with the per-call seed.
+    pub contrast: ContrastConfig,
+}
+
+impl Default for UnfoldConfig {
+    fn default() -> Self {
+        Self { layers: 5, alpha: 1.0, gamma: 1.0, eta: 0.1, contrast: ContrastConfig::default() }
+    }
+}
+
+/// Checks τ (positive, finite) and that the named initial values are finite.
+fn check_values(what: &str, values: &[(&str, f64)], contrast: &ContrastConfig) -> Result<()> {
+    for &(name, v) in values {
+        if !v.is_finite() {
+            candle_core::bail!("{what}: {name} must be finite, got {v}");
+        }
+    }
+    if contrast.tau <= 0.0 || !contrast.tau.is_finite() {
+        candle_core::bail!("{what}: contrast.tau must be positive and finite, got {}", contrast.tau);
+    }
+    Ok(())
+}
+
+/// The labels ŷ the regularizers see inside the unfolding (SPEC §3.3).
+#[derive(Debug, Clone, Copy)]
+pub enum RegLabels<'a> {
+    /// The ground truth, (B, H, W) u32, with `contrast.ignore_index` marking pixels that
+    /// take no part. Training, and the explicit "oracle" evaluation.
+    Truth(&'a Tensor),
+    /// Label-free: `ŷ = argmax_C x⁽⁰⁾`, computed once from the input logits and reused at
+    /// every layer, with every pixel valid. The default at evaluation and prediction.
+    Predicted,
+}
+
+/// The seed of the anchor sampling of layer `layer` (0-based) for a call with `seed` and a
+/// configuration whose `contrast.seed` is `base`: a SplitMix64 chain over the three, so
+/// different layers, calls and bases draw independent anchors. [`vrs_penalty`] uses
+/// `layer_seed(base, seed, 0)`.
+pub fn layer_seed(base: u64, seed: u64, layer: usize) -> u64 {
+    let mut s = base;
+    let mut s = splitmix64(&mut s) ^ seed;
+    let mut s = splitmix64(&mut s) ^ layer as u64;
+    splitmix64(&mut s)
+}
+
+/// The K-layer unfolding of SPEC §3.3 with its learnable scalars.
+///
+/// The scalars are rank-0 tensors (shape `()`), three per layer, named `"{k}.alpha"`,
+/// `"{k}.gamma"` and `"{k}.eta"` for `k in 0..K` under the caller's prefix (e.g.
+/// `vb.pp("unfold")`), initialised to the config's values (`Init::Const`). They are used in
+/// the dtype of the logits (converted, differentiably, when the VarBuilder's dtype differs).
+#[derive(Debug, Clone)]
+pub struct Unfolding {
+    cfg: UnfoldConfig,
+    /// `[α_k, γ_k, η_k]` per layer, each of shape `()`.
+    params: Vec<[Tensor; 3]>,
+    /// The full names of the scalars, `"{prefix}.{k}.alpha"` and so on, in the same order.
+    names: Vec<[String; 3]>,
+}
+
+/// Names of the three scalars of a layer, in the order of [`Unfolding::scalars`].
+const SCALAR_NAMES: [&str; 3] = ["alpha", "gamma", "eta"];
+
+impl Unfolding {
+    /// Creates (or loads) the `3 · K` scalars through `vb`. Fails on `layers == 0`, on a
+    /// non-finite initial value and on a non-positive τ.
+    pub fn new(cfg: &UnfoldConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.layers == 0 {
+            candle_core::bail!("Unfolding::new: layers must be at least 1, got 0");
+        }
+        check_values("Unfolding::new", &[("alpha", cfg.alpha), ("gamma", cfg.gamma), ("eta", cfg.eta)], &cfg.contrast)?;
+        let init = [cfg.alpha, cfg.gamma, cfg.eta];
+        let mut params = Vec::with_capacity(cfg.layers);
+        let mut names = Vec::with_capacity(cfg.layers);
+        for k in 0..cfg.layers {
+            let vk = vb.pp(k);
+            let get = |i: usize| vk.get_with_hints((), SCALAR_NAMES[i], Init::Const(init[i]));
+            params.push([get(0)?, get(1)?, get(2)?]);
+            let full = |i: usize| {
+                let prefix = vk.prefix();
+                if prefix.is_empty() {
+                    SCALAR_NAMES[i].to_string()
+                } else {
+                    format!("{prefix}.{}", SCALAR_NAMES[i])
+                }
+            };
+            names.push([full(0), full(1), full(2)]);
+        }
+        Ok(Self { cfg: cfg.clone(), params, names })
+    }
+
+    /// The configuration the unfolding was built with.
+    pub fn config(&self) -> &UnfoldConfig {
+        &self.cfg
+    }
+
+    /// K, the number of layers.
+    pub fn layers(&self) -> usize {
+        self.params.len()
+    }
+
+    /// The unfolded output `x⁽⁰⁾ + x⁽ᴷ⁾` for `logits` (B, C, H, W) f32 or f64, of the same
+    /// shape and dtype; differentiable with respect to the logits and the scalars.
+    ///
+    /// `labels` chooses ŷ ([`RegLabels`]); in `Truth` mode the target must be (B, H, W) u32.
+    /// `seed` keys the anchor sampling: layer k draws with
+    /// [`layer_seed`]`(cfg.contrast.seed, seed, k)`, so the same seed, labels and config give
+    /// the same output, and a trainer passes a fresh seed per step.
+    pub fn forward(&self, logits: &Tensor, labels: RegLabels<'_>, seed: u64) -> Result<Tensor> {
+        let what = "Unfolding::forward";
+        let (b, c, h, w) = check_logits(logits, what)?;
+        let dt = logits.dtype();
+        let prep = Prepared::new(logits, labels, &self.cfg.contrast, what)?;
+        let x0 = logits.reshape((b, c, h * w))?; // (B, C, P)
+        let mut x = x0.clone();
+        for (k, [alpha, gamma, eta]) in self.params.iter().enumerate() {
+            let eta = eta.to_dtype(dt)?;
+            let step_bd = (&eta * alpha.to_dtype(dt)?)?; // η_k α_k, ()
+            let step_con = (&eta * gamma.to_dtype(dt)?)?; // η_k γ_k, ()
+            let seed_k = layer_seed(self.cfg.contrast.seed, seed, k);
+            x = layer(&x, &prep, &step_bd, &step_con, &self.cfg.contrast, seed_k)?;
+        }
+        (x0 + x)?.reshape(logits.shape())
+    }
+
+    /// The current `(α_k, γ_k, η_k)` of every layer, for the per-epoch log.
+    pub fn scalars(&self) -> Result<Vec<[f64; 3]>> {
+        self.params
+            .iter()
+            .map(|p| {
+                let v = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
+                Ok([v(&p[0])?, v(&p[1])?, v(&p[2])?])
+            })
+            .collect()
+    }
+
+    /// The scalars as `(full name, Var)`, e.g. `("unfold.0.alpha", α_0)`, in the order
+    /// α, γ, η per layer. Only tensors that are variables are listed (all of them when the
+    /// VarBuilder is backed by a `VarMap`; none when it loads frozen weights).
+    pub fn vars(&self) -> Vec<(String, Var)> {
+        let mut out = Vec::with_capacity(3 * self.params.len());
+        for (p, n) in self.params.iter().zip(&self.names) {
+            for (t, name) in p.iter().zip(n) {
+                if t.is_variable() {
+                    if let Ok(v) = Var::from_tensor(t) {
+                        out.push((name.clone(), v));
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// What one call derives from its labels once and shares between its layers.
+struct Prepared {
+    /// `m_p` (B, 1, P) in the logits' dtype; `None` when no pixel is ignored.
+    mask: Option<Tensor>,
+    /// `max(N_b, 1)`, (B, 1, 1).
+    n_safe: Tensor,
+    /// `sqrt(P_Y^b(c))`, (B, C, 1); labels ≥ C count in `N_b` but in no class, as in §3.1.
+    sqrt_py: Tensor,
+    /// The valid pixels of each image by class, for the anchor sampling.
+    buckets: Vec<ClassPixels>,
+}
+
+impl Prepared {
+    fn new(logits: &Tensor, labels: RegLabels<'_>, ccfg: &ContrastConfig, what: &str) -> Result<Self> {
+        let (b, c, h, w) = logits.dims4()?;
+        let (p, dev, dt) = (h * w, logits.device(), logits.dtype());
+        let (host, ignore, target) = match labels {
+            RegLabels::Truth(t) => {
+                check_inputs(logits, t, what)?;
+                (t.flatten_all()?.to_vec1::<u32>()?, Some(ccfg.ignore_index), Some(t))
+            }
+            // ŷ = argmax_C x⁽⁰⁾: no gradient flows through an argmax; every pixel valid.
+            RegLabels::Predicted => (logits.detach().argmax(1)?.flatten_all()?.to_vec1::<u32>()?, None, None),
+        };
+        let buckets = bucket_by_class(&host, b, p, ignore);
+        let mut n_safe = Vec::with_capacity(b);
+        let mut sqrt_py = vec![0f64; b * c];
+        let mut any_ignored = false;
+        for (img, classes) in buckets.iter().enumerate() {
+            let n: usize = classes.iter().map(|(_, pix)| pix.len()).sum();
+            any_ignored |= n < p;
+            for (class, pix) in classes {
+                if (*class as usize) < c {
+                    sqrt_py[img * c + *class as usize] = (pix.len() as f64 / n as f64).sqrt();
+                }
+            }
+            n_safe.push(n.max(1) as f64);
+        }
+        let mask = match target {
+            Some(t) if any_ignored => Some(t.ne(ccfg.ignore_index)?.to_dtype(dt)?.reshape((b, 1, p))?),
+            _ => None,
+        };
+        Ok(Self {
+            mask,
+            n_safe: Tensor::from_vec(n_safe, (b, 1, 1), dev)?.to_dtype(dt)?,
+            sqrt_py: Tensor::from_vec(sqrt_py, (b, c, 1), dev)?.to_dtype(dt)?,
+            buckets,
+        })
+    }
+}
+
+/// One unfolded layer on `x` (B, C, P): `x − step_bd · G_BD(x) − step_con · G_con(x)` with
+/// `step_bd = η α`, `step_con = η γ` (rank-0 tensors).
+fn layer(
+    x: &Tensor,
+    prep: &Prepared,
+    step_bd: &Tensor,
+    step_con: &Tensor,
+    ccfg: &ContrastConfig,
+    seed: u64,
+) -> Result<Tensor> {
+    let (b, c, p) = x.dims3()?;
+    let s = softmax_dim1(x)?; // (B, C, P), shared by G_BD and G_con
+                              // G_BD = m ⊙ s ⊙ (g − Σ_c s g) = sm ⊙ (g − Σ_c sm g) with sm = m ⊙ s, m ∈ {0, 1}.
+    let sm = match &prep.mask {
+        Some(m) => s.broadcast_mul(m)?,
+        None => s.clone(),
+    };
+    let px = sm.sum_keepdim(2)?.broadcast_div(&prep.n_safe)?; // (B, C, 1)
+    let sqrt_px = px.maximum(PX_FLOOR)?.sqrt()?;
+    let bc = (&sqrt_px * &prep.sqrt_py)?.sum_keepdim(1)?.maximum(BC_FLOOR)?; // (B, 1, 1)
+    let g = prep.sqrt_py.broadcast_div(&(sqrt_px.broadcast_mul(&bc)? * 2.0)?)?.neg()?; // (B, C, 1)
+    let g = g.broadcast_mul(step_bd)?; // η α g, (B, C, 1)
+    let sg = g.reshape((b, 1, c))?.matmul(&sm)?; // Σ_c sm g, (B, 1, P)
+    let x_bd = (x - (&sm * g.broadcast_sub(&spread_c(&sg, c)?)?)?)?;
+    let anchors = draw_anchors(&prep.buckets, ccfg.anchors_per_class, seed);
+    match AnchorPlan::new(&anchors, b, c, p)? {
+        None => Ok(x_bd),
+        Some(plan) => {
+            let (idx, g_con) = plan.g_con(&s, ccfg.tau)?; // u32 (N·C,), (N, C)
+            let src = g_con.broadcast_mul(&step_con.neg()?)?.flatten_all()?;
+            x_bd.flatten_all()?.index_add(&idx, &src, 0)?.reshape((b, c, p))
+        }
+    }
+}
+
+/// The host-side index arrays of one layer's anchors across the batch. Anchor `i` (global,
+/// images in order, classes ascending within an image) sits in two padded layouts: slot
+/// `slot_img[i]` of its image's row of `n_max` slots (for the `U_a ∪ V_a` softmax), and slot
+/// `slot_grp[i]` of its class group's row of `g_max` slots (for the `U_a` softmax, which is
+/// block diagonal because `U_a` lies within the class).
+struct AnchorPlan {
+    /// Number of anchors N.
+    n: usize,
+    /// `b·C·P + c·P + p_i` for anchor i and channel c, anchor-major: (N·C,).
+    idx: Vec<u32>,
+    /// `[U_a ≠ ∅ and V_a ≠ ∅]` per anchor.
+    valid: Vec<f64>,
+    /// The image layout: (B, n_max) slots.
+    img: Padded,
+    /// The class-group layout: (G, g_max) slots.
+    grp: Padded,
+}
+
+/// One padded layout of the anchors: `rows` rows of `width` slots.
+struct Padded {
+    rows: usize,
+    width: usize,
+    /// The anchor held by each slot (padding slots hold anchor 0, masked out), (rows·width,).
+    src: Vec<u32>,
+    /// 0 for a held slot, `NEG_BIG` for padding, (rows·width,).
+    bias: Vec<f64>,
+    /// Each anchor's slot, (N,).
+    slot: Vec<u32>,
+}
+
+impl Padded {
+    /// Lays out `runs` (start, len) of consecutive anchors as rows.
+    fn new(runs: &[(usize, usize)], n: usize) -> Self {
+        let width = runs.iter().map(|r| r.1).max().unwrap_or(0);
+        let rows = runs.len();
+        let mut src = vec![0u32; rows * width];
+        let mut bias = vec![NEG_BIG; rows * width];
+        let mut slot = vec![0u32; n];
+        for (r, &(start, len)) in runs.iter().enumerate() {
+            for j in 0..len {
+                src[r * width + j] = (start + j) as u32;
+                bias[r * width + j] = 0.0;
+                slot[start + j] = (r * width + j) as u32;
+            }
+        }
+        Self { rows, width, src, bias, slot }
+    }
+
+    /// For each anchor, `Σ_k w_k e_k` with `w` the softmax of `e_a · e_k / τ` over the other
+    /// anchors of its row (log-sum-exp: the row max is subtracted, padding and self get
+    /// `NEG_BIG`). `e` (N, C); returns (N, C).
+    ///
+    /// The padding bias rides in the similarity matmul as one extra coordinate (queries
+    /// `[e_a/τ, 1]`, keys `[e_k, bias_k]`), which saves a pass over the (R, S, S) matrix.
+    fn attend(&self, e: &Tensor, tau: f64) -> Result<Tensor> {
+        let (dev, dt) = (e.device(), e.dtype());
+        let (rows, width, c) = (self.rows, self.width, e.dim(1)?);
+        let src = Tensor::from_slice(&self.src, self.src.len(), dev)?;
+        let ep = e.index_select(&src, 0)?.reshape((rows, width, c))?; // (R, S, C)
+        let pad = Tensor::from_slice(&self.bias, (rows, width, 1), dev)?.to_dtype(dt)?;
+        let q = Tensor::cat(&[(&ep / tau)?, Tensor::ones((rows, width, 1), dt, dev)?], 2)?; // (R, S, C+1)
+        let k = Tensor::cat(&[ep.clone(), pad], 2)?; // (R, S, C+1)
+        let own = (Tensor::eye(width, dt, dev)? * NEG_BIG)?.unsqueeze(0)?; // (1, S, S)
+        let sim = q.matmul(&k.t()?)?.broadcast_add(&own)?; // (R, S, S)
+        let m = sim.max_keepdim(2)?.detach(); // (R, S, 1)
+        let ex = sim.broadcast_sub(&m)?.exp()?; // exactly 0 at padding and self
+        let z = ex.sum_keepdim(2)?; // ≥ 1 (the max term)
+        let out = ex.matmul(&ep)?.broadcast_div(&z)?; // (R, S, C)
+        let slot = Tensor::from_slice(&self.slot, self.slot.len(), dev)?;
+        out.reshape((self.rows * self.width, c))?.index_select(&slot, 0)
+    }
+}
+
+impl AnchorPlan {
+    /// `None` when no anchor has a loss (then `G_con` is 0 everywhere).
+    fn new(anchors: &[ImageAnchors], b: usize, c: usize, p: usize) -> Result<Option<Self>> {
+        if b * c * p > u32::MAX as usize {
+            candle_core::bail!("Unfolding::forward: {b}·{c}·{p} logits exceed the u32 index range");
+        }
+        let n: usize = anchors.iter().map(|a| a.pixels.len()).sum();
+        let mut idx = Vec::with_capacity(n * c);
+        let mut valid = Vec::with_capacity(n);
+        let mut images = Vec::with_capacity(b);
+        let mut groups = Vec::new();
+        let mut start = 0;
+        for (img, a) in anchors.iter().enumerate() {
+            let n_img = a.pixels.len();
+            for &px in &a.pixels {
+                let base = img * c * p + px as usize;
+                idx.extend((0..c).map(|ch| (base + ch * p) as u32));
+            }
+            let mut i = 0;
+            while i < n_img {
+                let len = a.classes[i..].iter().take_while(|&&k| k == a.classes[i]).count();
+                let ok = if len > 1 && len < n_img { 1.0 } else { 0.0 };
+                valid.extend(std::iter::repeat_n(ok, len));
+                groups.push((start + i, len));
+                i += len;
+            }
+            images.push((start, n_img));
+            start += n_img;
+        }
+        if !valid.iter().any(|&v| v > 0.0) {
+            return Ok(None);
+        }
+        Ok(Some(Self { n, idx, valid, img: Padded::new(&images, n), grp: Padded::new(&groups, n) }))
+    }
+
+    /// The flat indices of the anchors' logits and `G_con` at them, (N, C) in the same
+    /// anchor-major order, from the softmax `s` (B, C, P).
+    fn g_con(&self, s: &Tensor, tau: f64) -> Result<(Tensor, Tensor)> {
+        let (dev, dt) = (s.device(), s.dtype());
+        let c = s.dim(1)?;
+        let idx = Tensor::from_slice(&self.idx, self.idx.len(), dev)?;
+        let e = s.flatten_all()?.index_select(&idx, 0)?.reshape((self.n, c))?; // e_a, (N, C)
+        let hb = self.img.attend(&e, tau)?; // Σ_k w^B_k e_k
+        let ha = self.grp.attend(&e, tau)?; // Σ_u w^A_u e_u
+        let h = ((hb - ha)? / tau)?; // h_a, (N, C)
+        let eh = (&e * &h)?.sum_keepdim(1)?; // (N, 1)
+        let valid = Tensor::from_slice(&self.valid, (self.n, 1), dev)?.to_dtype(dt)?;
+        let g = (&e * h.broadcast_sub(&eh)?)?.broadcast_mul(&valid)?;
+        Ok((idx, g))
+    }
+}
+
+/// Settings of the vanilla regularizers (the VRs ablation row): fixed weights, no unfolding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VrsConfig {
+    /// Weight of `bd_loss` (SPEC default 1).
+    pub alpha: f64,
+    /// Weight of `info_nce_loss` (SPEC default 1).
+    pub gamma: f64,
+    /// τ, M, the ignore index (used by both losses) and the base seed.
+    pub contrast: ContrastConfig,
+}
+
+impl Default for VrsConfig {
+    fn default() -> Self {
+        Self { alpha: 1.0, gamma: 1.0, contrast: ContrastConfig::default() }
+    }
+}
+
+/// The VRs penalty, a scalar: `α · bd_loss + γ · info_nce_loss` on `logits` (B, C, H, W)
+/// f32 or f64 and `target` (B, H, W) u32, both with `cfg.contrast.ignore_index`, the anchors
+/// drawn with [`layer_seed`]`(cfg.contrast.seed, seed, 0)`. The trainer adds the
+/// cross-entropy of the logits itself. Differentiable with respect to the logits.
+pub fn vrs_penalty(logits: &Tensor, target: &Tensor, cfg: &VrsConfig, seed: u64) -> Result<Tensor> {
+    let what = "vrs_penalty";
+    check_values(what, &[("alpha", cfg.alpha), ("gamma", cfg.gamma)], &cfg.contrast)?;
+    check_inputs(logits, target, what)?;
+    let ccfg = ContrastConfig { seed: layer_seed(cfg.contrast.seed, seed, 0), ..cfg.contrast.clone() };
+    let bd = bd_loss(logits, target, cfg.contrast.ignore_index)?;
+    let con = info_nce_loss(logits, target, &ccfg)?;
+    (bd * cfg.alpha)? + (con * cfg.gamma)?
+}
