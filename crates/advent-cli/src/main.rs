@@ -1,8 +1,9 @@
 //! `advent-cli`: the command-line front of Advent. A thin layer: it parses arguments,
 //! shows progress and prints results; the work is done by the library crates.
 //!
-//! Subcommands so far: `data synth` (generate the weather world) and `data check`
-//! (validate and summarise any supported data set).
+//! Subcommands: `train`, `eval`, `predict`, `bench`, `config` (over advent-train), `metrics`
+//! (score label maps against ground truth), `data synth` (generate the weather world) and
+//! `data check` (validate and summarise any supported data set).
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -11,7 +12,9 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
+mod metrics_cmd;
 mod progress;
+mod run_cmd;
 
 #[derive(Parser)]
 #[command(name = "advent-cli", version, about = "Adverse-weather semantic segmentation with temporal context (Advent)")]
@@ -27,6 +30,18 @@ enum Command {
         #[command(subcommand)]
         command: DataCommand,
     },
+    /// Train Advent or a plain model into a run folder, then evaluate it on the test split.
+    Train(run_cmd::TrainArgs),
+    /// Evaluate a run on a split (per-class table, means, a row per weather condition).
+    Eval(run_cmd::EvalArgs),
+    /// Predict a sequence with a run (streaming LSM), writing colour PNGs.
+    Predict(run_cmd::PredictArgs),
+    /// Measure a config's parameters, GFLOPs, inference frames/s and training images/s.
+    Bench(run_cmd::BenchArgs),
+    /// Print the fully merged config (preset, file, --set).
+    Config(run_cmd::ConfigCmdArgs),
+    /// Score predicted label maps against ground truth (SPEC §5).
+    Metrics(metrics_cmd::MetricsArgs),
 }
 
 #[derive(Subcommand)]
@@ -93,6 +108,12 @@ fn main() -> Result<()> {
             }
             DataCommand::Check { dir, skip_bad } => check(&dir, skip_bad),
         },
+        Command::Metrics(args) => metrics_cmd::run(&args),
+        Command::Train(args) => run_cmd::train(&args),
+        Command::Eval(args) => run_cmd::eval(&args),
+        Command::Predict(args) => run_cmd::predict(&args),
+        Command::Bench(args) => run_cmd::bench(&args),
+        Command::Config(args) => run_cmd::config(&args),
     }
 }
 

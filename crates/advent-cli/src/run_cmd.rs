@@ -1,0 +1,349 @@
+//! `advent-cli train | eval | predict | bench | config`: argument parsing, progress and the
+//! printed tables over advent-train, which does the work.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use advent_data::Split;
+use advent_metrics::table::{class_rows, per_class, summary, SummaryRow};
+use advent_metrics::Format;
+use advent_train::config::{Config, Preset};
+use advent_train::predict::class_set;
+use advent_train::{EpochLog, EvalLabels, EvalRecord, Observer, RunDir, StepReport};
+use anyhow::{bail, Context, Result};
+
+/// Where a config comes from: a preset, a file over a preset, and `--set` overrides.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ConfigArgs {
+    /// A TOML config file, merged over the preset (`--preset`, default `quick`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// The built-in starting point: smoke (a minute or two), quick (the default, about a
+    /// quarter of an hour on two cores), paper (the paper's setting, a GPU job).
+    #[arg(long, value_name = "P", value_parser = ["smoke", "quick", "paper"])]
+    pub preset: Option<String>,
+    /// Override one key, e.g. `--set lsm.depth=2 --set reg.kind=urs` (repeatable; applied
+    /// after the file, in order).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+impl ConfigArgs {
+    fn preset(&self) -> Result<Option<Preset>> {
+        Ok(self.preset.as_deref().map(str::parse).transpose()?)
+    }
+
+    fn load(&self) -> Result<Config> {
+        Ok(Config::load(self.preset()?, self.config.as_deref(), &self.sets)?)
+    }
+
+    fn given(&self) -> bool {
+        self.config.is_some() || self.preset.is_some()
+    }
+
+    /// The name a run folder gets by default: the config file's stem or the preset.
+    fn run_name(&self) -> String {
+        match (&self.config, &self.preset) {
+            (Some(f), _) => f.file_stem().map_or("run".into(), |s| s.to_string_lossy().into_owned()),
+            (None, Some(p)) => p.clone(),
+            (None, None) => "quick".into(),
+        }
+    }
+}
+
+/// `advent-cli train`.
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// The run folder (default `runs/<preset or config name>`).
+    #[arg(long, value_name = "RUN_DIR")]
+    out: Option<PathBuf>,
+    /// Continue the run in `--out` from its last checkpoint. Without --config/--preset the
+    /// run's own saved config is used (with any --set over it).
+    #[arg(long)]
+    resume: bool,
+}
+
+/// `advent-cli eval`.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// The run folder.
+    #[arg(long, value_name = "RUN_DIR")]
+    run: PathBuf,
+    /// Which split to score.
+    #[arg(long, default_value = "test", value_parser = ["val", "test"])]
+    split: String,
+    /// What the unfolded regularizers see: `label-free` (ŷ = argmax, the default) or
+    /// `oracle` (the ground truth; every number so made is marked "oracle").
+    #[arg(long, value_name = "MODE", default_value = "label-free", value_parser = ["label-free", "oracle"])]
+    ur_labels: String,
+    /// Also write the evaluation as JSON here.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
+/// `advent-cli predict`.
+#[derive(clap::Args, Debug)]
+pub struct PredictArgs {
+    /// The run folder.
+    #[arg(long, value_name = "RUN_DIR")]
+    run: PathBuf,
+    /// A sequence folder: frames (PNG/JPEG) in name order, or a CARLA sequence with `rgb/`.
+    #[arg(long, value_name = "SEQUENCE_DIR")]
+    input: PathBuf,
+    /// Output folder for the colour PNGs (created).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Put each frame to the left of its prediction.
+    #[arg(long)]
+    side_by_side: bool,
+}
+
+/// `advent-cli bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Timed repetitions of each measurement (their median is reported).
+    #[arg(long, default_value_t = 5)]
+    iterations: usize,
+    /// Also write the report as JSON here.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
+/// `advent-cli config`.
+#[derive(clap::Args, Debug)]
+pub struct ConfigCmdArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+/// Progress of long work: a bar on a terminal, plain lines otherwise.
+struct Cli {
+    terminal: bool,
+    bar: Option<indicatif::ProgressBar>,
+    started: Instant,
+    last_line: Instant,
+    eval_bar: Option<indicatif::ProgressBar>,
+}
+
+impl Cli {
+    fn new() -> Self {
+        Cli {
+            terminal: std::io::stderr().is_terminal(),
+            bar: None,
+            started: Instant::now(),
+            last_line: Instant::now(),
+            eval_bar: None,
+        }
+    }
+
+    fn println(&self, s: &str) {
+        match &self.bar {
+            Some(b) => b.println(s),
+            None => eprintln!("{s}"),
+        }
+    }
+}
+
+impl Observer for Cli {
+    fn info(&mut self, message: &str) {
+        self.println(message);
+    }
+
+    fn synth_progress(&mut self, done: usize, total: usize) {
+        if self.terminal {
+            let b = self.bar.get_or_insert_with(|| bar(total as u64, "frames"));
+            b.set_position(done as u64);
+            if done == total {
+                b.finish_and_clear();
+                self.bar = None;
+            }
+        } else if self.last_line.elapsed().as_secs() >= 5 || done == total {
+            eprintln!("weather world: {done}/{total} frames");
+            self.last_line = Instant::now();
+        }
+    }
+
+    fn train_start(&mut self, step: u64, total: u64) {
+        self.started = Instant::now();
+        if self.terminal {
+            let b = bar(total, "steps");
+            b.set_position(step);
+            self.bar = Some(b);
+        } else {
+            eprintln!("training: {total} steps, starting at step {step}");
+        }
+    }
+
+    fn step(&mut self, r: &StepReport) {
+        let msg = format!(
+            "epoch {} batch {}/{} loss {:.4} lr {:.2e} {:.1} img/s",
+            r.epoch + 1,
+            r.batch,
+            r.batches,
+            r.loss,
+            r.lr,
+            r.images_per_s
+        );
+        match &self.bar {
+            Some(b) => {
+                b.set_position(r.step);
+                b.set_message(msg);
+            }
+            None => {
+                if self.last_line.elapsed().as_secs() >= 10 || r.step == r.total_steps {
+                    eprintln!("step {}/{} {msg}", r.step, r.total_steps);
+                    self.last_line = Instant::now();
+                }
+            }
+        }
+    }
+
+    fn epoch(&mut self, log: &EpochLog) {
+        let val = match log.val_miou {
+            Some(Some(m)) => format!(" val mIoU {m:.2}"),
+            Some(None) => " val mIoU undefined".to_string(),
+            None => String::new(),
+        };
+        let reg = if log.reg.is_empty() {
+            String::new()
+        } else {
+            let s: Vec<String> = log.reg.iter().map(|[a, g, e]| format!("({a:.3}, {g:.3}, {e:.3})")).collect();
+            format!(" (α, γ, η) {}", s.join(" "))
+        };
+        self.println(&format!(
+            "epoch {} done: train loss {:.4}{val}{reg} [{:.1} s]",
+            log.epoch, log.train_loss, log.seconds
+        ));
+    }
+
+    fn eval_progress(&mut self, split: Split, done: usize, total: usize) {
+        if self.terminal && self.bar.is_none() {
+            let b = self.eval_bar.get_or_insert_with(|| bar(total as u64, "frames"));
+            b.set_message(format!("{split}"));
+            b.set_position(done as u64);
+            if done >= total {
+                b.finish_and_clear();
+                self.eval_bar = None;
+            }
+        }
+    }
+}
+
+fn bar(total: u64, unit: &str) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(total);
+    let style = indicatif::ProgressStyle::with_template(&format!(
+        "{{bar:30}} {{pos}}/{{len}} {unit} [{{elapsed_precise}} < {{eta}}] {{msg}}"
+    ))
+    .expect("a valid template");
+    b.set_style(style);
+    b
+}
+
+/// Runs `advent-cli train`.
+pub fn train(args: &TrainArgs) -> Result<()> {
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(args.config.run_name()));
+    let cfg = if args.resume && !args.config.given() {
+        let saved = RunDir::new(&out).config();
+        if !saved.is_file() {
+            bail!("{}: no run to resume (it has no config.toml)", out.display());
+        }
+        Config::load(None, Some(&saved), &args.config.sets)?
+    } else {
+        args.config.load()?
+    };
+    let mut cli = Cli::new();
+    cli.println(&format!("run folder: {}", out.display()));
+    let outcome = advent_train::train(&cfg, &out, args.resume, &mut cli);
+    if let Some(b) = &cli.bar {
+        b.finish_and_clear();
+    }
+    let outcome = outcome.with_context(|| format!("training into {}", out.display()))?;
+    let names = class_names(&cfg);
+    for rec in &outcome.evals {
+        print_eval(rec, &names)?;
+    }
+    println!("run folder: {}", out.display());
+    Ok(())
+}
+
+/// Runs `advent-cli eval`.
+pub fn eval(args: &EvalArgs) -> Result<()> {
+    let split = if args.split == "val" { Split::Val } else { Split::Test };
+    let labels: EvalLabels = args.ur_labels.parse().map_err(anyhow::Error::msg)?;
+    let (cfg, net, device) = advent_train::predict::load_run(&args.run)?;
+    if labels == EvalLabels::Oracle && !net.has_unfolding() {
+        eprintln!("note: this run has no unfolded regularizers; oracle and label-free are the same");
+    }
+    let mut cli = Cli::new();
+    let ds = advent_train::data::open(&cfg, &mut cli)?;
+    let ev = advent_train::evaluate(&net, &ds, &cfg, split, labels, &device, &mut cli)?;
+    let rec = ev.record(cfg.eval.absent);
+    print_eval(&rec, &class_names(&cfg))?;
+    if let Some(p) = &args.json {
+        write_json(p, &rec)?;
+    }
+    Ok(())
+}
+
+/// Runs `advent-cli predict`.
+pub fn predict(args: &PredictArgs) -> Result<()> {
+    let mut cli = Cli::new();
+    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, args.side_by_side, &mut cli)?;
+    println!("wrote {n} predictions to {}", args.out.display());
+    Ok(())
+}
+
+/// Runs `advent-cli bench`.
+pub fn bench(args: &BenchArgs) -> Result<()> {
+    let cfg = args.config.load()?;
+    let r = advent_train::bench::bench(&cfg, args.iterations)?;
+    println!("device            {}", r.device);
+    println!("input             {}×{}, batch {}", r.size[0], r.size[1], r.batch_size);
+    println!("parameters        {:.3} M", r.parameters as f64 / 1e6);
+    println!("GFLOPs / image    {:.3}", r.gflops);
+    println!("inference         {:.1} ms ({:.1} frames/s, batch 1)", 1e3 * r.inference_s, r.inference_fps);
+    println!("training step     {:.3} s ({:.1} images/s)", r.train_step_s, r.train_images_per_s);
+    println!("(medians of {} runs after a warm-up)", r.iterations);
+    if let Some(p) = &args.json {
+        write_json(p, &r)?;
+    }
+    Ok(())
+}
+
+/// Runs `advent-cli config`.
+pub fn config(args: &ConfigCmdArgs) -> Result<()> {
+    print!("{}", args.config.load()?.to_toml());
+    Ok(())
+}
+
+fn class_names(cfg: &Config) -> Vec<String> {
+    class_set(cfg).classes.iter().map(|c| c.name.to_string()).collect()
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+/// The per-class table, then the means over the split and per weather condition.
+fn print_eval(rec: &EvalRecord, names: &[String]) -> Result<()> {
+    let oracle = rec.labels == EvalLabels::Oracle.as_str();
+    let tag = if oracle { " — ORACLE (the regularizers saw the ground truth)" } else { "" };
+    println!("\n## {} split, {} frames, labels {}{tag}\n", rec.split, rec.frames, rec.labels);
+    let rows = class_rows(std::slice::from_ref(&rec.overall))?;
+    if names.len() == rows.len() {
+        println!("{}", per_class(&rows, names, Format::Markdown)?);
+    }
+    let suffix = if oracle { " (oracle)" } else { "" };
+    let mut summary_rows = vec![SummaryRow::from_reports(format!("all{suffix}"), std::slice::from_ref(&rec.overall))?];
+    for (weather, r) in &rec.by_weather {
+        summary_rows.push(SummaryRow::from_reports(format!("{weather}{suffix}"), std::slice::from_ref(r))?);
+    }
+    println!("{}", summary(&summary_rows, Format::Markdown));
+    Ok(())
+}

@@ -1,0 +1,127 @@
+//! `advent-cli train`, `eval`, `predict`, `bench` and `config` as a user runs them, on a tiny
+//! weather world in a temporary folder: the tables printed, the run folder's files, the
+//! pictures written, and bad input refused with the key named.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn cli(cwd: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_advent-cli")).current_dir(cwd).args(args).output().expect("advent-cli runs")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// The smoke preset shrunk to seconds: 32×64 frames, 6 short sequences, URs with 2 layers.
+const TINY: &[&str] = &[
+    "--preset",
+    "smoke",
+    "--set",
+    "data.size=[32, 64]",
+    "--set",
+    "data.synth.sequences=6",
+    "--set",
+    "data.synth.frames=6",
+    "--set",
+    "lsm.depth=2",
+    "--set",
+    "reg.kind=urs",
+    "--set",
+    "reg.layers=2",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.device=cpu",
+];
+
+#[test]
+fn train_eval_predict_on_a_tiny_world() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let mut args = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&["--out", "runs/tiny"]);
+    let o = cli(cwd, &args);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    for want in
+        ["generating the weather world", "epoch 2 done", "(α, γ, η)", "| Road |", "| all |", "ORACLE", "(oracle)"]
+    {
+        assert!(t.contains(want), "`{want}` missing from:\n{t}");
+    }
+    let run = cwd.join("runs/tiny");
+    for f in ["config.toml", "checkpoint.safetensors", "metrics.jsonl", "eval-test.json", "eval-test-oracle.json"] {
+        assert!(run.join(f).is_file(), "{f} missing from the run folder");
+    }
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
+    for key in ["epoch", "train_loss", "lr", "seconds", "val_mIoU", "val_mPre", "val_mRec", "val_mF1", "reg"] {
+        assert!(first.get(key).is_some(), "`{key}` missing from {first}");
+    }
+
+    // Evaluation, label-free and oracle, with JSON.
+    for (mode, tag) in [("label-free", "labels label-free"), ("oracle", "ORACLE")] {
+        let json = cwd.join(format!("{mode}.json"));
+        let o = cli(cwd, &["eval", "--run", "runs/tiny", "--ur-labels", mode, "--json", json.to_str().unwrap()]);
+        assert!(o.status.success() && text(&o).contains(tag), "{}", text(&o));
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(v["labels"], mode);
+        assert!(v["overall"]["mIoU"].is_number(), "{v}");
+    }
+    let o = cli(cwd, &["eval", "--run", "runs/tiny", "--split", "val"]);
+    assert!(o.status.success() && text(&o).contains("## val split"), "{}", text(&o));
+
+    // Prediction over one sequence, side by side with the frames.
+    let world = cwd.join("data/weather-world-smoke");
+    let seq = std::fs::read_dir(&world).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("rgb").is_dir()).unwrap();
+    let o = cli(
+        cwd,
+        &["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "pred", "--side-by-side"],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let frames = std::fs::read_dir(seq.join("rgb")).unwrap().count();
+    let written: Vec<_> = std::fs::read_dir(cwd.join("pred")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(written.len(), frames, "one picture per frame");
+    let img = image::open(&written[0]).unwrap();
+    assert_eq!((img.width(), img.height()), (2 * 64, 32), "frame and prediction side by side at the frame's size");
+
+    // Resuming a finished run does no more steps and prints the same tables.
+    let mut args = vec!["train", "--out", "runs/tiny", "--resume"];
+    args.extend_from_slice(&["--set", "train.device=cpu"]);
+    let o = cli(cwd, &args);
+    assert!(o.status.success() && text(&o).contains("| all |"), "{}", text(&o));
+}
+
+#[test]
+fn config_prints_the_merged_config_and_refuses_bad_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = cli(dir.path(), &["config", "--preset", "smoke", "--set", "lsm.depth=4"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = String::from_utf8_lossy(&o.stdout).to_string();
+    let v: toml::Table = toml::from_str(&t).unwrap();
+    assert_eq!(v["lsm"]["depth"].as_integer(), Some(4));
+    assert_eq!(v["model"]["arch"].as_str(), Some("deeplabv3plus"));
+    for (set, key) in
+        [("lsm.depth=0", "lsm.depth"), ("data.size=[100, 64]", "data.size"), ("train.epocs=2", "train.epocs")]
+    {
+        let o = cli(dir.path(), &["config", "--set", set]);
+        assert!(!o.status.success() && text(&o).contains(key), "{set}: {}", text(&o));
+    }
+    let o = cli(dir.path(), &["train", "--out", "nothing-here", "--resume"]);
+    assert!(!o.status.success() && text(&o).contains("no run to resume"), "{}", text(&o));
+}
+
+#[test]
+fn bench_reports_the_cost_of_a_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let mut args = vec!["bench", "--iterations", "1", "--json", json.to_str().unwrap()];
+    args.extend_from_slice(TINY);
+    let o = cli(dir.path(), &args);
+    assert!(o.status.success() && text(&o).contains("GFLOPs"), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in ["parameters", "gflops", "inference_fps", "train_images_per_s"] {
+        assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
+    }
+}

@@ -1,0 +1,687 @@
+//! The typed experiment config: sections `data`, `model`, `lsm`, `gsm`, `reg`, `train`,
+//! `eval`, every struct `deny_unknown_fields`, every field with a default, so a TOML file
+//! names only what it changes and a typo is an error naming the key.
+//!
+//! A config is built in layers (mmsegmentation's ergonomics, without its indirection): a
+//! preset ([`Preset`]), then a TOML file merged over it table by table, then `--set
+//! key=value` overrides, then [`Config::validate`] checks the values serde cannot (depth 0, a
+//! size not divisible by 32, ...). The merged result is what a run folder saves and what
+//! `advent-cli config` prints; [`Config::computation_diff`] is what `--resume` compares.
+
+use std::path::{Path, PathBuf};
+
+use advent_lsm::{Derivative, Policy};
+use advent_metrics::Absent;
+use advent_models::Backbone;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// The whole experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Where the frames come from and how they become tensors.
+    pub data: DataConfig,
+    /// The segmentation network.
+    pub model: ModelConfig,
+    /// The Locally Sequential Mechanism (SPEC §1).
+    pub lsm: LsmSection,
+    /// The Globally Shuffled Mechanism (SPEC §2).
+    pub gsm: GsmSection,
+    /// The regularizers on the logits (SPEC §3).
+    pub reg: RegSection,
+    /// The optimisation.
+    pub train: TrainSection,
+    /// Evaluation during and after training.
+    pub eval: EvalSection,
+}
+
+/// Which data set layout `data.root` holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DataKind {
+    /// The built-in weather world; generated at `data.root` on first use (`data.synth`).
+    #[default]
+    WeatherWorld,
+    /// A CARLA recording (`ROOT/<sequence>/rgb`, `semantic`).
+    Carla,
+    /// ApolloScape scene parsing.
+    Apollo,
+    /// Cityscapes with `leftImg8bit_sequence`.
+    Cityscapes,
+}
+
+impl DataKind {
+    fn layout(self) -> advent_data::Layout {
+        match self {
+            DataKind::WeatherWorld | DataKind::Carla => advent_data::Layout::Carla,
+            DataKind::Apollo => advent_data::Layout::Apollo,
+            DataKind::Cityscapes => advent_data::Layout::Cityscapes,
+        }
+    }
+
+    /// The layout the loader must detect at the root.
+    pub fn expected_layout(self) -> advent_data::Layout {
+        self.layout()
+    }
+}
+
+/// `data.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// The layout of `root`.
+    pub kind: DataKind,
+    /// The data set's root folder (relative paths are relative to the working directory).
+    pub root: PathBuf,
+    /// Training size `[height, width]`, multiples of 32.
+    pub size: [usize; 2],
+    /// `"resize"` (bilinear) or `"crop"` (random in training, centred in evaluation).
+    pub fit: advent_data::batch::Fit,
+    /// Random horizontal flips in training.
+    pub hflip: bool,
+    /// Skip bad frames (counted and reported) instead of stopping at the first.
+    pub skip_bad: bool,
+    /// How the weather world is generated when `kind = "weather-world"` and `root` does not
+    /// hold it yet (frames are rendered at `data.size`).
+    pub synth: SynthSection,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            kind: DataKind::WeatherWorld,
+            root: PathBuf::from("data/weather-world"),
+            size: [128, 256],
+            fit: advent_data::batch::Fit::Resize,
+            hflip: true,
+            skip_bad: false,
+            synth: SynthSection::default(),
+        }
+    }
+}
+
+/// `data.synth.*`: the weather world to generate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SynthSection {
+    /// Number of sequences.
+    pub sequences: usize,
+    /// Frames per sequence.
+    pub frames: usize,
+    /// Generator seed.
+    pub seed: u64,
+}
+
+impl Default for SynthSection {
+    fn default() -> Self {
+        SynthSection { sequences: 24, frames: 40, seed: 0 }
+    }
+}
+
+/// `model.arch`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// DeepLabv3+ as segmentation_models.pytorch builds it (SPEC §4).
+    #[default]
+    DeepLabV3Plus,
+}
+
+/// `model.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// The architecture; `"deeplabv3plus"` until the baselines land.
+    pub arch: Arch,
+    /// `"resnet18"`, `"resnet34"` or `"resnet50"`.
+    pub backbone: Backbone,
+    /// Width multiplier of the whole network (1.0 is the real one).
+    pub width: f64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig { arch: Arch::DeepLabV3Plus, backbone: Backbone::ResNet18, width: 1.0 }
+    }
+}
+
+/// `lsm.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LsmSection {
+    /// LSM on (a window of `depth + 1` frames) or off (the current frame alone).
+    pub enabled: bool,
+    /// D, the number of past frames (1–4 in the paper).
+    pub depth: usize,
+    /// `"ce"` (9-channel input, one backbone) or `"fi"` (three backbones, fused features).
+    pub policy: Policy,
+    /// `"vs-integral"` (Δ = I_t − Ī_t) or `"backward-difference"` (Δ = I_t − I_{t−1}).
+    pub derivative: Derivative,
+}
+
+impl Default for LsmSection {
+    fn default() -> Self {
+        LsmSection { enabled: true, depth: 3, policy: Policy::Ce, derivative: Derivative::VsIntegral }
+    }
+}
+
+impl LsmSection {
+    /// The LSM depth the data must provide: `depth` when on, 0 when off.
+    pub fn data_depth(&self) -> usize {
+        if self.enabled {
+            self.depth
+        } else {
+            0
+        }
+    }
+}
+
+/// `gsm.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GsmSection {
+    /// Globally shuffled mini-batches (on) or temporal order (off, "GSM-free").
+    pub enabled: bool,
+}
+
+impl Default for GsmSection {
+    fn default() -> Self {
+        GsmSection { enabled: true }
+    }
+}
+
+/// `reg.kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RegKind {
+    /// Cross-entropy alone.
+    #[default]
+    None,
+    /// Vanilla regularizers: CE + α·BD + γ·InfoNCE with fixed weights.
+    Vrs,
+    /// Unfolded regularizers: K layers of learnable gradient steps on the logits.
+    Urs,
+}
+
+/// `reg.eval_labels`: what the regularizers see at evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EvalLabels {
+    /// ŷ = argmax of the logits; the ground truth never reaches the network (the default).
+    #[default]
+    LabelFree,
+    /// ŷ = the ground truth (label leakage; every number made so says "oracle").
+    Oracle,
+}
+
+impl EvalLabels {
+    /// `"label-free"` or `"oracle"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EvalLabels::LabelFree => "label-free",
+            EvalLabels::Oracle => "oracle",
+        }
+    }
+}
+
+impl std::str::FromStr for EvalLabels {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "label-free" => Ok(EvalLabels::LabelFree),
+            "oracle" => Ok(EvalLabels::Oracle),
+            _ => Err(format!("`{s}` is neither `label-free` nor `oracle`")),
+        }
+    }
+}
+
+/// `reg.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegSection {
+    /// `"none"`, `"vrs"` or `"urs"`.
+    pub kind: RegKind,
+    /// K, the unfolding's layers (URs).
+    pub layers: usize,
+    /// InfoNCE temperature τ.
+    pub tau: f64,
+    /// M, anchors per class and image.
+    pub anchors_per_class: usize,
+    /// Initial α (URs, learnable) or the fixed BD weight (VRs).
+    pub alpha: f64,
+    /// Initial γ (URs, learnable) or the fixed InfoNCE weight (VRs).
+    pub gamma: f64,
+    /// Initial step size η of every unfolding layer (URs).
+    pub eta: f64,
+    /// Labels the unfolding sees at evaluation: `"label-free"` (default) or `"oracle"`.
+    pub eval_labels: EvalLabels,
+}
+
+impl Default for RegSection {
+    fn default() -> Self {
+        RegSection {
+            kind: RegKind::None,
+            layers: 5,
+            tau: 0.1,
+            anchors_per_class: 64,
+            alpha: 1.0,
+            gamma: 1.0,
+            eta: 0.1,
+            eval_labels: EvalLabels::LabelFree,
+        }
+    }
+}
+
+/// `train.optimizer`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    /// Adam with L2 weight decay (`torch.optim.Adam`), the paper's.
+    #[default]
+    Adam,
+    /// AdamW, decoupled weight decay.
+    Adamw,
+}
+
+/// `train.schedule`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScheduleKind {
+    /// The same rate throughout (the paper states no schedule).
+    #[default]
+    Constant,
+    /// `lr · (1 − step/steps)^0.9`.
+    Poly,
+}
+
+/// `train.device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceKind {
+    /// CUDA device 0 when built with `--features cuda` and one is present, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU.
+    Cpu,
+    /// CUDA device 0 (an error when there is none).
+    Cuda,
+}
+
+/// `train.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// Passes over the training segments.
+    pub epochs: u64,
+    /// Segments per mini-batch.
+    pub batch_size: usize,
+    /// Learning rate.
+    pub lr: f64,
+    /// Weight decay (not on BatchNorm parameters, biases and the regularizer scalars).
+    pub weight_decay: f64,
+    /// `"adam"` (L2 decay, the paper's) or `"adamw"`.
+    pub optimizer: OptimizerKind,
+    /// `"constant"` or `"poly"`.
+    pub schedule: ScheduleKind,
+    /// Seed of every random choice: initial weights, shuffling, augmentation, dropout,
+    /// anchors.
+    pub seed: u64,
+    /// Write a checkpoint every this many steps as well as after every epoch (0: only after
+    /// epochs).
+    pub checkpoint_every: u64,
+    /// `"auto"`, `"cpu"` or `"cuda"`.
+    pub device: DeviceKind,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        TrainSection {
+            epochs: 200,
+            batch_size: 8,
+            lr: 3e-4,
+            weight_decay: 1e-4,
+            optimizer: OptimizerKind::Adam,
+            schedule: ScheduleKind::Constant,
+            seed: 0,
+            checkpoint_every: 50,
+            device: DeviceKind::Auto,
+        }
+    }
+}
+
+/// `eval.*`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSection {
+    /// Evaluate on the val split every this many epochs (0: never during training).
+    pub every: u64,
+    /// Frames per inference batch.
+    pub batch_size: usize,
+    /// `"skip"` (undefined class scores left out of the means) or `"zero"`.
+    pub absent: Absent,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        EvalSection { every: 1, batch_size: 8, absent: Absent::Skip }
+    }
+}
+
+/// The built-in starting points of a config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Preset {
+    /// A minute or two on two cores: a tiny world and a tiny model; checks that everything
+    /// runs end to end, not that it learns much.
+    Smoke,
+    /// The default: Advent (LSM-CE depth 3, GSM, URs with 2 layers) at width 0.25 on the
+    /// default weather world, about a quarter of an hour on two cores.
+    Quick,
+    /// The paper's setting: ResNet-18 at full width, 200 epochs, batch 8, Adam lr 3e-4,
+    /// weight decay 1e-4, URs with 5 layers (a GPU job).
+    Paper,
+}
+
+impl Preset {
+    /// Every preset, in order of cost.
+    pub const ALL: [Preset; 3] = [Preset::Smoke, Preset::Quick, Preset::Paper];
+
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Smoke => "smoke",
+            Preset::Quick => "quick",
+            Preset::Paper => "paper",
+        }
+    }
+
+    /// The preset's config.
+    pub fn config(self) -> Config {
+        let mut c = Config::default();
+        match self {
+            Preset::Smoke => {
+                c.data.root = PathBuf::from("data/weather-world-smoke");
+                c.data.size = [64, 128];
+                c.data.synth = SynthSection { sequences: 8, frames: 14, seed: 0 };
+                c.model.width = 0.125;
+                c.reg.kind = RegKind::None;
+                c.reg.layers = 2;
+                c.train.epochs = 2;
+                c.train.lr = 1e-3;
+                c.train.checkpoint_every = 10;
+                c.eval.batch_size = 8;
+            }
+            Preset::Quick => {
+                c.model.width = 0.25;
+                c.reg.kind = RegKind::Urs;
+                c.reg.layers = 2;
+                c.train.epochs = 12;
+                c.train.lr = 1e-3;
+            }
+            Preset::Paper => {
+                c.reg.kind = RegKind::Urs;
+                c.reg.layers = 5;
+            }
+        }
+        c
+    }
+}
+
+impl std::str::FromStr for Preset {
+    type Err = TrainError;
+    fn from_str(s: &str) -> Result<Self> {
+        Preset::ALL.into_iter().find(|p| p.name() == s).ok_or_else(|| {
+            let names: Vec<_> = Preset::ALL.iter().map(|p| p.name()).collect();
+            TrainError::config("preset", format!("`{s}` is not one of {}", names.join(", ")))
+        })
+    }
+}
+
+/// Keys that change only how a run is reported or scheduled, never its weights: `--resume`
+/// accepts a config that differs in these.
+pub const NON_COMPUTATION_KEYS: &[&str] =
+    &["train.checkpoint_every", "train.device", "eval.every", "eval.batch_size", "eval.absent", "reg.eval_labels"];
+
+impl Config {
+    /// Builds a config: `preset` (or the defaults of [`Preset::Quick`] when `None`), then
+    /// the TOML file `file` merged over it, then each `key=value` of `sets` in order, then
+    /// [`Config::validate`].
+    pub fn load(preset: Option<Preset>, file: Option<&Path>, sets: &[String]) -> Result<Config> {
+        let base = preset.unwrap_or(Preset::Quick).config();
+        let mut tree = to_tree(&base)?;
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+            let layer: toml::Table = toml::from_str(&text).map_err(|e| TrainError::ConfigParse {
+                source_name: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+            merge(&mut tree, layer);
+        }
+        for set in sets {
+            apply_set(&mut tree, set)?;
+        }
+        let source = file.map_or_else(|| "config".to_string(), |p| p.display().to_string());
+        let cfg = from_tree(tree, &source)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Parses a complete config file (a run folder's `config.toml`) and validates it.
+    pub fn from_file(path: &Path) -> Result<Config> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        let cfg: Config = toml::from_str(&text)
+            .map_err(|e| TrainError::ConfigParse { source_name: path.display().to_string(), message: e.to_string() })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The config as TOML, every key written out.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a Config always serialises")
+    }
+
+    /// Checks what serde cannot: impossible values, each named by its key. (A batch larger
+    /// than the data is checked once the data is open.)
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key: &str, msg: String| Err(TrainError::config(key, msg));
+        let [h, w] = self.data.size;
+        if h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
+            return bad("data.size", format!("[{h}, {w}] must be positive multiples of 32 (the backbone's stride)"));
+        }
+        if self.data.kind == DataKind::WeatherWorld {
+            if self.data.synth.sequences < 3 {
+                return bad(
+                    "data.synth.sequences",
+                    format!("{} is too few for train, val and test splits (≥ 3)", self.data.synth.sequences),
+                );
+            }
+            let need = self.lsm.data_depth() + 1;
+            if self.data.synth.frames < need {
+                return bad(
+                    "data.synth.frames",
+                    format!("{} frames cannot hold a window of {need}", self.data.synth.frames),
+                );
+            }
+        }
+        if !(self.model.width.is_finite() && self.model.width > 0.0) {
+            return bad("model.width", format!("{} must be a positive number", self.model.width));
+        }
+        if self.lsm.enabled && !(1..=16).contains(&self.lsm.depth) {
+            return bad(
+                "lsm.depth",
+                format!("{} must be between 1 and 16 when LSM is on (the paper uses 1–4)", self.lsm.depth),
+            );
+        }
+        if self.reg.kind == RegKind::Urs && self.reg.layers == 0 {
+            return bad("reg.layers", "URs need at least one layer".to_string());
+        }
+        if self.reg.kind != RegKind::None {
+            if !(self.reg.tau.is_finite() && self.reg.tau > 0.0) {
+                return bad("reg.tau", format!("{} must be a positive number", self.reg.tau));
+            }
+            if self.reg.anchors_per_class == 0 {
+                return bad("reg.anchors_per_class", "must be at least 1".to_string());
+            }
+            for (key, v) in [("reg.alpha", self.reg.alpha), ("reg.gamma", self.reg.gamma), ("reg.eta", self.reg.eta)] {
+                if !v.is_finite() {
+                    return bad(key, format!("{v} is not a finite number"));
+                }
+            }
+        }
+        if self.train.epochs == 0 {
+            return bad("train.epochs", "must be at least 1".to_string());
+        }
+        if self.train.batch_size < 2 {
+            return bad(
+                "train.batch_size",
+                format!("{} is too small: BatchNorm needs at least 2 images per training batch", self.train.batch_size),
+            );
+        }
+        if !(self.train.lr.is_finite() && self.train.lr > 0.0) {
+            return bad("train.lr", format!("{} must be a positive number", self.train.lr));
+        }
+        if !(self.train.weight_decay.is_finite() && self.train.weight_decay >= 0.0) {
+            return bad("train.weight_decay", format!("{} must be a number ≥ 0", self.train.weight_decay));
+        }
+        if self.eval.batch_size == 0 {
+            return bad("eval.batch_size", "must be at least 1".to_string());
+        }
+        Ok(())
+    }
+
+    /// The first key (in sorted order) whose value differs between `self` and `saved` and
+    /// changes the computation (not in [`NON_COMPUTATION_KEYS`]), with both values.
+    pub fn computation_diff(&self, saved: &Config) -> Option<(String, String, String)> {
+        let (a, b) = (flatten(self), flatten(saved));
+        let keys: std::collections::BTreeSet<String> = a.keys().chain(b.keys()).cloned().collect();
+        // With a constant rate, more epochs only continue the same run.
+        let epochs_free =
+            self.train.schedule == ScheduleKind::Constant && saved.train.schedule == ScheduleKind::Constant;
+        keys.into_iter()
+            .filter(|k| !NON_COMPUTATION_KEYS.contains(&k.as_str()) && !(epochs_free && k == "train.epochs"))
+            .find_map(|k| {
+                let (x, y) = (a.get(&k), b.get(&k));
+                (x != y).then(|| (k.clone(), show(x), show(y)))
+            })
+    }
+
+    /// The advent-models config of the network, for `num_classes` classes.
+    pub fn model_config(&self, num_classes: usize) -> advent_models::DeepLabV3PlusConfig {
+        advent_models::DeepLabV3PlusConfig {
+            backbone: self.model.backbone,
+            in_channels: 3,
+            num_classes,
+            width: self.model.width,
+        }
+    }
+
+    /// The LSM config, `None` when LSM is off.
+    pub fn lsm_config(&self) -> Option<advent_lsm::LsmConfig> {
+        self.lsm.enabled.then_some(advent_lsm::LsmConfig {
+            depth: self.lsm.depth,
+            policy: self.lsm.policy,
+            derivative: self.lsm.derivative,
+        })
+    }
+
+    /// The batching config of the data section.
+    pub fn batch_config(&self) -> advent_data::batch::BatchConfig {
+        advent_data::batch::BatchConfig {
+            height: self.data.size[0],
+            width: self.data.size[1],
+            fit: self.data.fit,
+            hflip: self.data.hflip,
+            ..Default::default()
+        }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            data: DataConfig::default(),
+            model: ModelConfig::default(),
+            lsm: LsmSection::default(),
+            gsm: GsmSection::default(),
+            reg: RegSection::default(),
+            train: TrainSection::default(),
+            eval: EvalSection::default(),
+        }
+    }
+}
+
+fn to_tree(cfg: &Config) -> Result<toml::Table> {
+    toml::Table::try_from(cfg).map_err(|e| TrainError::config("config", e.to_string()))
+}
+
+fn from_tree(tree: toml::Table, source: &str) -> Result<Config> {
+    // Through text, so that serde's messages carry the key path the way a file's do.
+    let text = toml::to_string(&tree).map_err(|e| TrainError::config("config", e.to_string()))?;
+    toml::from_str(&text)
+        .map_err(|e| TrainError::ConfigParse { source_name: source.to_string(), message: e.to_string() })
+}
+
+/// Merges `layer` into `base`: tables recursively, every other value replaced.
+fn merge(base: &mut toml::Table, layer: toml::Table) {
+    for (k, v) in layer {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(l)) => merge(b, l),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Applies one `key=value`: the value is read as a TOML value (`3`, `true`, `"ce"`, `[64,
+/// 128]`) and, failing that, as a bare string (`ce`). The key must exist in the tree, so a
+/// typo is an error here rather than a silently added table.
+fn apply_set(tree: &mut toml::Table, set: &str) -> Result<()> {
+    let parse_err = |m: String| TrainError::ConfigParse { source_name: format!("--set {set}"), message: m };
+    let (key, raw) = set.split_once('=').ok_or_else(|| parse_err("expected key=value".to_string()))?;
+    let (key, raw) = (key.trim(), raw.trim());
+    let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("the key parsed"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut table = tree;
+    for (i, part) in parts.iter().enumerate() {
+        let here = parts[..=i].join(".");
+        if i + 1 == parts.len() {
+            if !table.contains_key(*part) {
+                return Err(TrainError::config(key, format!("unknown key `{here}`")));
+            }
+            table.insert(part.to_string(), value);
+            return Ok(());
+        }
+        table = match table.get_mut(*part) {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => return Err(TrainError::config(key, format!("`{here}` is a value, not a section"))),
+            None => return Err(TrainError::config(key, format!("unknown key `{here}`"))),
+        };
+    }
+    Err(parse_err("empty key".to_string()))
+}
+
+fn flatten(cfg: &Config) -> std::collections::BTreeMap<String, toml::Value> {
+    fn walk(prefix: &str, t: &toml::Table, out: &mut std::collections::BTreeMap<String, toml::Value>) {
+        for (k, v) in t {
+            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            match v {
+                toml::Value::Table(sub) => walk(&key, sub, out),
+                other => {
+                    out.insert(key, other.clone());
+                }
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk("", &to_tree(cfg).expect("a Config always serialises"), &mut out);
+    out
+}
+
+fn show(v: Option<&toml::Value>) -> String {
+    v.map_or_else(|| "absent".to_string(), |v| v.to_string())
+}

@@ -1,0 +1,97 @@
+//! The engine's error type. Every variant names what the user has to look at: the config key,
+//! the file, the step. Tensor errors from candle pass through as [`TrainError::Tensor`].
+
+use std::path::PathBuf;
+
+/// What went wrong in a training, evaluation or prediction run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A config value that cannot work, named by its dotted key (`lsm.depth`).
+    #[error("config key `{key}`: {message}")]
+    Config {
+        /// The dotted key.
+        key: String,
+        /// What is wrong with its value.
+        message: String,
+    },
+    /// A config file or `--set` text that does not parse as our TOML.
+    #[error("{source_name}: {message}")]
+    ConfigParse {
+        /// The file, or `--set` with its argument.
+        source_name: String,
+        /// The parser's message (it names the key and the line).
+        message: String,
+    },
+    /// A file or folder could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A checkpoint or run folder that is missing, corrupt or does not fit the model.
+    #[error("checkpoint {}: {message}", path.display())]
+    Checkpoint {
+        /// The checkpoint file or run folder.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// `--resume` with a config that changes the computation.
+    #[error("cannot resume {}: config key `{key}` is {requested} but the run was started with {saved}", run.display())]
+    ResumeMismatch {
+        /// The run folder.
+        run: PathBuf,
+        /// The first differing key.
+        key: String,
+        /// Its value in the requested config.
+        requested: String,
+        /// Its value in the run's saved config.
+        saved: String,
+    },
+    /// The loss became NaN or infinite: the run stops rather than train on garbage.
+    #[error("loss is {loss} at step {step} (epoch {epoch}); last good checkpoint: {}", checkpoint.as_ref().map_or("none yet".to_string(), |p| p.display().to_string()))]
+    NonFiniteLoss {
+        /// Global step (0-based) whose loss was not finite.
+        step: u64,
+        /// Its epoch (0-based).
+        epoch: u64,
+        /// The value.
+        loss: f64,
+        /// The checkpoint `--resume` would start from.
+        checkpoint: Option<PathBuf>,
+    },
+    /// A data set problem (it names the file).
+    #[error(transparent)]
+    Data(#[from] advent_data::DataError),
+    /// A sampler problem.
+    #[error(transparent)]
+    Sampler(#[from] advent_gsm::GsmError),
+    /// A metrics problem.
+    #[error(transparent)]
+    Metrics(#[from] advent_metrics::MetricsError),
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
+}
+
+impl TrainError {
+    /// A [`TrainError::Config`].
+    pub fn config(key: impl Into<String>, message: impl Into<String>) -> Self {
+        TrainError::Config { key: key.into(), message: message.into() }
+    }
+
+    /// A [`TrainError::Io`].
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        TrainError::Io { path: path.into(), source }
+    }
+
+    /// A [`TrainError::Checkpoint`].
+    pub fn checkpoint(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        TrainError::Checkpoint { path: path.into(), message: message.into() }
+    }
+}
+
+/// The engine's result type.
+pub type Result<T, E = TrainError> = std::result::Result<T, E>;

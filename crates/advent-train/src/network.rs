@@ -1,0 +1,148 @@
+//! The network a config describes: the segmentation model (plain, LSM-CE or LSM-FI, from
+//! advent-lsm) and, for `reg.kind = "urs"`, the unfolding on its logits (advent-unfold),
+//! with all their variables in one seeded [`SeededVarMap`]. It owns the two things every
+//! caller needs: the training loss of a batch, and the output logits of a window at
+//! evaluation, label-free unless the oracle is asked for by name.
+
+use advent_lsm::LsmModel;
+use advent_models::Mode;
+use advent_unfold::{ContrastConfig, RegLabels, UnfoldConfig, Unfolding, VrsConfig};
+use candle_core::{Device, Tensor};
+
+use crate::config::{Config, EvalLabels, RegKind, RegSection};
+use crate::error::Result;
+use crate::init::SeededVarMap;
+
+/// Variables of the unfolding live under this prefix.
+pub const UNFOLD_PREFIX: &str = "unfold";
+
+/// Purposes of the per-step seeds, so that dropout, anchors and augmentation never share a
+/// stream.
+#[derive(Debug, Clone, Copy)]
+#[repr(u64)]
+pub enum Stream {
+    /// Flips and crops of an epoch.
+    Augment = 1,
+    /// The ASPP dropout of a step.
+    Dropout = 2,
+    /// Anchor sampling of a step.
+    Anchors = 3,
+    /// Anchor sampling at evaluation.
+    EvalAnchors = 4,
+}
+
+/// The seed of `stream` at `counter` (an epoch or a step) for the run seed `seed`.
+pub fn seed_of(seed: u64, stream: Stream, counter: u64) -> u64 {
+    advent_data::rng::hash(&[seed, stream as u64, counter])
+}
+
+/// The model with its regularizer and variables.
+pub struct Network {
+    /// All variables (model, BatchNorm statistics, regularizer scalars).
+    pub vars: SeededVarMap,
+    /// The segmentation model.
+    pub model: LsmModel,
+    /// The unfolding, when `reg.kind = "urs"`.
+    pub unfold: Option<Unfolding>,
+    reg: RegSection,
+    num_classes: usize,
+    seed: u64,
+}
+
+impl Network {
+    /// Builds the network of `cfg` for `num_classes` classes on `device`, its initial
+    /// weights drawn from `train.seed`.
+    pub fn new(cfg: &Config, num_classes: usize, device: &Device) -> Result<Self> {
+        let vars = SeededVarMap::new(cfg.train.seed);
+        let vb = vars.builder(device);
+        let model = LsmModel::new(&cfg.model_config(num_classes), cfg.lsm_config(), vb.clone())?;
+        let unfold = match cfg.reg.kind {
+            RegKind::Urs => Some(Unfolding::new(&unfold_config(&cfg.reg), vb.pp(UNFOLD_PREFIX))?),
+            RegKind::None | RegKind::Vrs => None,
+        };
+        Ok(Network { vars, model, unfold, reg: cfg.reg.clone(), num_classes, seed: cfg.train.seed })
+    }
+
+    /// The number of classes of the logits.
+    pub fn num_classes(&self) -> usize {
+        self.num_classes
+    }
+
+    /// The LSM depth the inputs need (0 without LSM).
+    pub fn depth(&self) -> usize {
+        self.model.depth()
+    }
+
+    /// The training loss of one batch at global step `step`: cross-entropy on the logits
+    /// (none), plus the fixed-weight regularizers (VRs), or on the unfolded logits (URs,
+    /// the regularizers seeing the ground truth).
+    pub fn train_loss(&self, frames: &[Tensor], labels: &Tensor, step: u64) -> Result<Tensor> {
+        let mode = Mode::Train { dropout_seed: seed_of(self.seed, Stream::Dropout, step) };
+        let x0 = self.model.forward(frames, mode)?;
+        let anchors = seed_of(self.seed, Stream::Anchors, step);
+        let loss = match (&self.unfold, self.reg.kind) {
+            (Some(u), _) => {
+                let out = u.forward(&x0, RegLabels::Truth(labels), anchors)?;
+                ce(&out, labels)?
+            }
+            (None, RegKind::Vrs) => {
+                let vrs = VrsConfig { alpha: self.reg.alpha, gamma: self.reg.gamma, contrast: contrast(&self.reg) };
+                (ce(&x0, labels)? + advent_unfold::vrs_penalty(&x0, labels, &vrs, anchors)?)?
+            }
+            (None, _) => ce(&x0, labels)?,
+        };
+        Ok(loss)
+    }
+
+    /// Output logits `(B, C, H, W)` of a window at evaluation. With URs, `labels` selects
+    /// what the unfolding sees: `LabelFree` never reads `truth`; `Oracle` needs it.
+    pub fn eval_logits(&self, frames: &[Tensor], labels: EvalLabels, truth: Option<&Tensor>) -> Result<Tensor> {
+        let x0 = self.model.forward(frames, Mode::Eval)?;
+        self.finish(&x0, labels, truth)
+    }
+
+    /// The output of the model's logits `x0`: `x0` itself, or the unfolding's `x⁽⁰⁾ + x⁽ᴷ⁾`
+    /// with the labels `labels` asks for (see [`Network::eval_logits`]).
+    pub fn finish(&self, x0: &Tensor, labels: EvalLabels, truth: Option<&Tensor>) -> Result<Tensor> {
+        let Some(u) = &self.unfold else { return Ok(x0.clone()) };
+        let seed = seed_of(self.seed, Stream::EvalAnchors, 0);
+        let out = match (labels, truth) {
+            (EvalLabels::LabelFree, _) => u.forward(x0, RegLabels::Predicted, seed)?,
+            (EvalLabels::Oracle, Some(t)) => u.forward(x0, RegLabels::Truth(t), seed)?,
+            (EvalLabels::Oracle, None) => {
+                return Err(crate::TrainError::config("reg.eval_labels", "oracle evaluation needs ground truth"))
+            }
+        };
+        Ok(out)
+    }
+
+    /// Whether the output depends on the choice of evaluation labels (only URs do).
+    pub fn has_unfolding(&self) -> bool {
+        self.unfold.is_some()
+    }
+
+    /// (α, γ, η) of every unfolding layer (empty without URs).
+    pub fn reg_scalars(&self) -> Result<Vec<[f64; 3]>> {
+        Ok(match &self.unfold {
+            Some(u) => u.scalars()?,
+            None => Vec::new(),
+        })
+    }
+}
+
+fn ce(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
+    Ok(advent_nn::loss::cross_entropy2d(logits, labels, advent_data::IGNORE as u32, None)?)
+}
+
+fn contrast(reg: &RegSection) -> ContrastConfig {
+    ContrastConfig {
+        tau: reg.tau,
+        anchors_per_class: reg.anchors_per_class,
+        ignore_index: advent_data::IGNORE as u32,
+        seed: 0,
+    }
+}
+
+fn unfold_config(reg: &RegSection) -> UnfoldConfig {
+    UnfoldConfig { layers: reg.layers, alpha: reg.alpha, gamma: reg.gamma, eta: reg.eta, contrast: contrast(reg) }
+}

@@ -1,0 +1,115 @@
+//! Prediction over a sequence folder with a trained run: frames in name order go through
+//! the streaming LSM (a ring buffer, the first frame padding the window, SPEC §1), the model
+//! and, for URs, the label-free unfolding; each prediction is written as a colour PNG in the
+//! data set's palette at the frame's own size, optionally beside the frame.
+
+use std::path::{Path, PathBuf};
+
+use advent_data::batch::{normalise, resize_bilinear, resize_nearest};
+use advent_data::{ClassSet, LabelMap};
+use advent_lsm::Stream;
+use advent_models::Mode;
+use candle_core::{DType, Device, Tensor};
+
+use crate::checkpoint;
+use crate::config::{Config, DataKind, EvalLabels};
+use crate::error::{Result, TrainError};
+use crate::network::Network;
+use crate::observer::Observer;
+use crate::train::{device, RunDir};
+
+/// The class set (names and palette) of a config's data.
+pub fn class_set(cfg: &Config) -> ClassSet {
+    match cfg.data.kind {
+        DataKind::WeatherWorld | DataKind::Carla => advent_data::CARLA,
+        DataKind::Apollo => advent_data::classes::APOLLO,
+        DataKind::Cityscapes => advent_data::classes::CITYSCAPES,
+    }
+}
+
+/// A run's network with its trained weights, and its config.
+pub fn load_run(run: &Path) -> Result<(Config, Network, Device)> {
+    let dir = RunDir::new(run);
+    let cfg = dir.load_config()?;
+    let device = device(cfg.train.device)?;
+    let ckpt = dir.checkpoint();
+    if !ckpt.is_file() {
+        return Err(TrainError::checkpoint(&ckpt, "missing: the run has not written a checkpoint yet"));
+    }
+    let net = Network::new(&cfg, class_set(&cfg).len(), &device)?;
+    checkpoint::load_weights(&ckpt, net.vars.varmap(), &device)?;
+    Ok((cfg, net, device))
+}
+
+/// The frames of a sequence folder: its images (PNG or JPEG) in name order, or those of its
+/// `rgb/` subfolder when it has one (the CARLA layout).
+pub fn sequence_frames(input: &Path) -> Result<Vec<PathBuf>> {
+    let dir = if input.join("rgb").is_dir() { input.join("rgb") } else { input.to_path_buf() };
+    let entries = std::fs::read_dir(&dir).map_err(|e| TrainError::io(&dir, e))?;
+    let mut frames = Vec::new();
+    for e in entries {
+        let p = e.map_err(|e| TrainError::io(&dir, e))?.path();
+        let ext = p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase());
+        if matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg")) && p.is_file() {
+            frames.push(p);
+        }
+    }
+    frames.sort();
+    if frames.is_empty() {
+        return Err(TrainError::io(&dir, std::io::Error::new(std::io::ErrorKind::NotFound, "no PNG or JPEG frames")));
+    }
+    Ok(frames)
+}
+
+/// Predicts every frame of `input` with the run at `run` into `out` (created), one PNG per
+/// frame under the frame's file name; with `side_by_side` the frame is on the left.
+/// Returns the number of frames written.
+pub fn predict(run: &Path, input: &Path, out: &Path, side_by_side: bool, observer: &mut dyn Observer) -> Result<usize> {
+    let (cfg, net, device) = load_run(run)?;
+    let classes = class_set(&cfg);
+    let frames = sequence_frames(input)?;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    let [h, w] = cfg.data.size;
+    let bc = cfg.batch_config();
+    let mut stream = cfg.lsm_config().map(|l| Stream::new(l.depth, l.derivative));
+    for (i, path) in frames.iter().enumerate() {
+        let rgb = advent_data::dataset::read_rgb(path)?;
+        let mut planes = resize_bilinear(&rgb, h, w);
+        normalise(&mut planes, bc.mean, bc.std);
+        // (1, 3, H, W)
+        let x = Tensor::from_vec(planes.data, (1, 3, h, w), &device)?;
+        let x0 = match &mut stream {
+            Some(s) => net.model.forward_units(&s.push(&x)?, Mode::Eval)?,
+            None => net.model.forward_frame(&x, Mode::Eval)?,
+        };
+        let logits = net.finish(&x0, EvalLabels::LabelFree, None)?;
+        let ids: Vec<u32> =
+            logits.argmax(1)?.to_dtype(DType::U32)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
+        let small = LabelMap { width: w as u32, height: h as u32, data: ids.iter().map(|&v| v as u8).collect() };
+        let label = resize_nearest(&small, rgb.height as usize, rgb.width as usize);
+        let png = render(&rgb, &label, &classes, side_by_side);
+        let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| format!("{i:06}"));
+        let target = out.join(format!("{name}.png"));
+        png.save(&target).map_err(|e| TrainError::io(&target, std::io::Error::other(e)))?;
+        observer.eval_progress(advent_data::Split::Test, i + 1, frames.len());
+    }
+    Ok(frames.len())
+}
+
+/// The colour image of `label` (and `rgb` to its left when `side_by_side`).
+fn render(rgb: &advent_data::RgbFrame, label: &LabelMap, classes: &ClassSet, side_by_side: bool) -> image::RgbImage {
+    let (w, h) = (label.width, label.height);
+    let offset = if side_by_side { w } else { 0 };
+    let mut img = image::RgbImage::new(w + offset, h);
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y * w + x) as usize;
+            img.put_pixel(x + offset, y, image::Rgb(classes.color(label.data[i])));
+            if side_by_side {
+                let p = &rgb.data[3 * i..3 * i + 3];
+                img.put_pixel(x, y, image::Rgb([p[0], p[1], p[2]]));
+            }
+        }
+    }
+    img
+}

@@ -1,0 +1,366 @@
+//! The training loop and the run folder it fills (SPEC §7).
+//!
+//! A run folder holds `config.toml` (the merged config, written before the first step),
+//! `checkpoint.safetensors` (see [`crate::checkpoint`]), `metrics.jsonl` (one [`EpochLog`]
+//! a line) and, once training ends, `eval-test.json` (and `eval-test-oracle.json` for URs).
+//! `--resume` continues from the checkpoint: the loop position names the epoch and the batch
+//! within it, every random choice is a pure function of (seed, epoch, step), so the resumed
+//! run takes exactly the steps the uninterrupted one would have, and ends with its weights.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use advent_data::batch::Batcher;
+use advent_data::window::segments;
+use advent_data::{Dataset, OnBadInput, Split};
+use advent_gsm::{Sampler, ShortBatch};
+use advent_nn::optim::{split_decay, Adam, AdamConfig, LrSchedule};
+use candle_core::Device;
+
+use crate::checkpoint::{self, LoopState};
+use crate::config::{Config, DeviceKind, EvalLabels, OptimizerKind, ScheduleKind};
+use crate::error::{Result, TrainError};
+use crate::eval::{evaluate, EvalRecord};
+use crate::network::{seed_of, Network, Stream};
+use crate::observer::{EpochLog, Observer, StepReport};
+
+/// The files of a run folder.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    /// The folder.
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    /// The run folder at `root`.
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        RunDir { root: root.into() }
+    }
+    /// `config.toml`.
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.toml")
+    }
+    /// `checkpoint.safetensors`.
+    pub fn checkpoint(&self) -> PathBuf {
+        self.root.join("checkpoint.safetensors")
+    }
+    /// `metrics.jsonl`.
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics.jsonl")
+    }
+    /// `eval-SPLIT.json` or `eval-SPLIT-oracle.json`.
+    pub fn eval(&self, split: Split, labels: EvalLabels) -> PathBuf {
+        match labels {
+            EvalLabels::LabelFree => self.root.join(format!("eval-{split}.json")),
+            EvalLabels::Oracle => self.root.join(format!("eval-{split}-oracle.json")),
+        }
+    }
+
+    /// The run's saved config.
+    pub fn load_config(&self) -> Result<Config> {
+        let p = self.config();
+        if !p.is_file() {
+            return Err(TrainError::checkpoint(&self.root, "is not a run folder (it has no config.toml)"));
+        }
+        Config::from_file(&p)
+    }
+
+    /// The epoch logs written so far.
+    pub fn epoch_logs(&self) -> Result<Vec<EpochLog>> {
+        let p = self.metrics();
+        let text = match std::fs::read_to_string(&p) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(TrainError::io(&p, e)),
+        };
+        text.lines()
+            .filter(|l| !l.trim().is_empty())
+            .enumerate()
+            .map(|(i, l)| {
+                serde_json::from_str(l)
+                    .map_err(|e| TrainError::checkpoint(&p, format!("line {} is not an epoch log: {e}", i + 1)))
+            })
+            .collect()
+    }
+}
+
+/// The device `kind` names.
+pub fn device(kind: DeviceKind) -> Result<Device> {
+    match kind {
+        DeviceKind::Cpu => Ok(Device::Cpu),
+        DeviceKind::Auto => Ok(Device::cuda_if_available(0)?),
+        DeviceKind::Cuda => {
+            Device::new_cuda(0).map_err(|e| TrainError::config("train.device", format!("no CUDA device: {e}")))
+        }
+    }
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// One line per epoch.
+    pub epochs: Vec<EpochLog>,
+    /// The final test evaluations (label-free first, then oracle for URs).
+    pub evals: Vec<EvalRecord>,
+}
+
+/// Trains `cfg` into the run folder `run` (created; it must be new or empty unless
+/// `resume`), then evaluates on the test split.
+pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer) -> Result<Outcome> {
+    let dir = RunDir::new(run);
+    prepare(cfg, &dir, resume)?;
+    let device = device(cfg.train.device)?;
+    let ds = crate::data::open(cfg, observer)?;
+    let mut trainer = Trainer::new(cfg, &ds, &device)?;
+    if resume && dir.checkpoint().is_file() {
+        trainer.restore(&dir.checkpoint())?;
+        observer.info(&format!(
+            "resuming {} at epoch {}, batch {} (step {})",
+            run.display(),
+            trainer.state.epoch + 1,
+            trainer.state.batch,
+            trainer.state.step
+        ));
+    }
+    truncate_logs(&dir, trainer.state.epoch)?;
+    trainer.run(&dir, observer)?;
+
+    let mut evals = Vec::new();
+    let mut modes = vec![EvalLabels::LabelFree];
+    if trainer.net.has_unfolding() {
+        modes.push(EvalLabels::Oracle);
+    }
+    for labels in modes {
+        let ev = evaluate(&trainer.net, &ds, cfg, Split::Test, labels, &device, observer)?;
+        let rec = ev.record(cfg.eval.absent);
+        let json = serde_json::to_string_pretty(&rec).expect("records serialise");
+        checkpoint::atomic_write(&dir.eval(Split::Test, labels), json.as_bytes())?;
+        evals.push(rec);
+    }
+    Ok(Outcome { epochs: dir.epoch_logs()?, evals })
+}
+
+/// Checks the folder against `resume` and writes the config.
+fn prepare(cfg: &Config, dir: &RunDir, resume: bool) -> Result<()> {
+    if resume {
+        let saved = dir.load_config()?;
+        if let Some((key, requested, saved)) = cfg.computation_diff(&saved) {
+            return Err(TrainError::ResumeMismatch { run: dir.root.clone(), key, requested, saved });
+        }
+    } else if let Ok(mut entries) = std::fs::read_dir(&dir.root) {
+        if entries.next().is_some() {
+            return Err(TrainError::checkpoint(
+                &dir.root,
+                "the run folder is not empty: pass --resume to continue it, or choose another --out",
+            ));
+        }
+    }
+    std::fs::create_dir_all(&dir.root).map_err(|e| TrainError::io(&dir.root, e))?;
+    checkpoint::atomic_write(&dir.config(), cfg.to_toml().as_bytes())
+}
+
+/// Drops log lines of epochs after the checkpoint's (they are redone).
+fn truncate_logs(dir: &RunDir, completed: u64) -> Result<()> {
+    let logs = dir.epoch_logs()?;
+    if logs.iter().any(|l| l.epoch > completed) {
+        let kept: String = logs
+            .iter()
+            .filter(|l| l.epoch <= completed)
+            .map(|l| serde_json::to_string(l).expect("logs serialise") + "\n")
+            .collect();
+        checkpoint::atomic_write(&dir.metrics(), kept.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// The loop's state between steps.
+pub struct Trainer<'a> {
+    cfg: &'a Config,
+    ds: &'a Dataset,
+    device: Device,
+    /// The network being trained.
+    pub net: Network,
+    optim: Adam,
+    sampler: Sampler,
+    segments: Vec<advent_data::window::Segment>,
+    batcher: Batcher,
+    schedule: LrSchedule,
+    /// Where the loop stands.
+    pub state: LoopState,
+    last_checkpoint: Option<PathBuf>,
+}
+
+impl<'a> Trainer<'a> {
+    /// Builds the network, the optimiser and the sampler of `cfg` over the training split.
+    pub fn new(cfg: &'a Config, ds: &'a Dataset, device: &Device) -> Result<Self> {
+        let depth = cfg.lsm.data_depth();
+        let on_bad = if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error };
+        let (segments, _) = segments(ds, Split::Train, depth, on_bad)?;
+        if cfg.train.batch_size > segments.len() {
+            return Err(TrainError::config(
+                "train.batch_size",
+                format!("{} is larger than the {} training segments", cfg.train.batch_size, segments.len()),
+            ));
+        }
+        let pairs = segments.iter().map(|s| (s.seq, s.t));
+        let sampler = if cfg.gsm.enabled {
+            Sampler::shuffled(pairs, cfg.train.batch_size, cfg.train.seed, ShortBatch::Drop)?
+        } else {
+            Sampler::sequential(pairs, cfg.train.batch_size, ShortBatch::Keep)?
+        };
+        let batcher = Batcher::new(cfg.batch_config(), depth)?;
+        let net = Network::new(cfg, ds.classes.len(), device)?;
+        let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
+        let adam = match cfg.train.optimizer {
+            OptimizerKind::Adam => AdamConfig::adam(cfg.train.lr),
+            OptimizerKind::Adamw => AdamConfig::adamw(cfg.train.lr),
+        };
+        let optim = Adam::new(groups.to_vec(), adam)?;
+        let total = cfg.train.epochs * sampler.batches_in_epoch() as u64;
+        let schedule = match cfg.train.schedule {
+            ScheduleKind::Constant => LrSchedule::Constant,
+            ScheduleKind::Poly => LrSchedule::poly(total),
+        };
+        Ok(Trainer {
+            cfg,
+            ds,
+            device: device.clone(),
+            net,
+            optim,
+            sampler,
+            segments,
+            batcher,
+            schedule,
+            state: LoopState::default(),
+            last_checkpoint: None,
+        })
+    }
+
+    /// Steps of the whole run.
+    pub fn total_steps(&self) -> u64 {
+        self.cfg.train.epochs * self.sampler.batches_in_epoch() as u64
+    }
+
+    /// Continues from the checkpoint at `path`.
+    pub fn restore(&mut self, path: &Path) -> Result<()> {
+        let loaded = checkpoint::load(path, &self.device)?;
+        checkpoint::restore_vars(path, self.net.vars.varmap(), &loaded.model)?;
+        self.optim.load_state(&loaded.optim).map_err(|e| TrainError::checkpoint(path, e.to_string()))?;
+        let batches = self.sampler.batches_in_epoch() as u64;
+        if loaded.state.batch >= batches && batches > 0 {
+            return Err(TrainError::checkpoint(path, format!("batch {} of an epoch of {batches}", loaded.state.batch)));
+        }
+        self.state = loaded.state;
+        self.last_checkpoint = Some(path.to_path_buf());
+        Ok(())
+    }
+
+    fn save(&mut self, dir: &RunDir) -> Result<()> {
+        let p = dir.checkpoint();
+        checkpoint::save(&p, self.net.vars.varmap(), &self.optim, &self.state, &self.cfg.to_toml())?;
+        self.last_checkpoint = Some(p);
+        Ok(())
+    }
+
+    /// Runs the remaining epochs, checkpointing and logging into `dir`.
+    pub fn run(&mut self, dir: &RunDir, observer: &mut dyn Observer) -> Result<()> {
+        let total = self.total_steps();
+        let batches = self.sampler.batches_in_epoch() as u64;
+        observer.train_start(self.state.step, total);
+        let mut recent: std::collections::VecDeque<(Instant, usize)> = Default::default();
+        while self.state.epoch < self.cfg.train.epochs {
+            let e = self.state.epoch;
+            let epoch_start = Instant::now();
+            let seconds_before = self.state.seconds;
+            let order: Vec<Vec<usize>> = self.sampler.remaining(e, self.state.batch as usize)?;
+            let augment = seed_of(self.cfg.train.seed, Stream::Augment, e);
+            let mut lr = self.optim.lr();
+            let first = self.state.batch as usize;
+            for (k, idx) in order.iter().enumerate() {
+                let k = first + k;
+                let segs: Vec<_> = idx.iter().map(|&i| self.segments[i]).collect();
+                let batch = self.batcher.batch(self.ds, &segs, Some(augment), &self.device)?;
+                lr = self.schedule.lr_at(self.cfg.train.lr, self.state.step);
+                self.optim.set_lr(lr);
+                let loss = self.net.train_loss(&batch.frames, &batch.labels, self.state.step)?;
+                let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+                if !value.is_finite() {
+                    return Err(TrainError::NonFiniteLoss {
+                        step: self.state.step,
+                        epoch: e,
+                        loss: value,
+                        checkpoint: self.last_checkpoint.clone(),
+                    });
+                }
+                let grads = loss.backward()?;
+                self.optim.step(&grads)?;
+                self.state.step += 1;
+                self.state.batch = k as u64 + 1;
+                self.state.loss_sum += value;
+                self.state.seconds = seconds_before + epoch_start.elapsed().as_secs_f64();
+                let now = Instant::now();
+                recent.push_back((now, segs.len()));
+                if recent.len() > 20 {
+                    recent.pop_front();
+                }
+                let images_per_s = match (recent.front(), recent.len()) {
+                    (Some((t0, _)), n) if n > 1 => {
+                        let imgs: usize = recent.iter().skip(1).map(|r| r.1).sum();
+                        imgs as f64 / now.duration_since(*t0).as_secs_f64().max(1e-9)
+                    }
+                    _ => 0.0,
+                };
+                observer.step(&StepReport {
+                    epoch: e,
+                    batch: self.state.batch,
+                    batches,
+                    step: self.state.step,
+                    total_steps: total,
+                    loss: value,
+                    lr,
+                    images_per_s,
+                });
+                let every = self.cfg.train.checkpoint_every;
+                if every > 0 && self.state.step % every == 0 && self.state.batch < batches {
+                    self.save(dir)?;
+                }
+            }
+            // The epoch is complete: validate, log, checkpoint.
+            let mut log = EpochLog {
+                epoch: e + 1,
+                step: self.state.step,
+                train_loss: self.state.loss_sum / batches.max(1) as f64,
+                lr,
+                seconds: 0.0,
+                val_miou: None,
+                val_mpre: None,
+                val_mrec: None,
+                val_mf1: None,
+                reg: self.net.reg_scalars()?,
+            };
+            let every = self.cfg.eval.every;
+            let last = e + 1 == self.cfg.train.epochs;
+            if every > 0 && ((e + 1) % every == 0 || last) && self.ds.split(Split::Val).next().is_some() {
+                let ev =
+                    evaluate(&self.net, self.ds, self.cfg, Split::Val, EvalLabels::LabelFree, &self.device, observer)?;
+                let r = ev.overall.report(self.cfg.eval.absent);
+                (log.val_miou, log.val_mpre, log.val_mrec, log.val_mf1) =
+                    (Some(r.miou), Some(r.mpre), Some(r.mrec), Some(r.mf1));
+            }
+            log.seconds = seconds_before + epoch_start.elapsed().as_secs_f64();
+            append_log(dir, &log)?;
+            observer.epoch(&log);
+            self.state = LoopState { epoch: e + 1, batch: 0, step: self.state.step, loss_sum: 0.0, seconds: 0.0 };
+            self.save(dir)?;
+        }
+        Ok(())
+    }
+}
+
+fn append_log(dir: &RunDir, log: &EpochLog) -> Result<()> {
+    let p = dir.metrics();
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&p).map_err(|e| TrainError::io(&p, e))?;
+    let line = serde_json::to_string(log).expect("logs serialise") + "\n";
+    f.write_all(line.as_bytes()).and_then(|_| f.sync_all()).map_err(|e| TrainError::io(&p, e))
+}

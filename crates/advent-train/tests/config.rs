@@ -1,0 +1,106 @@
+//! The config layers and their errors: presets, files merged over them, `--set`, and the
+//! values serde cannot check, each rejected with its key named.
+
+use advent_train::config::{Config, Preset, RegKind};
+use advent_train::TrainError;
+
+fn sets(s: &[&str]) -> Vec<String> {
+    s.iter().map(|x| x.to_string()).collect()
+}
+
+/// `Config::load` of the quick preset with `overrides` fails, and the message names `key`.
+fn check_rejected(overrides: &[&str], key: &str) {
+    match Config::load(Some(Preset::Quick), None, &sets(overrides)) {
+        Ok(_) => panic!("{overrides:?} was accepted"),
+        Err(e) => assert!(e.to_string().contains(key), "{overrides:?}: `{e}` does not name `{key}`"),
+    }
+}
+
+#[test]
+fn impossible_values_name_their_key() {
+    check_rejected(&["lsm.depth=0"], "lsm.depth");
+    check_rejected(&["data.size=[100, 256]"], "data.size");
+    check_rejected(&["data.size=[128, 0]"], "data.size");
+    check_rejected(&["model.width=0"], "model.width");
+    check_rejected(&["model.width=-1.5"], "model.width");
+    check_rejected(&["train.epochs=0"], "train.epochs");
+    check_rejected(&["train.batch_size=1"], "train.batch_size");
+    check_rejected(&["train.lr=-1"], "train.lr");
+    check_rejected(&["reg.kind=urs", "reg.layers=0"], "reg.layers");
+    check_rejected(&["reg.kind=vrs", "reg.tau=0"], "reg.tau");
+    check_rejected(&["eval.batch_size=0"], "eval.batch_size");
+    check_rejected(&["data.synth.sequences=2"], "data.synth.sequences");
+}
+
+#[test]
+fn unknown_keys_and_wrong_types_name_the_key() {
+    check_rejected(&["lsm.dept=3"], "lsm.dept");
+    check_rejected(&["nosuch.key=1"], "nosuch");
+    check_rejected(&["lsm=3"], "lsm");
+    check_rejected(&["lsm.depth=three"], "depth");
+    check_rejected(&["lsm.policy=xy"], "policy");
+    check_rejected(&["reg.kind=\"sometimes\""], "kind");
+    check_rejected(&["no equals sign"], "key=value");
+}
+
+#[test]
+fn a_file_with_an_unknown_key_names_the_key_and_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("exp.toml");
+    std::fs::write(&p, "[lsm]\ndepth = 2\n\n[train]\nepohcs = 3\n").unwrap();
+    let e = Config::load(None, Some(&p), &[]).unwrap_err().to_string();
+    assert!(e.contains("exp.toml") && e.contains("epohcs"), "{e}");
+    std::fs::write(&p, "[lsm]\ndepth = \"two\"\n").unwrap();
+    let e = Config::load(None, Some(&p), &[]).unwrap_err().to_string();
+    assert!(e.contains("exp.toml") && e.contains("depth"), "{e}");
+}
+
+#[test]
+fn layers_apply_in_order_preset_file_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("exp.toml");
+    std::fs::write(&p, "[lsm]\ndepth = 2\npolicy = \"fi\"\n\n[train]\nepochs = 7\n").unwrap();
+    let c = Config::load(Some(Preset::Smoke), Some(&p), &sets(&["train.epochs=9", "data.size=[32, 64]"])).unwrap();
+    assert_eq!(c.lsm.depth, 2);
+    assert_eq!(c.lsm.policy, advent_lsm::Policy::Fi);
+    assert_eq!(c.train.epochs, 9, "--set wins over the file");
+    assert_eq!(c.data.size, [32, 64]);
+    assert_eq!(c.model.width, Preset::Smoke.config().model.width, "the preset shows through");
+    // Bare strings and quoted strings both work.
+    let c = Config::load(None, None, &sets(&["reg.kind=vrs", "lsm.derivative=\"backward-difference\""])).unwrap();
+    assert_eq!(c.reg.kind, RegKind::Vrs);
+    assert_eq!(c.lsm.derivative, advent_lsm::Derivative::BackwardDifference);
+}
+
+#[test]
+fn every_preset_validates_and_round_trips_through_toml() {
+    for p in Preset::ALL {
+        let c = p.config();
+        c.validate().unwrap_or_else(|e| panic!("preset {}: {e}", p.name()));
+        let back: Config = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(back, c, "preset {}", p.name());
+        assert_eq!(p.name().parse::<Preset>().unwrap(), p);
+    }
+    assert!(matches!("huge".parse::<Preset>(), Err(TrainError::Config { .. })));
+    // The paper's optimiser (SPEC §4).
+    let paper = Preset::Paper.config();
+    assert_eq!((paper.train.batch_size, paper.train.lr, paper.train.weight_decay), (8, 3e-4, 1e-4));
+    assert_eq!((paper.model.width, paper.reg.kind, paper.reg.layers), (1.0, RegKind::Urs, 5));
+}
+
+#[test]
+fn resume_compares_only_keys_that_change_the_computation() {
+    let base = Preset::Smoke.config();
+    let mut other = base.clone();
+    other.train.checkpoint_every = 999;
+    other.eval.every = 3;
+    assert_eq!(other.computation_diff(&base), None);
+    other.train.epochs += 5;
+    assert_eq!(other.computation_diff(&base), None, "more epochs at a constant rate continue the run");
+    other.train.schedule = advent_train::config::ScheduleKind::Poly;
+    assert_eq!(other.computation_diff(&base).map(|d| d.0).as_deref(), Some("train.epochs"));
+    let mut other = base.clone();
+    other.lsm.depth = 1;
+    let (key, requested, saved) = other.computation_diff(&base).unwrap();
+    assert_eq!((key.as_str(), requested.as_str(), saved.as_str()), ("lsm.depth", "1", "3"));
+}

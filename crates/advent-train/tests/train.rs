@@ -1,0 +1,193 @@
+//! The engine end to end on a tiny weather world (6 sequences × 7 frames of 32×64, a
+//! width-0.125 model): a run folder with its files, kill-and-resume ending with the same
+//! weights as an uninterrupted run, a refused resume, a non-finite loss that stops the run,
+//! and label-free evaluation that the ground truth cannot change.
+
+use std::collections::HashMap;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use advent_train::checkpoint;
+use advent_train::config::{Config, Preset};
+use advent_train::{EvalLabels, Observer, Quiet, RunDir, StepReport, TrainError};
+use candle_core::{Device, Tensor};
+
+/// The weather world every test shares, generated once.
+fn world() -> &'static Path {
+    static WORLD: OnceLock<tempfile::TempDir> = OnceLock::new();
+    WORLD
+        .get_or_init(|| {
+            let dir = tempfile::tempdir().unwrap();
+            let cfg = base(&dir.path().join("ww"), &[]);
+            advent_train::data::open(&cfg, &mut Quiet).unwrap();
+            dir
+        })
+        .path()
+}
+
+fn base(root: &Path, sets: &[&str]) -> Config {
+    let mut all: Vec<String> = vec![
+        format!("data.root={:?}", root.display().to_string()),
+        "data.size=[32, 64]".into(),
+        "data.synth.sequences=6".into(),
+        "data.synth.frames=7".into(),
+        "model.width=0.125".into(),
+        "lsm.depth=2".into(),
+        "train.epochs=2".into(),
+        "train.batch_size=2".into(),
+        "train.checkpoint_every=2".into(),
+        "train.device=cpu".into(),
+        "eval.batch_size=4".into(),
+    ];
+    all.extend(sets.iter().map(|s| s.to_string()));
+    Config::load(Some(Preset::Smoke), None, &all).unwrap()
+}
+
+fn config(sets: &[&str]) -> Config {
+    base(&world().join("ww"), sets)
+}
+
+fn weights(run: &Path) -> HashMap<String, Vec<f32>> {
+    let l = checkpoint::load(&RunDir::new(run).checkpoint(), &Device::Cpu).unwrap();
+    l.model
+        .into_iter()
+        .map(|(k, t)| (k, t.flatten_all().unwrap().to_dtype(candle_core::DType::F32).unwrap().to_vec1().unwrap()))
+        .collect()
+}
+
+fn max_diff(a: &HashMap<String, Vec<f32>>, b: &HashMap<String, Vec<f32>>) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().map(|(k, va)| va.iter().zip(&b[k]).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)).fold(0f32, f32::max)
+}
+
+/// Panics (a stand-in for a kill) when step `at` has run, before anything else happens.
+struct KillAt(u64);
+
+impl Observer for KillAt {
+    fn step(&mut self, r: &StepReport) {
+        if r.step == self.0 {
+            panic!("killed at step {}", r.step);
+        }
+    }
+}
+
+fn runs() -> PathBuf {
+    let p = world().join("runs");
+    std::fs::create_dir_all(&p).unwrap();
+    p
+}
+
+#[test]
+fn a_run_fills_its_folder_and_resumes_to_the_same_weights() {
+    let cfg = config(&["reg.kind=urs", "reg.layers=2", "reg.anchors_per_class=8"]);
+    let full = runs().join("full");
+    let out = advent_train::train(&cfg, &full, false, &mut Quiet).unwrap();
+
+    let dir = RunDir::new(&full);
+    assert_eq!(Config::from_file(&dir.config()).unwrap(), cfg, "the saved config is the merged one");
+    assert_eq!(out.epochs.len(), 2);
+    for (i, log) in out.epochs.iter().enumerate() {
+        assert_eq!(log.epoch, i as u64 + 1);
+        assert!(log.train_loss.is_finite() && log.train_loss > 0.0);
+        assert!(log.val_miou.is_some(), "validated every epoch");
+        assert_eq!(log.reg.len(), 2, "α, γ, η of both layers are logged");
+    }
+    assert_ne!(out.epochs[1].reg, vec![[1.0, 1.0, 0.1]; 2], "the scalars are trained");
+    assert_eq!(out.evals.len(), 2, "URs are evaluated label-free and oracle");
+    assert_eq!((out.evals[0].labels.as_str(), out.evals[1].labels.as_str()), ("label-free", "oracle"));
+    assert!(dir.eval(advent_data::Split::Test, EvalLabels::LabelFree).is_file());
+    assert!(dir.eval(advent_data::Split::Test, EvalLabels::Oracle).is_file());
+    assert!(!out.evals[0].by_weather.is_empty(), "a row per weather condition");
+
+    // Kill at steps 3 (between checkpoints) and 5 (in the second epoch), resume each time.
+    let killed = runs().join("killed");
+    for at in [3, 5] {
+        let resume = killed.exists();
+        let r = catch_unwind(AssertUnwindSafe(|| advent_train::train(&cfg, &killed, resume, &mut KillAt(at))));
+        assert!(r.is_err(), "the run was killed at step {at}");
+    }
+    let resumed = advent_train::train(&cfg, &killed, true, &mut Quiet).unwrap();
+    let d = max_diff(&weights(&full), &weights(&killed));
+    assert!(d <= 1e-6, "resumed weights differ from the uninterrupted run's by {d}");
+    assert_eq!(resumed.epochs.len(), 2, "no epoch logged twice");
+    assert_eq!(resumed.epochs[1].step, out.epochs[1].step);
+    assert!((resumed.epochs[1].train_loss - out.epochs[1].train_loss).abs() < 1e-9);
+}
+
+#[test]
+fn two_runs_of_one_seed_are_identical() {
+    let cfg = config(&["train.epochs=1"]);
+    advent_train::train(&cfg, &runs().join("twin-a"), false, &mut Quiet).unwrap();
+    advent_train::train(&cfg, &runs().join("twin-b"), false, &mut Quiet).unwrap();
+    let (a, b) = (weights(&runs().join("twin-a")), weights(&runs().join("twin-b")));
+    assert_eq!(max_diff(&a, &b), 0.0, "same seed, same machine, same threads: the same weights");
+}
+
+#[test]
+fn resume_refuses_a_changed_config_and_a_fresh_run_refuses_a_used_folder() {
+    let cfg = config(&["train.epochs=1"]);
+    let run = runs().join("refuse");
+    advent_train::train(&cfg, &run, false, &mut Quiet).unwrap();
+    let e = advent_train::train(&cfg, &run, false, &mut Quiet).unwrap_err().to_string();
+    assert!(e.contains("--resume"), "{e}");
+    let changed = config(&["train.epochs=1", "lsm.depth=1"]);
+    match advent_train::train(&changed, &run, true, &mut Quiet) {
+        Err(TrainError::ResumeMismatch { key, .. }) => assert_eq!(key, "lsm.depth"),
+        other => panic!("expected a resume mismatch, got {other:?}"),
+    }
+    // A corrupt checkpoint is an error naming it.
+    std::fs::write(RunDir::new(&run).checkpoint(), b"not a checkpoint").unwrap();
+    let e = advent_train::train(&cfg, &run, true, &mut Quiet).unwrap_err().to_string();
+    assert!(e.contains("checkpoint.safetensors"), "{e}");
+    let e = advent_train::train(&cfg, &runs().join("no-such-run"), true, &mut Quiet).unwrap_err().to_string();
+    assert!(e.contains("config.toml"), "{e}");
+}
+
+#[test]
+fn a_batch_larger_than_the_data_is_refused_before_training() {
+    let cfg = config(&["train.batch_size=500"]);
+    let e = advent_train::train(&cfg, &runs().join("big-batch"), false, &mut Quiet).unwrap_err().to_string();
+    assert!(e.contains("train.batch_size"), "{e}");
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_run_naming_the_step_and_checkpoint() {
+    let cfg = config(&["train.lr=3e38", "train.epochs=3", "train.checkpoint_every=1"]);
+    match advent_train::train(&cfg, &runs().join("nan"), false, &mut Quiet) {
+        Err(TrainError::NonFiniteLoss { step, checkpoint, .. }) => {
+            assert!(step >= 1, "step 0 starts from finite weights");
+            let msg = TrainError::NonFiniteLoss { step, epoch: 0, loss: f64::NAN, checkpoint: checkpoint.clone() }
+                .to_string();
+            assert!(msg.contains(&format!("step {step}")), "{msg}");
+            assert!(checkpoint.is_some_and(|c| c.is_file()), "the last good checkpoint exists");
+        }
+        other => panic!("expected a non-finite loss, got {other:?}"),
+    }
+}
+
+#[test]
+fn label_free_evaluation_ignores_the_ground_truth_and_oracle_reads_it() {
+    let cfg = config(&["reg.kind=urs", "reg.layers=2", "reg.eta=5"]);
+    let net = advent_train::Network::new(&cfg, 23, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let frames: Vec<Tensor> = (0..3)
+        .map(|i| {
+            advent_testkit::rand_tensor(&[2, 3, 32, 64], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
+        })
+        .collect();
+    let labels = |seed: u64| {
+        let v: Vec<u32> = (0..2 * 32 * 64).map(|i| ((i as u64 * 2654435761 + seed * 97) >> 7) as u32 % 23).collect();
+        Tensor::from_vec(v, (2, 32, 64), &dev).unwrap()
+    };
+    let (a, b) = (labels(1), labels(2));
+    let out = |mode, t: &Tensor| -> Vec<f32> {
+        net.eval_logits(&frames, mode, Some(t)).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    };
+    assert_eq!(
+        out(EvalLabels::LabelFree, &a),
+        out(EvalLabels::LabelFree, &b),
+        "label-free output moved with the labels"
+    );
+    assert_ne!(out(EvalLabels::Oracle, &a), out(EvalLabels::Oracle, &b), "oracle output must depend on the labels");
+}
