@@ -75,10 +75,11 @@ pub struct EvalArgs {
     /// Which split to score.
     #[arg(long, default_value = "test", value_parser = ["val", "test"])]
     split: String,
-    /// What the unfolded regularizers see: `label-free` (ŷ = argmax, the default) or
-    /// `oracle` (the ground truth; every number so made is marked "oracle").
-    #[arg(long, value_name = "MODE", default_value = "label-free", value_parser = ["label-free", "oracle"])]
-    ur_labels: String,
+    /// What the unfolded regularizers see: `label-free` (ŷ = argmax) or `oracle` (the ground
+    /// truth; every number so made is marked "oracle"). Default: the run's
+    /// `reg.eval_labels`, which is label-free unless its config says otherwise.
+    #[arg(long, value_name = "MODE", value_parser = ["label-free", "oracle"])]
+    ur_labels: Option<String>,
     /// Also write the evaluation as JSON here.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -205,6 +206,7 @@ impl Observer for Cli {
 
     fn epoch(&mut self, log: &EpochLog) {
         let val = match log.val_miou {
+            Some(Some(m)) if log.val_labels.as_deref() == Some("oracle") => format!(" val mIoU {m:.2} (ORACLE)"),
             Some(Some(m)) => format!(" val mIoU {m:.2}"),
             Some(None) => " val mIoU undefined".to_string(),
             None => String::new(),
@@ -274,8 +276,11 @@ pub fn train(args: &TrainArgs) -> Result<()> {
 /// Runs `advent-cli eval`.
 pub fn eval(args: &EvalArgs) -> Result<()> {
     let split = if args.split == "val" { Split::Val } else { Split::Test };
-    let labels: EvalLabels = args.ur_labels.parse().map_err(anyhow::Error::msg)?;
     let (cfg, net, device) = advent_train::predict::load_run(&args.run)?;
+    let labels: EvalLabels = match &args.ur_labels {
+        Some(l) => l.parse().map_err(anyhow::Error::msg)?,
+        None => cfg.reg.eval_labels,
+    };
     if labels == EvalLabels::Oracle && !net.has_unfolding() {
         eprintln!("note: this run has no unfolded regularizers; oracle and label-free are the same");
     }

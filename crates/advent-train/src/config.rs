@@ -255,7 +255,9 @@ pub struct RegSection {
     pub gamma: f64,
     /// Initial step size η of every unfolding layer (URs).
     pub eta: f64,
-    /// Labels the unfolding sees at evaluation: `"label-free"` (default) or `"oracle"`.
+    /// Labels the unfolding sees in the per-epoch validation and in `advent-cli eval` without
+    /// `--ur-labels`: `"label-free"` (default) or `"oracle"`. The final test evaluation of a
+    /// URs run is written both ways.
     pub eval_labels: EvalLabels,
 }
 

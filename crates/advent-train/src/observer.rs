@@ -17,9 +17,13 @@ pub struct EpochLog {
     pub lr: f64,
     /// Wall-clock seconds it took (training and validation).
     pub seconds: f64,
-    /// Validation mIoU in percent, when it was evaluated (`null` for an undefined mean).
+    /// Validation mIoU in percent, when it was evaluated (`null` for an undefined mean), with
+    /// the labels `reg.eval_labels` names (label-free unless the config says oracle).
     #[serde(rename = "val_mIoU", skip_serializing_if = "Option::is_none")]
     pub val_miou: Option<Option<f64>>,
+    /// What the unfolding saw in that validation: `"label-free"` or `"oracle"`.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub val_labels: Option<String>,
     /// Validation mPre.
     #[serde(rename = "val_mPre", skip_serializing_if = "Option::is_none")]
     pub val_mpre: Option<Option<f64>>,

@@ -334,6 +334,7 @@ impl<'a> Trainer<'a> {
                 lr,
                 seconds: 0.0,
                 val_miou: None,
+                val_labels: None,
                 val_mpre: None,
                 val_mrec: None,
                 val_mf1: None,
@@ -342,9 +343,17 @@ impl<'a> Trainer<'a> {
             let every = self.cfg.eval.every;
             let last = e + 1 == self.cfg.train.epochs;
             if every > 0 && ((e + 1) % every == 0 || last) && self.ds.split(Split::Val).next().is_some() {
-                let ev =
-                    evaluate(&self.net, self.ds, self.cfg, Split::Val, EvalLabels::LabelFree, &self.device, observer)?;
+                let ev = evaluate(
+                    &self.net,
+                    self.ds,
+                    self.cfg,
+                    Split::Val,
+                    self.cfg.reg.eval_labels,
+                    &self.device,
+                    observer,
+                )?;
                 let r = ev.overall.report(self.cfg.eval.absent);
+                log.val_labels = Some(self.cfg.reg.eval_labels.as_str().to_string());
                 (log.val_miou, log.val_mpre, log.val_mrec, log.val_mf1) =
                     (Some(r.miou), Some(r.mpre), Some(r.mrec), Some(r.mf1));
             }

@@ -104,3 +104,27 @@ fn resume_compares_only_keys_that_change_the_computation() {
     let (key, requested, saved) = other.computation_diff(&base).unwrap();
     assert_eq!((key.as_str(), requested.as_str(), saved.as_str()), ("lsm.depth", "1", "3"));
 }
+
+#[test]
+fn the_example_config_names_every_key_and_is_the_quick_preset() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/example.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let parsed: Config = toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(parsed, Preset::Quick.config(), "configs/example.toml is not the quick preset any more");
+    // Every key of the config appears in the file (no undocumented key).
+    fn keys(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+        for (k, v) in t {
+            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            match v {
+                toml::Value::Table(sub) => keys(&key, sub, out),
+                _ => out.push(key),
+            }
+        }
+    }
+    let (mut want, mut got) = (Vec::new(), Vec::new());
+    keys("", &toml::Table::try_from(Config::default()).unwrap(), &mut want);
+    keys("", &toml::from_str(&text).unwrap(), &mut got);
+    want.sort();
+    got.sort();
+    assert_eq!(got, want);
+}
