@@ -12,11 +12,6 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
-/// Large tensors are allocated and freed every step; mimalloc keeps and reuses them where
-/// glibc's malloc unmaps them and the kernel zeroes fresh pages each time.
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 mod metrics_cmd;
 mod progress;
 mod run_cmd;
