@@ -38,10 +38,10 @@
 use advent_nn::conv::ConvParams;
 use advent_nn::resize::resize_bilinear;
 use candle_core::{bail, Result, Tensor};
-use candle_nn::{BatchNorm, Dropout, ModuleT, VarBuilder};
+use candle_nn::{Dropout, ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::layers::{batch_norm, Conv2d, ConvBnRelu, SeparableConv2d, WeightInit};
+use crate::layers::{batch_norm, BatchNorm, Conv2d, ConvBnRelu, SeparableConv2d, WeightInit};
 use crate::resnet::{scale, Backbone, ResNet, ResNetConfig};
 use crate::ConfigError;
 

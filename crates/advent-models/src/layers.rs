@@ -1,14 +1,17 @@
 //! The few layers the models are built from: a dense conv (optional bias), a depthwise conv,
 //! BatchNorm, and the PyTorch weight initialisations the models use. The convs run on
 //! `advent_nn::conv` (gemm backward on CPU, no input gradient for the image); BatchNorm is
-//! candle's (`candle_nn::batch_norm`, which trains and updates its running statistics like
-//! PyTorch, `shared/design/CANDLE.md`). Parameter names are PyTorch's (`weight`, `bias`,
+//! `advent_nn::norm::BatchNorm2d` (PyTorch's training and running-statistics semantics, one
+//! fused pass on CPU where candle's takes about ten). Parameter names are PyTorch's (`weight`, `bias`,
 //! `running_mean`, `running_var`), so a state_dict loads by name. Nothing here knows which
 //! model it belongs to.
 
 use advent_nn::conv::{conv2d, depthwise_conv2d, ConvParams};
 use candle_core::{Result, Tensor};
-use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+
+/// The BatchNorm every block uses: advent-nn's (fused on CPU), PyTorch's semantics.
+pub type BatchNorm = advent_nn::norm::BatchNorm2d;
 
 /// How a conv weight is initialised (PyTorch's, per model part).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -101,8 +104,7 @@ impl DepthwiseConv2d {
 /// bias 0, running mean 0, running variance 1. (PyTorch's `num_batches_tracked` counter is
 /// not kept: with a fixed momentum it is never read.)
 pub(crate) fn batch_norm(c: usize, vb: VarBuilder) -> Result<BatchNorm> {
-    let cfg = BatchNormConfig { eps: 1e-5, remove_mean: true, affine: true, momentum: 0.1 };
-    candle_nn::batch_norm(c, cfg, vb)
+    advent_nn::norm::batch_norm2d(c, vb)
 }
 
 /// Conv → BatchNorm → ReLU, the unit smp's decoder repeats (`Sequential(conv, bn, relu)`,

@@ -15,10 +15,10 @@
 
 use advent_nn::conv::ConvParams;
 use candle_core::{Result, Tensor};
-use candle_nn::{BatchNorm, ModuleT, VarBuilder};
+use candle_nn::{ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::layers::{batch_norm, Conv2d, WeightInit};
+use crate::layers::{batch_norm, BatchNorm, Conv2d, WeightInit};
 use crate::ConfigError;
 
 /// Which ResNet.

@@ -23,6 +23,16 @@ fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     }
 }
 
+/// [`slice`] for the other modules' kernels.
+pub(crate) fn slice_of<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    slice(s, l)
+}
+
+/// [`dims4`] for the other modules' kernels.
+pub(crate) fn dims4_of(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
+    dims4(l, op)
+}
+
 fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
     match *l.dims() {
         [b, c, h, w] => Ok((b, c, h, w)),

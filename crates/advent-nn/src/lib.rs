@@ -13,6 +13,7 @@ pub mod conv;
 mod cpu;
 pub mod dropout;
 pub mod loss;
+pub mod norm;
 pub mod optim;
 pub mod pool;
 pub mod resize;

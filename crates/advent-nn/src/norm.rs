@@ -1,0 +1,376 @@
+//! `nn.BatchNorm2d` with PyTorch's semantics (eps 1e-5, momentum 0.1, affine; batch
+//! statistics in training with the biased variance, running statistics updated with the
+//! unbiased one; running statistics in evaluation), as one fused pass forward and two
+//! backward on CPU.
+//!
+//! Why: candle's `BatchNorm::forward_train` transposes and copies the input, then takes a
+//! mean, a subtraction, a square, a second mean, a division, a multiplication and an addition,
+//! each a full pass over the activations with its own broadcast and its own backward; in a
+//! DeepLabv3+ training step that is a large share of the time spent outside gemm. Here the
+//! per-channel statistics are one reduction ([`ChannelStats`]), the normalisation one
+//! custom op whose backward is the closed form
+//! `dx = w·σ⁻¹·(g − mean(g) − x̂·mean(g·x̂))` (training) or `w·σ⁻¹·g` (evaluation), with
+//! `dw = Σ g·x̂` and `db = Σ g`. Other devices and dtypes run [`BatchNorm2d::forward_portable`],
+//! the same formula in candle ops. Reductions run per channel in a fixed order, so results
+//! do not depend on the thread count.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
+use candle_nn::{Init, ModuleT, VarBuilder};
+use rayon::prelude::*;
+
+use crate::cpu::{dims4_of, fast, slice_of};
+
+/// PyTorch's default `eps`.
+pub const EPS: f64 = 1e-5;
+/// PyTorch's default `momentum`.
+pub const MOMENTUM: f64 = 0.1;
+
+/// A BatchNorm over the channels of `(B, C, H, W)` maps, with variables `weight`, `bias`,
+/// `running_mean` and `running_var` (PyTorch's state_dict names).
+#[derive(Clone, Debug)]
+pub struct BatchNorm2d {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+    eps: f64,
+    momentum: f64,
+}
+
+/// `nn.BatchNorm2d(c)`: weight 1, bias 0, running mean 0 and variance 1 unless `vb` holds
+/// them.
+pub fn batch_norm2d(c: usize, vb: VarBuilder) -> Result<BatchNorm2d> {
+    let weight = vb.get_with_hints(c, "weight", Init::Const(1.0))?;
+    let bias = vb.get_with_hints(c, "bias", Init::Const(0.0))?;
+    // Variables of a VarMap come back as variable tensors, so these share their storage:
+    // the updates below are seen by the VarMap (and so saved in checkpoints).
+    let running_mean = Var::from_tensor(&vb.get_with_hints(c, "running_mean", Init::Const(0.0))?)?;
+    let running_var = Var::from_tensor(&vb.get_with_hints(c, "running_var", Init::Const(1.0))?)?;
+    Ok(BatchNorm2d { weight, bias, running_mean, running_var, eps: EPS, momentum: MOMENTUM })
+}
+
+impl BatchNorm2d {
+    /// A BatchNorm from its tensors (each `(C,)`, one dtype and device), PyTorch's eps and
+    /// momentum. The running statistics are updated in place when they are variables.
+    pub fn new(weight: Tensor, bias: Tensor, running_mean: Tensor, running_var: Tensor) -> Result<Self> {
+        let c = weight.dim(0)?;
+        for (name, t) in [("bias", &bias), ("running_mean", &running_mean), ("running_var", &running_var)] {
+            if t.dims() != [c] || t.dtype() != weight.dtype() {
+                bail!(
+                    "BatchNorm2d: {name} is {:?} {:?}, the weight {:?} {:?}",
+                    t.dims(),
+                    t.dtype(),
+                    weight.dims(),
+                    weight.dtype()
+                )
+            }
+        }
+        let (running_mean, running_var) = (Var::from_tensor(&running_mean)?, Var::from_tensor(&running_var)?);
+        Ok(BatchNorm2d { weight, bias, running_mean, running_var, eps: EPS, momentum: MOMENTUM })
+    }
+
+    /// The running mean.
+    pub fn running_mean(&self) -> &Tensor {
+        self.running_mean.as_tensor()
+    }
+
+    /// The running variance.
+    pub fn running_var(&self) -> &Tensor {
+        self.running_var.as_tensor()
+    }
+
+    fn check(&self, x: &Tensor) -> Result<(usize, usize, usize, usize)> {
+        let (b, c, h, w) = x.dims4()?;
+        if c != self.weight.dim(0)? {
+            bail!("BatchNorm2d over {} channels got an input {:?}", self.weight.dim(0)?, x.dims())
+        }
+        if x.dtype() != self.weight.dtype() {
+            bail!("BatchNorm2d: input {:?} but parameters {:?}", x.dtype(), self.weight.dtype())
+        }
+        Ok((b, c, h, w))
+    }
+
+    /// `(B, C, H, W)` → the same shape. `train` normalises with the batch statistics and
+    /// updates the running ones (at least two values per channel are needed then).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (b, _, h, w) = self.check(x)?;
+        if train && b * h * w < 2 {
+            bail!("BatchNorm2d in training needs more than one value per channel, got {:?}", x.dims())
+        }
+        if !fast(x) {
+            return self.forward_portable(x, train);
+        }
+        let x = x.contiguous()?;
+        let (mean, var) = if train {
+            let stats = x.detach().apply_op1_no_bwd(&ChannelStats)?.to_dtype(DType::F64)?.to_vec2::<f64>()?;
+            self.update_running(&stats[0], &stats[1], b * h * w)?;
+            (stats[0].clone(), stats[1].clone())
+        } else {
+            let m = self.running_mean.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            let v = self.running_var.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            (m, v)
+        };
+        let invstd = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
+        x.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, BnApply { mean, invstd, train })
+    }
+
+    /// The same computation in candle ops only (what non-CPU devices run).
+    pub fn forward_portable(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (b, c, h, w) = self.check(x)?;
+        let per_channel = |t: &Tensor| -> Result<Tensor> { t.sum_keepdim(0)?.sum_keepdim(2)?.sum_keepdim(3) };
+        let n = (b * h * w) as f64;
+        let (mean, var) = if train {
+            let mean = (per_channel(x)? / n)?;
+            let centred = x.broadcast_sub(&mean)?;
+            let var = (per_channel(&centred.sqr()?)? / n)?;
+            let (m, v) = (mean.detach().flatten_all()?, var.detach().flatten_all()?);
+            let m = m.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            let v = v.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+            self.update_running(&m, &v, b * h * w)?;
+            (mean, var)
+        } else {
+            (self.running_mean.as_tensor().reshape((1, c, 1, 1))?, self.running_var.as_tensor().reshape((1, c, 1, 1))?)
+        };
+        let xhat = x.broadcast_sub(&mean)?.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        xhat.broadcast_mul(&self.weight.reshape((1, c, 1, 1))?)?.broadcast_add(&self.bias.reshape((1, c, 1, 1))?)
+    }
+
+    /// `running ← (1 − m)·running + m·batch`, the variance unbiased (× n/(n−1)), as PyTorch.
+    fn update_running(&self, mean: &[f64], var: &[f64], n: usize) -> Result<()> {
+        let m = self.momentum;
+        let unbias = n as f64 / (n as f64 - 1.0);
+        let rm = self.running_mean.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let rv = self.running_var.as_tensor().to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let new_m: Vec<f64> = rm.iter().zip(mean).map(|(r, b)| (1.0 - m) * r + m * b).collect();
+        let new_v: Vec<f64> = rv.iter().zip(var).map(|(r, b)| (1.0 - m) * r + m * b * unbias).collect();
+        let dev = self.running_mean.device();
+        let dt = self.running_mean.dtype();
+        self.running_mean.set(&Tensor::from_vec(new_m, mean.len(), dev)?.to_dtype(dt)?)?;
+        self.running_var.set(&Tensor::from_vec(new_v, var.len(), dev)?.to_dtype(dt)?)
+    }
+}
+
+impl ModuleT for BatchNorm2d {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        BatchNorm2d::forward_t(self, x, train)
+    }
+}
+
+/// Per-channel mean and biased variance of `(B, C, H, W)`: a `(2, C)` tensor (f64
+/// accumulation, two passes per channel). No gradient.
+struct ChannelStats;
+
+impl CustomOp1 for ChannelStats {
+    fn name(&self) -> &'static str {
+        "advent-bn-stats"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: candle_core::WithDType>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+            let (b, c, h, w) = dims4_of(l, "batch_norm")?;
+            let x = slice_of::<T>(s, l)?;
+            let plane = h * w;
+            let n = (b * plane) as f64;
+            let stats: Vec<(f64, f64)> = (0..c)
+                .into_par_iter()
+                .map(|ch| {
+                    let planes = || (0..b).map(move |bi| &x[(bi * c + ch) * plane..(bi * c + ch + 1) * plane]);
+                    let mean = planes().map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>()).sum::<f64>() / n;
+                    let var =
+                        planes().map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>()).sum::<f64>() / n;
+                    (mean, var)
+                })
+                .collect();
+            let mut out: Vec<T> = stats.iter().map(|s| T::from_f64(s.0)).collect();
+            out.extend(stats.iter().map(|s| T::from_f64(s.1)));
+            Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
+        }
+        match s.dtype() {
+            DType::F32 => run::<f32>(s, l),
+            DType::F64 => run::<f64>(s, l),
+            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// `y = (x − mean)·invstd·w + b` per channel, with the closed-form backward.
+struct BnApply {
+    mean: Vec<f64>,
+    invstd: Vec<f64>,
+    train: bool,
+}
+
+impl CustomOp3 for BnApply {
+    fn name(&self) -> &'static str {
+        "advent-bn"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn run<T: candle_core::WithDType>(
+            op: &BnApply,
+            s1: &CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+            s3: &CpuStorage,
+            l3: &Layout,
+        ) -> Result<(CpuStorage, Shape)> {
+            let (_, c, h, w) = dims4_of(l1, "batch_norm")?;
+            let (x, wt, bs) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?, slice_of::<T>(s3, l3)?);
+            let plane = h * w;
+            let mut out = vec![T::zero(); x.len()];
+            out.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(i, (o, xp))| {
+                let ch = i % c;
+                let scale = op.invstd[ch] * wt[ch].to_f64();
+                let shift = bs[ch].to_f64() - op.mean[ch] * scale;
+                for (o, v) in o.iter_mut().zip(xp) {
+                    *o = T::from_f64(v.to_f64() * scale + shift);
+                }
+            });
+            Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+        }
+        match s1.dtype() {
+            DType::F32 => run::<f32>(self, s1, l1, s2, l2, s3, l3),
+            DType::F64 => run::<f64>(self, s1, l1, s2, l2, s3, l3),
+            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let c = self.mean.len();
+        // (2, C): Σ g and Σ g·x̂ per channel.
+        let sums = x.apply_op2_no_bwd(&grad, &BnSums { mean: self.mean.clone(), invstd: self.invstd.clone() })?;
+        let sums_host = sums.to_dtype(DType::F64)?.to_vec2::<f64>()?;
+        let db = sums.get(0)?;
+        let dw = sums.get(1)?;
+        let wv = w.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let (b, _, h, wd) = x.dims4()?;
+        let n = (b * h * wd) as f64;
+        // dx = k_c · (g − a_c − x̂·s_c), with k = w·σ⁻¹ and, in training, a = Σg/n, s = Σg·x̂/n.
+        let coef: Vec<[f64; 3]> = (0..c)
+            .map(|ch| {
+                let k = wv[ch] * self.invstd[ch];
+                if self.train {
+                    [k, sums_host[0][ch] / n, sums_host[1][ch] / n]
+                } else {
+                    [k, 0.0, 0.0]
+                }
+            })
+            .collect();
+        let dx =
+            x.apply_op2_no_bwd(&grad, &BnGradInput { mean: self.mean.clone(), invstd: self.invstd.clone(), coef })?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// `(Σ g, Σ g·x̂)` per channel of `x` and `g`: `(2, C)`.
+struct BnSums {
+    mean: Vec<f64>,
+    invstd: Vec<f64>,
+}
+
+impl CustomOp2 for BnSums {
+    fn name(&self) -> &'static str {
+        "advent-bn-sums"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: candle_core::WithDType>(
+            op: &BnSums,
+            s1: &CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+        ) -> Result<(CpuStorage, Shape)> {
+            let (b, c, h, w) = dims4_of(l1, "batch_norm backward")?;
+            let (x, g) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
+            let plane = h * w;
+            let sums: Vec<(f64, f64)> = (0..c)
+                .into_par_iter()
+                .map(|ch| {
+                    let (m, is) = (op.mean[ch], op.invstd[ch]);
+                    let (mut sg, mut sgx) = (0.0, 0.0);
+                    for bi in 0..b {
+                        let r = (bi * c + ch) * plane..(bi * c + ch + 1) * plane;
+                        for (xv, gv) in x[r.clone()].iter().zip(&g[r]) {
+                            let gv = gv.to_f64();
+                            sg += gv;
+                            sgx += gv * (xv.to_f64() - m) * is;
+                        }
+                    }
+                    (sg, sgx)
+                })
+                .collect();
+            let mut out: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
+            out.extend(sums.iter().map(|s| T::from_f64(s.1)));
+            Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
+        }
+        match s1.dtype() {
+            DType::F32 => run::<f32>(self, s1, l1, s2, l2),
+            DType::F64 => run::<f64>(self, s1, l1, s2, l2),
+            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// `dx = k·(g − a − x̂·s)` per channel, `coef[c] = [k, a, s]`.
+struct BnGradInput {
+    mean: Vec<f64>,
+    invstd: Vec<f64>,
+    coef: Vec<[f64; 3]>,
+}
+
+impl CustomOp2 for BnGradInput {
+    fn name(&self) -> &'static str {
+        "advent-bn-grad-input"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: candle_core::WithDType>(
+            op: &BnGradInput,
+            s1: &CpuStorage,
+            l1: &Layout,
+            s2: &CpuStorage,
+            l2: &Layout,
+        ) -> Result<(CpuStorage, Shape)> {
+            let (_, c, h, w) = dims4_of(l1, "batch_norm backward")?;
+            let (x, g) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
+            let plane = h * w;
+            let mut out = vec![T::zero(); x.len()];
+            out.par_chunks_mut(plane).zip(x.par_chunks(plane).zip(g.par_chunks(plane))).enumerate().for_each(
+                |(i, (o, (xp, gp)))| {
+                    let ch = i % c;
+                    let [k, a, s] = op.coef[ch];
+                    let (m, is) = (op.mean[ch], op.invstd[ch]);
+                    for ((o, xv), gv) in o.iter_mut().zip(xp).zip(gp) {
+                        let xhat = (xv.to_f64() - m) * is;
+                        *o = T::from_f64(k * (gv.to_f64() - a - xhat * s));
+                    }
+                },
+            );
+            Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+        }
+        match s1.dtype() {
+            DType::F32 => run::<f32>(self, s1, l1, s2, l2),
+            DType::F64 => run::<f64>(self, s1, l1, s2, l2),
+            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+}
