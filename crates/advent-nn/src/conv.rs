@@ -117,16 +117,6 @@ fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     }
 }
 
-macro_rules! float_dispatch {
-    ($dtype:expr, $name:expr, $f:ident :: <T> ( $($arg:expr),* )) => {
-        match $dtype {
-            DType::F32 => $f::<f32>($($arg),*),
-            DType::F64 => $f::<f64>($($arg),*),
-            d => bail!("{} CPU kernel: unsupported dtype {d:?}", $name),
-        }
-    };
-}
-
 /// Dense 2-D convolution, `x` (B, C, H, W) with `weight` (Cout, C, kh, kw) → (B, Cout, Ho, Wo),
 /// PyTorch's `F.conv2d(x, weight, None, stride, padding, dilation, groups=1)`. On CPU
 /// (f32/f64) its backward runs through gemm and leaves out the input gradient when `x`

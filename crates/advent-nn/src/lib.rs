@@ -9,6 +9,17 @@
 //! `tests/`. Dropout draws its mask on the host from a seed (`dropout`), so that training is
 //! reproducible. This crate knows nothing of models, data or the training loop.
 
+/// `match dtype { F32 => f::<f32>(..), F64 => f::<f64>(..), other => error }` for the CPU kernels.
+macro_rules! float_dispatch {
+    ($dtype:expr, $name:expr, $f:ident :: <T> ( $($arg:expr),* )) => {
+        match $dtype {
+            DType::F32 => $f::<f32>($($arg),*),
+            DType::F64 => $f::<f64>($($arg),*),
+            d => bail!("{} CPU kernel: unsupported dtype {d:?}", $name),
+        }
+    };
+}
+
 pub mod conv;
 mod cpu;
 pub mod dropout;

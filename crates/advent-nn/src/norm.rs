@@ -186,11 +186,7 @@ impl CustomOp1 for ChannelStats {
             out.extend(stats.iter().map(|s| T::from_f64(s.1)));
             Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
         }
-        match s.dtype() {
-            DType::F32 => run::<f32>(s, l),
-            DType::F64 => run::<f64>(s, l),
-            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "batch_norm", run::<T>(s, l))
     }
 }
 
@@ -238,11 +234,7 @@ impl CustomOp3 for BnApply {
             });
             Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
         }
-        match s1.dtype() {
-            DType::F32 => run::<f32>(self, s1, l1, s2, l2, s3, l3),
-            DType::F64 => run::<f64>(self, s1, l1, s2, l2, s3, l3),
-            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "batch_norm", run::<T>(self, s1, l1, s2, l2, s3, l3))
     }
 
     fn bwd(
@@ -322,11 +314,7 @@ impl CustomOp2 for BnSums {
             out.extend(sums.iter().map(|s| T::from_f64(s.1)));
             Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
         }
-        match s1.dtype() {
-            DType::F32 => run::<f32>(self, s1, l1, s2, l2),
-            DType::F64 => run::<f64>(self, s1, l1, s2, l2),
-            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "batch_norm", run::<T>(self, s1, l1, s2, l2))
     }
 }
 
@@ -367,10 +355,6 @@ impl CustomOp2 for BnGradInput {
             );
             Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
         }
-        match s1.dtype() {
-            DType::F32 => run::<f32>(self, s1, l1, s2, l2),
-            DType::F64 => run::<f64>(self, s1, l1, s2, l2),
-            d => bail!("batch_norm CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "batch_norm", run::<T>(self, s1, l1, s2, l2))
     }
 }
