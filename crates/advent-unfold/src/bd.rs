@@ -1,6 +1,7 @@
 //! The Bhattacharyya regularizer of SPEC §3.1 on the logits: the loss and the closed-form
-//! per-pixel gradient `G_BD`, both compositions of differentiable tensor ops. No host work,
-//! no sampling; ignored pixels (`target == ignore_index`) take no part.
+//! per-pixel gradient `G_BD`, both compositions of differentiable tensor ops, and the
+//! dispatch of `G_BD` to the fused CPU kernel of [`crate::fused`] where it applies. No
+//! sampling; ignored pixels (`target == ignore_index`) take no part.
 
 use candle_core::{Result, Tensor};
 
@@ -29,9 +30,10 @@ fn bd_parts(logits: &Tensor, target: &Tensor, ignore_index: u32, what: &str) -> 
     let p = h * w;
     let x = logits.reshape((b, c, p))?; // (B, C, P)
     let s = softmax_dim1(&x)?;
-    let t = target.reshape((b, 1, p))?; // (B, 1, P)
-    let mask = t.ne(ignore_index)?.to_dtype(dt)?; // (B, 1, P)
-                                                  // [y_p = c], (B, C, P); labels ≥ C that are not ignored count in N_b but in no class.
+    // The labels (B, 1, P), m_p (B, 1, P), then [y_p = c] (B, C, P); labels ≥ C that are not
+    // ignored count in N_b but in no class.
+    let t = target.reshape((b, 1, p))?;
+    let mask = t.ne(ignore_index)?.to_dtype(dt)?;
     let classes = Tensor::arange(0u32, c as u32, dev)?.reshape((1, c, 1))?;
     let onehot = t.broadcast_eq(&classes)?.to_dtype(dt)?;
     let n = mask.sum(2)?; // (B, 1)
@@ -63,12 +65,27 @@ pub fn bd_loss(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Result<Te
 ///
 /// It equals `B′ · N_b · ∂bd_loss/∂x` on every image with `N_b > 0` (`B′` the number of such
 /// images) and is 0 on ignored pixels and on images with no valid pixel. `BC` is floored at
-/// 1e-12 and `P_X(c)` at 1e-30 (reached only when `exp` underflows). Built from
-/// differentiable ops.
+/// 1e-12 and `P_X(c)` at 1e-30 (reached only when `exp` underflows). Differentiable with
+/// respect to `logits`: CPU tensors in f32 or f64 take the fused kernel
+/// [`bd_grad_fused`](crate::bd_grad_fused) with its analytic backward, every other device or
+/// dtype the composition of candle ops [`bd_grad_portable`].
 pub fn bd_grad(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Result<Tensor> {
+    if crate::fused::fast(logits) {
+        crate::fused::bd_grad_fused(logits, target, ignore_index)
+    } else {
+        bd_grad_portable(logits, target, ignore_index)
+    }
+}
+
+/// [`bd_grad`] as a composition of candle's differentiable ops, what non-CPU devices run:
+/// the same formula, floors and zeros, on any device, f32 or f64.
+pub fn bd_grad_portable(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Result<Tensor> {
     let parts = bd_parts(logits, target, ignore_index, "bd_grad")?;
-    let bc = parts.bc.maximum(BC_FLOOR)?.unsqueeze(1)?; // (B, 1)
-    let g = (parts.sqrt_py.broadcast_div(&(parts.sqrt_px.broadcast_mul(&bc)? * 2.0)?)?).neg()?; // (B, C)
+    // BC (B, 1). Then sqrt(P_Y) / sqrt(P_X) first, / (2 BC) second: the backward of a
+    // division squares its divisor, and (sqrt(P_X) · BC)² at the floors (1e-54) underflows
+    // in f32, turning 0 / 0 into NaN on an image without valid pixels.
+    let bc = parts.bc.maximum(BC_FLOOR)?.unsqueeze(1)?;
+    let g = ((&parts.sqrt_py / &parts.sqrt_px)?.broadcast_div(&(bc * 2.0)?)?).neg()?; // (B, C)
     let g = g.unsqueeze(2)?; // (B, C, 1)
     let sg = parts.s.broadcast_mul(&g)?.sum_keepdim(1)?; // (B, 1, P)
     let inner = g.broadcast_sub(&sg)?; // (B, C, P)

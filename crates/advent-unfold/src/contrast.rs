@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Result, Tensor};
 
-use crate::{check_inputs, softmax_dim1, DEN_FLOOR, NEG_BIG};
+use crate::{check_inputs, softmax_rows, DEN_FLOOR, NEG_BIG};
 
 /// Settings of the InfoNCE regularizer (SPEC §3.2).
 #[derive(Debug, Clone, PartialEq)]
@@ -157,7 +157,8 @@ struct ImageSet {
     n_valid: usize,
 }
 
-/// The per-image anchor sets (embeddings gathered from the softmax (B, C, P)) with at least one anchor.
+/// The per-image anchor sets with at least one anchor; the embeddings are the softmax of the
+/// logits gathered at the anchors (no full-size softmax).
 fn contrast_sets(logits: &Tensor, target: &Tensor, cfg: &ContrastConfig, what: &str) -> Result<Vec<(usize, ImageSet)>> {
     let (b, c, h, w) = check_inputs(logits, target, what)?;
     if cfg.tau <= 0.0 || !cfg.tau.is_finite() {
@@ -166,7 +167,7 @@ fn contrast_sets(logits: &Tensor, target: &Tensor, cfg: &ContrastConfig, what: &
     let dev = logits.device();
     let dt = logits.dtype();
     let p = h * w;
-    let emb = softmax_dim1(&logits.reshape((b, c, p))?)?; // (B, C, P)
+    let x = logits.reshape((b, c, p))?; // (B, C, P)
     let anchors = sample_anchors(target, cfg)?;
     let mut sets = Vec::new();
     for (img, a) in anchors.iter().enumerate() {
@@ -175,7 +176,8 @@ fn contrast_sets(logits: &Tensor, target: &Tensor, cfg: &ContrastConfig, what: &
             continue;
         }
         let idx = Tensor::from_vec(a.pixels.clone(), n, dev)?;
-        let e = emb.get(img)?.index_select(&idx, 1)?.t()?.contiguous()?; // (C, n) → (n, C)
+        // The raw logits at the anchors, then their softmax: (C, n) → (n, C).
+        let e = softmax_rows(&x.get(img)?.index_select(&idx, 1)?.t()?.contiguous()?)?;
         let lab = Tensor::from_vec(a.classes.clone(), n, dev)?;
         let ar = Tensor::arange(0u32, n as u32, dev)?;
         let not_self = ar.unsqueeze(1)?.broadcast_ne(&ar.unsqueeze(0)?)?; // (n, n)

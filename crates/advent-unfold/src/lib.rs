@@ -1,8 +1,10 @@
 //! The two unfolded regularizers of SPEC §3 written on the logits — the image-level
 //! Bhattacharyya distance (§3.1) and the inter-class InfoNCE (§3.2) — with their closed-form
-//! per-pixel gradients `G_BD` and `G_con`. Every formula is a composition of candle's
-//! differentiable tensor ops, so training can back-propagate *through* the gradients; the
-//! only host work is InfoNCE's anchor sampling, which is index selection from the labels.
+//! per-pixel gradients `G_BD` and `G_con`. Every formula is differentiable, so training can
+//! back-propagate *through* the gradients: a composition of candle's tensor ops on every
+//! device, and on CPU tensors in f32 or f64 fused kernels with analytic backwards for the
+//! hot parts (`G_BD`, [`fused`]; the InfoNCE attention of the unfolding) — the
+//! "portability rule", both paths tested against each other and finite differences.
 //!
 //! On top of them, [`Unfolding`] is the K-layer unfolding of §3.3 (paper Algorithm 1, eq. 4)
 //! with its learnable `(α_k, γ_k, η_k)`, and [`vrs_penalty`] the vanilla-regularizer
@@ -10,15 +12,18 @@
 //! alone, so it can be used on its own): it takes logits `(B, C, H, W)` (f32 or f64) and
 //! labels `(B, H, W)` (u32) and returns tensors.
 //!
-//! Modules: [`bd`] (§3.1), [`contrast`] (§3.2), [`unfold`] (§3.3 and VRs); everything public
-//! is re-exported here.
+//! Modules: [`bd`] (§3.1), [`fused`] (the fused CPU kernel of `G_BD` and its backward),
+//! [`contrast`] (§3.2), [`unfold`] (§3.3 and VRs); everything public is re-exported here.
 
 pub mod bd;
 pub mod contrast;
+pub mod fused;
+mod nce;
 pub mod unfold;
 
-pub use bd::{bd_grad, bd_loss};
+pub use bd::{bd_grad, bd_grad_portable, bd_loss};
 pub use contrast::{info_nce_grad, info_nce_loss, sample_anchors, ContrastConfig, ImageAnchors};
+pub use fused::bd_grad_fused;
 pub use unfold::{layer_seed, vrs_penalty, RegLabels, UnfoldConfig, Unfolding, VrsConfig};
 
 use candle_core::{DType, Result, Tensor};
@@ -44,6 +49,15 @@ pub(crate) fn softmax_dim1(x: &Tensor) -> Result<Tensor> {
     let e = x.broadcast_sub(&m)?.exp()?;
     let c = x.dim(1)?;
     &e / spread_c(&sum_c(&e)?, c)?
+}
+
+/// Softmax over the last dim of `t` (N, C), `exp(t − max) / Σ exp(t − max)` with the max
+/// detached: the embeddings of InfoNCE's anchors, gathered from the raw logits first so that
+/// no full-size softmax is needed.
+pub(crate) fn softmax_rows(t: &Tensor) -> Result<Tensor> {
+    let m = t.max_keepdim(1)?.detach();
+    let e = t.broadcast_sub(&m)?.exp()?;
+    e.broadcast_div(&e.sum_keepdim(1)?)
 }
 
 /// `Σ_c t[b, c, p]` of `t` (B, C, P) as a `(1, C) × (C, P)` matmul: (B, 1, P).

@@ -3,23 +3,33 @@
 //!
 //! `x⁽ᵏ⁾ = x⁽ᵏ⁻¹⁾ − η_k (α_k G_BD(x⁽ᵏ⁻¹⁾, ŷ) + γ_k G_con(x⁽ᵏ⁻¹⁾, ŷ))`, output `x⁽⁰⁾ + x⁽ᴷ⁾`.
 //! Each layer computes exactly the `G_BD` of [`crate::bd_grad`] and the `G_con` of
-//! [`crate::info_nce_grad`] (the tests hold it to them), but fused for speed: one softmax per
-//! layer shared by both, `P_Y` and the class buckets of the labels computed once per call,
-//! the anchors of the whole batch gathered with one `index_select`, the `U_a` softmaxes done
-//! per class block rather than on the full anchor-by-anchor matrix, and `G_con` scattered
-//! straight into the layer's output with one `index_add`.
+//! [`crate::info_nce_grad`] (the tests hold it to them), but fused for speed: `P_Y` and the
+//! class buckets of the labels computed once per call, the anchors of the whole batch
+//! gathered with one `index_select` of the raw logits (the softmax is taken at the anchors
+//! only), and `G_con` scattered straight into the layer's output with one `index_add`. On
+//! CPU tensors in f32 or f64 the step `x − ηα G_BD(x)` is one kernel of [`crate::fused`]
+//! with an analytic backward, and the InfoNCE attention goes through the kernel of
+//! `crate::nce` (gemm for the similarities, one host pass for both masked softmaxes, its
+//! own backward). Elsewhere ([`Unfolding::forward_portable`]) both are candle ops: one
+//! softmax per layer for `G_BD`, and the `U_a` softmaxes done per class block rather than on
+//! the full anchor-by-anchor matrix.
 //!
 //! Invariants: the labels ŷ (ground truth, or `argmax_C x⁽⁰⁾` in label-free mode) are fixed
 //! for the whole call; the anchors of layer k depend only on ŷ, the configuration and
 //! `(seed, k)` — never on the logits beyond ŷ. Everything from the logits and the learnable
-//! scalars to the output is differentiable tensor ops. This module reads no ground truth in
-//! [`RegLabels::Predicted`] mode, and knows nothing of models or training.
+//! scalars to the output is differentiable (tensor ops, or kernels with their own backward).
+//! This module reads no ground truth in [`RegLabels::Predicted`] mode, and knows nothing of
+//! models or training.
+
+use std::sync::Arc;
 
 use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
 use crate::contrast::{bucket_by_class, draw_anchors, splitmix64, ClassPixels, ImageAnchors};
-use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, spread_c, ContrastConfig};
+use crate::fused::{bd_step_with, fast, BdLabels};
+use crate::nce::{attend_diff, ImageRuns};
+use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, softmax_rows, spread_c, ContrastConfig};
 use crate::{BC_FLOOR, NEG_BIG, PX_FLOOR};
 
 /// Settings of the unfolding (SPEC §3.3): the number of layers and the initial values of
@@ -143,11 +153,24 @@ impl Unfolding {
     /// `seed` keys the anchor sampling: layer k draws with
     /// [`layer_seed`]`(cfg.contrast.seed, seed, k)`, so the same seed, labels and config give
     /// the same output, and a trainer passes a fresh seed per step.
+    ///
+    /// CPU logits in f32 or f64 compute `G_BD` with the fused kernel of
+    /// [`crate::bd_grad_fused`]; every other device with [`Unfolding::forward_portable`]'s
+    /// composition of candle ops. `G_con` is candle ops on both paths.
     pub fn forward(&self, logits: &Tensor, labels: RegLabels<'_>, seed: u64) -> Result<Tensor> {
-        let what = "Unfolding::forward";
+        self.run(logits, labels, seed, !fast(logits), "Unfolding::forward")
+    }
+
+    /// [`Unfolding::forward`] with `G_BD` as a composition of candle ops on every device
+    /// (what non-CPU devices run); the same values up to rounding. For tests and comparisons.
+    pub fn forward_portable(&self, logits: &Tensor, labels: RegLabels<'_>, seed: u64) -> Result<Tensor> {
+        self.run(logits, labels, seed, true, "Unfolding::forward_portable")
+    }
+
+    fn run(&self, logits: &Tensor, labels: RegLabels<'_>, seed: u64, portable: bool, what: &str) -> Result<Tensor> {
         let (b, c, h, w) = check_logits(logits, what)?;
         let dt = logits.dtype();
-        let prep = Prepared::new(logits, labels, &self.cfg.contrast, what)?;
+        let prep = Prepared::new(logits, labels, &self.cfg.contrast, portable, what)?;
         let x0 = logits.reshape((b, c, h * w))?; // (B, C, P)
         let mut x = x0.clone();
         for (k, [alpha, gamma, eta]) in self.params.iter().enumerate() {
@@ -191,18 +214,29 @@ impl Unfolding {
 
 /// What one call derives from its labels once and shares between its layers.
 struct Prepared {
-    /// `m_p` (B, 1, P) in the logits' dtype; `None` when no pixel is ignored.
-    mask: Option<Tensor>,
-    /// `max(N_b, 1)`, (B, 1, 1).
-    n_safe: Tensor,
-    /// `sqrt(P_Y^b(c))`, (B, C, 1); labels ≥ C count in `N_b` but in no class, as in §3.1.
-    sqrt_py: Tensor,
+    /// How the layers compute `G_BD`.
+    bd: BdPath,
     /// The valid pixels of each image by class, for the anchor sampling.
     buckets: Vec<ClassPixels>,
 }
 
+/// The label-derived inputs of `G_BD` for one of its two paths.
+enum BdPath {
+    /// The fused CPU kernel, with the labels on the host.
+    Fused(Arc<BdLabels>),
+    /// The composition of candle ops.
+    Portable {
+        /// `m_p` (B, 1, P) in the logits' dtype; `None` when no pixel is ignored.
+        mask: Option<Tensor>,
+        /// `max(N_b, 1)`, (B, 1, 1).
+        n_safe: Tensor,
+        /// `sqrt(P_Y^b(c))`, (B, C, 1); labels ≥ C count in `N_b` but in no class, as in §3.1.
+        sqrt_py: Tensor,
+    },
+}
+
 impl Prepared {
-    fn new(logits: &Tensor, labels: RegLabels<'_>, ccfg: &ContrastConfig, what: &str) -> Result<Self> {
+    fn new(logits: &Tensor, labels: RegLabels<'_>, ccfg: &ContrastConfig, portable: bool, what: &str) -> Result<Self> {
         let (b, c, h, w) = logits.dims4()?;
         let (p, dev, dt) = (h * w, logits.device(), logits.dtype());
         let (host, ignore, target) = match labels {
@@ -214,6 +248,10 @@ impl Prepared {
             RegLabels::Predicted => (logits.detach().argmax(1)?.flatten_all()?.to_vec1::<u32>()?, None, None),
         };
         let buckets = bucket_by_class(&host, b, p, ignore);
+        if !portable {
+            let bd = BdPath::Fused(Arc::new(BdLabels::new(&host, ignore, b, c, p)?));
+            return Ok(Self { bd, buckets });
+        }
         let mut n_safe = Vec::with_capacity(b);
         let mut sqrt_py = vec![0f64; b * c];
         let mut any_ignored = false;
@@ -231,12 +269,12 @@ impl Prepared {
             Some(t) if any_ignored => Some(t.ne(ccfg.ignore_index)?.to_dtype(dt)?.reshape((b, 1, p))?),
             _ => None,
         };
-        Ok(Self {
+        let bd = BdPath::Portable {
             mask,
             n_safe: Tensor::from_vec(n_safe, (b, 1, 1), dev)?.to_dtype(dt)?,
             sqrt_py: Tensor::from_vec(sqrt_py, (b, c, 1), dev)?.to_dtype(dt)?,
-            buckets,
-        })
+        };
+        Ok(Self { bd, buckets })
     }
 }
 
@@ -251,24 +289,33 @@ fn layer(
     seed: u64,
 ) -> Result<Tensor> {
     let (b, c, p) = x.dims3()?;
-    let s = softmax_dim1(x)?; // (B, C, P), shared by G_BD and G_con
-                              // G_BD = m ⊙ s ⊙ (g − Σ_c s g) = sm ⊙ (g − Σ_c sm g) with sm = m ⊙ s, m ∈ {0, 1}.
-    let sm = match &prep.mask {
-        Some(m) => s.broadcast_mul(m)?,
-        None => s.clone(),
+    let x_bd = match &prep.bd {
+        BdPath::Fused(labels) => bd_step_with(x, step_bd, labels)?,
+        BdPath::Portable { mask, n_safe, sqrt_py } => {
+            // s (B, C, P); G_BD = m ⊙ s ⊙ (g − Σ_c s g) = sm ⊙ (g − Σ_c sm g) with sm = m ⊙ s,
+            // m ∈ {0, 1}.
+            let s = softmax_dim1(x)?;
+            let sm = match mask {
+                Some(m) => s.broadcast_mul(m)?,
+                None => s,
+            };
+            let px = sm.sum_keepdim(2)?.broadcast_div(n_safe)?; // (B, C, 1)
+            let sqrt_px = px.maximum(PX_FLOOR)?.sqrt()?;
+            // BC (B, 1, 1); g divided in two steps so that no divisor squared in the backward
+            // underflows in f32.
+            let bc = (&sqrt_px * sqrt_py)?.sum_keepdim(1)?.maximum(BC_FLOOR)?;
+            let g = (sqrt_py / &sqrt_px)?.broadcast_div(&(bc * 2.0)?)?.neg()?; // (B, C, 1)
+            let g = g.broadcast_mul(step_bd)?; // η α g, (B, C, 1)
+            let sg = g.reshape((b, 1, c))?.matmul(&sm)?; // Σ_c sm g, (B, 1, P)
+            (x - (&sm * g.broadcast_sub(&spread_c(&sg, c)?)?)?)?
+        }
     };
-    let px = sm.sum_keepdim(2)?.broadcast_div(&prep.n_safe)?; // (B, C, 1)
-    let sqrt_px = px.maximum(PX_FLOOR)?.sqrt()?;
-    let bc = (&sqrt_px * &prep.sqrt_py)?.sum_keepdim(1)?.maximum(BC_FLOOR)?; // (B, 1, 1)
-    let g = prep.sqrt_py.broadcast_div(&(sqrt_px.broadcast_mul(&bc)? * 2.0)?)?.neg()?; // (B, C, 1)
-    let g = g.broadcast_mul(step_bd)?; // η α g, (B, C, 1)
-    let sg = g.reshape((b, 1, c))?.matmul(&sm)?; // Σ_c sm g, (B, 1, P)
-    let x_bd = (x - (&sm * g.broadcast_sub(&spread_c(&sg, c)?)?)?)?;
     let anchors = draw_anchors(&prep.buckets, ccfg.anchors_per_class, seed);
     match AnchorPlan::new(&anchors, b, c, p)? {
         None => Ok(x_bd),
         Some(plan) => {
-            let (idx, g_con) = plan.g_con(&s, ccfg.tau)?; // u32 (N·C,), (N, C)
+            let fused = matches!(prep.bd, BdPath::Fused(_));
+            let (idx, g_con) = plan.g_con(x, ccfg.tau, fused)?; // u32 (N·C,), (N, C)
             let src = g_con.broadcast_mul(&step_con.neg()?)?.flatten_all()?;
             x_bd.flatten_all()?.index_add(&idx, &src, 0)?.reshape((b, c, p))
         }
@@ -291,6 +338,8 @@ struct AnchorPlan {
     img: Padded,
     /// The class-group layout: (G, g_max) slots.
     grp: Padded,
+    /// The images' anchor rows and class groups, for the CPU kernel.
+    runs: Vec<ImageRuns>,
 }
 
 /// One padded layout of the anchors: `rows` rows of `width` slots.
@@ -360,8 +409,10 @@ impl AnchorPlan {
         let mut images = Vec::with_capacity(b);
         let mut groups = Vec::new();
         let mut start = 0;
+        let mut runs = Vec::with_capacity(b);
         for (img, a) in anchors.iter().enumerate() {
             let n_img = a.pixels.len();
+            let mut local = Vec::new();
             for &px in &a.pixels {
                 let base = img * c * p + px as usize;
                 idx.extend((0..c).map(|ch| (base + ch * p) as u32));
@@ -372,27 +423,37 @@ impl AnchorPlan {
                 let ok = if len > 1 && len < n_img { 1.0 } else { 0.0 };
                 valid.extend(std::iter::repeat_n(ok, len));
                 groups.push((start + i, len));
+                local.push((i, len));
                 i += len;
             }
+            let valid_img = valid[start..].iter().map(|&v| v > 0.0).collect();
+            runs.push(ImageRuns { start, n: n_img, groups: local, valid: valid_img });
             images.push((start, n_img));
             start += n_img;
         }
         if !valid.iter().any(|&v| v > 0.0) {
             return Ok(None);
         }
-        Ok(Some(Self { n, idx, valid, img: Padded::new(&images, n), grp: Padded::new(&groups, n) }))
+        Ok(Some(Self { n, idx, valid, img: Padded::new(&images, n), grp: Padded::new(&groups, n), runs }))
     }
 
     /// The flat indices of the anchors' logits and `G_con` at them, (N, C) in the same
-    /// anchor-major order, from the softmax `s` (B, C, P).
-    fn g_con(&self, s: &Tensor, tau: f64) -> Result<(Tensor, Tensor)> {
-        let (dev, dt) = (s.device(), s.dtype());
-        let c = s.dim(1)?;
+    /// anchor-major order, from the logits `x` (B, C, P): the softmax is taken only at the
+    /// anchors, after gathering their logits. `fused`: the attention through the CPU kernel
+    /// of [`crate::nce`] (CPU tensors in f32 or f64 only), else through candle ops.
+    fn g_con(&self, x: &Tensor, tau: f64, fused: bool) -> Result<(Tensor, Tensor)> {
+        let (dev, dt) = (x.device(), x.dtype());
+        let c = x.dim(1)?;
         let idx = Tensor::from_slice(&self.idx, self.idx.len(), dev)?;
-        let e = s.flatten_all()?.index_select(&idx, 0)?.reshape((self.n, c))?; // e_a, (N, C)
-        let hb = self.img.attend(&e, tau)?; // Σ_k w^B_k e_k
-        let ha = self.grp.attend(&e, tau)?; // Σ_u w^A_u e_u
-        let h = ((hb - ha)? / tau)?; // h_a, (N, C)
+        let e = softmax_rows(&x.flatten_all()?.index_select(&idx, 0)?.reshape((self.n, c))?)?; // e_a, (N, C)
+        let diff = if fused {
+            attend_diff(&e, &self.runs, tau)?
+        } else {
+            let hb = self.img.attend(&e, tau)?; // Σ_k w^B_k e_k
+            let ha = self.grp.attend(&e, tau)?; // Σ_u w^A_u e_u
+            (hb - ha)?
+        };
+        let h = (diff / tau)?; // h_a, (N, C)
         let eh = (&e * &h)?.sum_keepdim(1)?; // (N, 1)
         let valid = Tensor::from_slice(&self.valid, (self.n, 1), dev)?.to_dtype(dt)?;
         let g = (&e * h.broadcast_sub(&eh)?)?.broadcast_mul(&valid)?;

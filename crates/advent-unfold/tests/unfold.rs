@@ -254,6 +254,40 @@ fn large_logits_finite(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// `forward` (on the CPU: the fused `G_BD` kernel) against `forward_portable` (candle ops),
+/// outputs and the gradients of `Σ out · R` for the logits and the scalars, both label modes,
+/// f64 and f32; and finite differences through the portable path.
+fn portable_matches_forward(dev: &Device) -> Result<()> {
+    let t = target(dev)?;
+    let (vm, u) = build(&ucfg(3, 3, 0), dev)?;
+    for dt in [DType::F64, DType::F32] {
+        let tol = if dt == DType::F64 { 1e-10 } else { 1e-4 };
+        let x = Var::from_tensor(&logits(91, dev)?.to_dtype(dt)?)?;
+        let r = rand_tensor(&[B, C, H, W], 92, dev)?.to_dtype(dt)?;
+        for labels in [RegLabels::Truth(&t), RegLabels::Predicted] {
+            let a = u.forward(x.as_tensor(), labels, 3)?;
+            let b = u.forward_portable(x.as_tensor(), labels, 3)?;
+            assert_close(&to_vec(&a)?, &to_vec(&b)?, tol, &format!("{dt:?} {labels:?} output"));
+            let ga = (a * &r)?.sum_all()?.backward()?;
+            let gb = (b * &r)?.sum_all()?.backward()?;
+            let mut names = vec!["logits".to_string()];
+            let mut tensors = vec![x.as_tensor().clone()];
+            for k in 0..3 {
+                for n in ["alpha", "gamma", "eta"] {
+                    names.push(format!("unfold.{k}.{n}"));
+                    tensors.push(var(&vm, &format!("unfold.{k}.{n}")).as_tensor().clone());
+                }
+            }
+            for (name, v) in names.iter().zip(&tensors) {
+                let want = to_vec(gb.get(v).expect("portable gradient"))?;
+                assert_close(&to_vec(ga.get(v).expect("gradient"))?, &want, tol, &format!("{dt:?} {labels:?} {name}"));
+            }
+        }
+    }
+    check_grad(|x| u.forward_portable(x, RegLabels::Truth(&t), 2), &logits(93, dev)?, 1e-6)?;
+    Ok(())
+}
+
 /// Scalars: rank 0, named "{prefix}.{k}.{alpha,gamma,eta}", initialised from the config,
 /// reported by `scalars()` and `vars()`.
 fn parameters(dev: &Device) -> Result<()> {
@@ -311,6 +345,7 @@ device_tests!(
     seeding,
     vrs,
     large_logits_finite,
+    portable_matches_forward,
     parameters,
     errors,
 );
