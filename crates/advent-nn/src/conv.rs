@@ -131,8 +131,28 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
     if !fast(x, weight) {
         return conv2d_portable(x, weight, p);
     }
-    let y = x.detach().conv2d(&weight.detach(), p.padding, p.stride, p.dilation, 1)?;
+    let y = forward_gemm(&x.detach().contiguous()?, &weight.detach().contiguous()?, geom)?;
     x.apply_op2(weight, Conv2dGemm { geom, y: std::sync::Mutex::new(Some(y)) })
+}
+
+/// The forward on CPU: the whole batch's columns (B, C·kh·kw, Ho·Wo) by [`Im2Col`] in
+/// parallel (a 1×1 stride-1 unpadded conv reads the input as it is), then one batched gemm
+/// with the weight (Cout, C·kh·kw) broadcast over the batch, straight into NCHW. candle's own
+/// conv2d does the same product but builds its columns on one thread and then copies its
+/// (B, Ho·Wo, Cout) result into NCHW.
+fn forward_gemm(x: &Tensor, weight: &Tensor, g: Geom) -> Result<Tensor> {
+    let b = x.dim(0)?;
+    let cout = weight.dim(0)?;
+    let k = g.c * g.kh * g.kw;
+    let pointwise = g.kh == 1 && g.kw == 1 && g.p.stride == 1 && g.p.padding == 0;
+    let cols = if pointwise {
+        x.reshape((b, g.c, g.h * g.w))?
+    } else {
+        x.apply_op1_no_bwd(&Im2Col(g))?.reshape((b, k, g.ho * g.wo))?
+    };
+    let w = weight.reshape((1, cout, k))?.broadcast_as((b, cout, k))?;
+    // (B, Cout, Ho·Wo)
+    w.matmul(&cols)?.reshape((b, cout, g.ho, g.wo))
 }
 
 /// [`conv2d`] without the CPU backward (what non-CPU devices run): candle's conv2d where its
@@ -244,8 +264,8 @@ impl CustomOp2 for Conv2dGemm {
     }
 }
 
-/// One image (1, C, H, W) → its columns (C·kh·kw, Ho·Wo): row (c, i, j), column (oh, ow)
-/// holds the input cell tap (i, j) of output (oh, ow) reads, 0 on padding.
+/// Images (B, C, H, W) → their columns (B·C·kh·kw, Ho·Wo): row (b, c, i, j), column
+/// (oh, ow) holds the input cell tap (i, j) of output (oh, ow) of image b reads, 0 on padding.
 struct Im2Col(Geom);
 
 impl Im2Col {
@@ -253,10 +273,12 @@ impl Im2Col {
         let g = self.0;
         let x = slice::<T>(s, l)?;
         let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let mut out = vec![T::zero(); g.c * kk * howo];
+        let rows = x.len() / hw * kk;
+        let mut out = vec![T::zero(); rows * howo];
         out.par_chunks_mut(howo).enumerate().for_each(|(row, out)| {
-            let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
-            let plane = &x[c * hw..(c + 1) * hw];
+            // Row (b, c, i, j): plane b·C + c of the input.
+            let (plane, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
+            let plane = &x[plane * hw..(plane + 1) * hw];
             for oh in 0..g.ho {
                 let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
                 let line = &plane[sh * g.w..(sh + 1) * g.w];
@@ -267,7 +289,7 @@ impl Im2Col {
                 }
             }
         });
-        Ok((T::to_cpu_storage_owned(out), Shape::from((g.c * kk, howo))))
+        Ok((T::to_cpu_storage_owned(out), Shape::from((rows, howo))))
     }
 }
 

@@ -68,6 +68,9 @@ const CONV_CASES: &[([usize; 4], [usize; 4], Spd)] = &[
     ([1, 2, 8, 7], [2, 2, 3, 3], (1, 2, 2)),
     ([1, 2, 6, 9], [2, 2, 2, 3], (2, 0, 1)),
     ([1, 3, 5, 6], [4, 3, 1, 1], (1, 0, 1)),
+    // Pointwise over a batch (the forward reads the input as its own columns).
+    ([3, 3, 5, 6], [4, 3, 1, 1], (1, 0, 1)),
+    ([2, 3, 5, 6], [4, 3, 1, 1], (2, 0, 1)),
     // Dilation beyond the map (DeepLabv3+'s ASPP at rate 12 on a 4×6 stride-16 map): whole
     // kernel taps fall in the padding, on both axes.
     ([1, 2, 4, 6], [2, 2, 3, 3], (1, 12, 12)),
@@ -124,11 +127,12 @@ fn case_agrees_with_candle(dev: &Device) -> Result<()> {
         let g = (&y * r)?.sum_all()?.backward()?;
         Ok([to_vec(&y)?, to_vec(g.get(xv.as_tensor()).expect("dx"))?, to_vec(g.get(wv.as_tensor()).expect("dw"))?])
     };
-    for (s, p, d) in [(1, 1, 1), (2, 1, 1), (1, 2, 2)] {
-        let ours = grads(&|x, w| conv2d(x, w, params(s, p, d)), &w)?;
-        let theirs = grads(&|x, w| x.conv2d(w, p, s, d, 1), &w)?;
+    let w1 = f32(rand_tensor(&[5, 4, 1, 1], 5, dev)?)?;
+    for (w, (s, p, d)) in [(&w, (1, 1, 1)), (&w, (2, 1, 1)), (&w, (1, 2, 2)), (&w1, (1, 0, 1)), (&w1, (2, 0, 1))] {
+        let ours = grads(&|x, w| conv2d(x, w, params(s, p, d)), w)?;
+        let theirs = grads(&|x, w| x.conv2d(w, p, s, d, 1), w)?;
         for (a, b) in ours.iter().zip(&theirs) {
-            assert_close(a, b, 1e-4, &format!("conv s{s} p{p} d{d}"));
+            assert_close(a, b, 1e-4, &format!("conv {:?} s{s} p{p} d{d}", w.dims()));
         }
     }
     let wd = f32(rand_tensor(&[4, 1, 3, 3], 4, dev)?)?;
