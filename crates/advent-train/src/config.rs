@@ -377,8 +377,9 @@ pub enum Preset {
     /// A minute or two on two cores: a tiny world and a tiny model; checks that everything
     /// runs end to end, not that it learns much.
     Smoke,
-    /// The default: Advent (LSM-CE depth 3, GSM, URs with 2 layers) at width 0.25 on the
-    /// default weather world, about a quarter of an hour on two cores.
+    /// The default: Advent (LSM-CE depth 3, GSM, URs with 2 layers and 16 anchors a class)
+    /// at width 0.25 for 9 epochs on the default weather world, about a quarter of an hour on
+    /// two cores.
     Quick,
     /// The paper's setting: ResNet-18 at full width, 200 epochs, batch 8, Adam lr 3e-4,
     /// weight decay 1e-4, URs with 5 layers (a GPU job).
@@ -418,7 +419,10 @@ impl Preset {
                 c.model.width = 0.25;
                 c.reg.kind = RegKind::Urs;
                 c.reg.layers = 2;
-                c.train.epochs = 12;
+                // 16 anchors a class keep InfoNCE's anchor×anchor matrices small enough for a
+                // CPU (64, the paper preset's, costs about 0.5 s more a step here).
+                c.reg.anchors_per_class = 16;
+                c.train.epochs = 9;
                 c.train.lr = 1e-3;
             }
             Preset::Paper => {
