@@ -125,3 +125,64 @@ fn bench_reports_the_cost_of_a_config() {
         assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
     }
 }
+
+/// The model tensors of a run's checkpoint, by name.
+fn weights(run: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let ckpt = advent_train::checkpoint::load(&run.join("checkpoint.safetensors"), &candle_core::Device::Cpu).unwrap();
+    ckpt.model
+        .into_iter()
+        .map(|(k, t)| (k, t.to_dtype(candle_core::DType::F32).unwrap().flatten_all().unwrap().to_vec1().unwrap()))
+        .collect()
+}
+
+#[test]
+fn a_process_killed_mid_run_resumes_to_the_uninterrupted_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    // Two epochs of 4 steps each (6 sequences: 3 train × 4 segments of depth 2 = 12, batch 3),
+    // a checkpoint every step.
+    let mut base: Vec<&str> = vec!["train"];
+    base.extend_from_slice(TINY);
+    base.extend_from_slice(&[
+        "--set",
+        "train.batch_size=3",
+        "--set",
+        "train.checkpoint_every=1",
+        "--set",
+        "eval.every=0",
+    ]);
+    let mut full = base.clone();
+    full.extend_from_slice(&["--out", "runs/full"]);
+    let o = cli(cwd, &full);
+    assert!(o.status.success(), "{}", text(&o));
+
+    // The same run, SIGKILLed once its first checkpoint is on disk, then resumed.
+    let mut killed = base.clone();
+    killed.extend_from_slice(&["--out", "runs/killed"]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_advent-cli"))
+        .current_dir(cwd)
+        .args(&killed)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let ckpt = cwd.join("runs/killed/checkpoint.safetensors");
+    let start = std::time::Instant::now();
+    while !ckpt.is_file() && start.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL: no destructor, no flush
+    let status = child.wait().unwrap();
+    assert!(ckpt.is_file(), "no checkpoint was written before the kill");
+    let log = std::fs::read_to_string(cwd.join("runs/killed/metrics.jsonl")).unwrap_or_default();
+    assert!(!status.success() && log.lines().count() < 2, "the run finished before it could be killed");
+    let o = cli(cwd, &["train", "--out", "runs/killed", "--resume"]);
+    assert!(o.status.success() && text(&o).contains("resuming"), "{}", text(&o));
+
+    let (a, b) = (weights(&cwd.join("runs/full")), weights(&cwd.join("runs/killed")));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, va) in &a {
+        let d = va.iter().zip(&b[k]).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(d <= 1e-6, "{k} differs by {d} after kill and resume");
+    }
+}

@@ -209,6 +209,21 @@ impl<'a> Trainer<'a> {
         } else {
             Sampler::sequential(pairs, cfg.train.batch_size, ShortBatch::Keep)?
         };
+        // Sequential order keeps each sequence's short tail as its own batch (SPEC §2); a tail of
+        // one segment cannot be trained on (BatchNorm's batch statistics need two values).
+        if let Some(b) = sampler.epoch(0).iter().find(|b| b.len() < 2) {
+            let seg = segments[b[0]];
+            let seq = &ds.sequences[seg.seq];
+            let n = segments.iter().filter(|s| s.seq == seg.seq).count();
+            return Err(TrainError::config(
+                "train.batch_size",
+                format!(
+                    "with gsm.enabled = false, sequence `{}` ({n} segments) ends in a batch of one segment at \
+                     batch size {}, which BatchNorm cannot train on; choose a batch size that leaves no tail of 1",
+                    seq.name, cfg.train.batch_size
+                ),
+            ));
+        }
         let batcher = Batcher::new(cfg.batch_config(), depth)?;
         let net = Network::new(cfg, ds.classes.len(), device)?;
         let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;

@@ -149,6 +149,10 @@ fn a_batch_larger_than_the_data_is_refused_before_training() {
     let cfg = config(&["train.batch_size=500"]);
     let e = advent_train::train(&cfg, &runs().join("big-batch"), false, &mut Quiet).unwrap_err().to_string();
     assert!(e.contains("train.batch_size"), "{e}");
+    // GSM off with 5 segments a sequence and batch 2: each sequence would end in a batch of 1.
+    let cfg = config(&["gsm.enabled=false"]);
+    let e = advent_train::train(&cfg, &runs().join("tail-of-one"), false, &mut Quiet).unwrap_err().to_string();
+    assert!(e.contains("train.batch_size") && e.contains("batch of one"), "{e}");
 }
 
 #[test]
@@ -190,4 +194,46 @@ fn label_free_evaluation_ignores_the_ground_truth_and_oracle_reads_it() {
         "label-free output moved with the labels"
     );
     assert_ne!(out(EvalLabels::Oracle, &a), out(EvalLabels::Oracle, &b), "oracle output must depend on the labels");
+}
+
+#[test]
+fn vrs_trains_with_fixed_weights_and_logs_no_scalars() {
+    let cfg = config(&["reg.kind=vrs", "reg.anchors_per_class=8", "train.epochs=1"]);
+    let out = advent_train::train(&cfg, &runs().join("vrs"), false, &mut Quiet).unwrap();
+    assert!(out.epochs[0].train_loss.is_finite());
+    assert!(out.epochs[0].reg.is_empty(), "VRs have no learnable scalars");
+    assert_eq!(out.evals.len(), 1, "without an unfolding there is no oracle evaluation");
+    // The VRs loss is CE plus the regularizers: larger than plain CE from the same start.
+    let net = advent_train::Network::new(&cfg, 23, &Device::Cpu).unwrap();
+    let plain = advent_train::Network::new(&config(&["train.epochs=1"]), 23, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let frames: Vec<Tensor> = (0..3)
+        .map(|i| {
+            advent_testkit::rand_tensor(&[2, 3, 32, 64], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
+        })
+        .collect();
+    let labels =
+        Tensor::from_vec((0..2 * 32 * 64).map(|i| (i as u32 / 97) % 5).collect::<Vec<_>>(), (2, 32, 64), &dev).unwrap();
+    let l = |n: &advent_train::Network| n.train_loss(&frames, &labels, 0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(l(&net) > l(&plain), "VRs {} vs CE {}", l(&net), l(&plain));
+}
+
+#[test]
+fn fi_sequential_backward_difference_and_no_lsm_runs_train() {
+    for sets in [
+        &[
+            "lsm.policy=fi",
+            "lsm.derivative=backward-difference",
+            "gsm.enabled=false",
+            "train.batch_size=3",
+            "train.epochs=1",
+        ][..],
+        &["lsm.enabled=false", "train.schedule=poly", "train.optimizer=adamw", "data.fit=crop", "train.epochs=1"][..],
+    ] {
+        let cfg = config(sets);
+        let name = sets.join("_").replace(['=', '.'], "-");
+        let out = advent_train::train(&cfg, &runs().join(name), false, &mut Quiet).unwrap();
+        assert!(out.epochs[0].train_loss.is_finite(), "{sets:?}");
+        assert!(out.evals[0].overall.miou.is_some(), "{sets:?}");
+    }
 }
