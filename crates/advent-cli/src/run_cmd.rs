@@ -126,20 +126,13 @@ pub struct ConfigCmdArgs {
 struct Cli {
     terminal: bool,
     bar: Option<indicatif::ProgressBar>,
-    started: Instant,
     last_line: Instant,
     eval_bar: Option<indicatif::ProgressBar>,
 }
 
 impl Cli {
     fn new() -> Self {
-        Cli {
-            terminal: std::io::stderr().is_terminal(),
-            bar: None,
-            started: Instant::now(),
-            last_line: Instant::now(),
-            eval_bar: None,
-        }
+        Cli { terminal: std::io::stderr().is_terminal(), bar: None, last_line: Instant::now(), eval_bar: None }
     }
 
     fn println(&self, s: &str) {
@@ -170,7 +163,6 @@ impl Observer for Cli {
     }
 
     fn train_start(&mut self, step: u64, total: u64) {
-        self.started = Instant::now();
         if self.terminal {
             let b = bar(total, "steps");
             b.set_position(step);

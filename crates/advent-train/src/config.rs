@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Result, TrainError};
 
 /// The whole experiment.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Where the frames come from and how they become tensors.
@@ -53,17 +53,13 @@ pub enum DataKind {
 }
 
 impl DataKind {
-    fn layout(self) -> advent_data::Layout {
+    /// The layout the loader must detect at the root.
+    pub fn expected_layout(self) -> advent_data::Layout {
         match self {
             DataKind::WeatherWorld | DataKind::Carla => advent_data::Layout::Carla,
             DataKind::Apollo => advent_data::Layout::Apollo,
             DataKind::Cityscapes => advent_data::Layout::Cityscapes,
         }
-    }
-
-    /// The layout the loader must detect at the root.
-    pub fn expected_layout(self) -> advent_data::Layout {
-        self.layout()
     }
 }
 
@@ -565,7 +561,7 @@ impl Config {
         let epochs_free =
             self.train.schedule == ScheduleKind::Constant && saved.train.schedule == ScheduleKind::Constant;
         keys.into_iter()
-            .filter(|k| !NON_COMPUTATION_KEYS.contains(&k.as_str()) && !(epochs_free && k == "train.epochs"))
+            .filter(|k| !(NON_COMPUTATION_KEYS.contains(&k.as_str()) || epochs_free && k == "train.epochs"))
             .find_map(|k| {
                 let (x, y) = (a.get(&k), b.get(&k));
                 (x != y).then(|| (k.clone(), show(x), show(y)))
@@ -599,20 +595,6 @@ impl Config {
             fit: self.data.fit,
             hflip: self.data.hflip,
             ..Default::default()
-        }
-    }
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Config {
-            data: DataConfig::default(),
-            model: ModelConfig::default(),
-            lsm: LsmSection::default(),
-            gsm: GsmSection::default(),
-            reg: RegSection::default(),
-            train: TrainSection::default(),
-            eval: EvalSection::default(),
         }
     }
 }
