@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use advent_nn::{loss, pool, resize};
+use advent_nn::{loss, norm, pool, resize};
 use candle_core::{DType, Device, Result, Tensor, Var};
 
 fn time(label: &str, reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<()> {
@@ -56,6 +56,18 @@ fn main() -> Result<()> {
     })?;
     time("  portable", 3, || {
         fwd_bwd(&logits, |t| loss::cross_entropy2d_portable(t, &targets, loss::IGNORE_INDEX, None))
+    })?;
+    // BatchNorm in training mode at the stem's size: ours (fused), its portable composition,
+    // and candle's BatchNorm, all with PyTorch's eps and momentum.
+    let vm = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let ours = norm::batch_norm2d(64, vb.pp("ours"))?;
+    let cfg = candle_nn::BatchNormConfig { eps: 1e-5, remove_mean: true, affine: true, momentum: 0.1 };
+    let theirs = candle_nn::batch_norm(64, cfg, vb.pp("candle"))?;
+    time("batch_norm2d train (8,64,64,128) fwd+bwd", 5, || fwd_bwd(&stem, |t| ours.forward_t(t, true)))?;
+    time("  portable", 3, || fwd_bwd(&stem, |t| ours.forward_portable(t, true)))?;
+    time("candle BatchNorm train (8,64,64,128) fwd+bwd", 3, || {
+        fwd_bwd(&stem, |t| candle_nn::ModuleT::forward_t(&theirs, t, true))
     })?;
     Ok(())
 }
