@@ -98,8 +98,12 @@ pub struct PredictArgs {
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
     /// Put each frame to the left of its prediction.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "ids")]
     side_by_side: bool,
+    /// Write 8-bit grey PNGs of the class ids instead of colours (what `advent-cli metrics`
+    /// reads).
+    #[arg(long)]
+    ids: bool,
 }
 
 /// `advent-cli bench`.
@@ -290,7 +294,12 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
 /// Runs `advent-cli predict`.
 pub fn predict(args: &PredictArgs) -> Result<()> {
     let mut cli = Cli::new();
-    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, args.side_by_side, &mut cli)?;
+    let output = match (args.ids, args.side_by_side) {
+        (true, _) => advent_train::predict::Output::Ids,
+        (false, true) => advent_train::predict::Output::SideBySide,
+        (false, false) => advent_train::predict::Output::Colour,
+    };
+    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, output, &mut cli)?;
     println!("wrote {n} predictions to {}", args.out.display());
     Ok(())
 }

@@ -86,6 +86,31 @@ fn train_eval_predict_on_a_tiny_world() {
     let img = image::open(&written[0]).unwrap();
     assert_eq!((img.width(), img.height()), (2 * 64, 32), "frame and prediction side by side at the frame's size");
 
+    // Class ids instead of colours, scored by `metrics` against the sequence's own labels
+    // (CARLA tags in the red channel): every frame of the sequence is scored.
+    let o = cli(cwd, &["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "ids", "--ids"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let gt = seq.join("semantic");
+    let json = cwd.join("seq-metrics.json");
+    let o = cli(
+        cwd,
+        &[
+            "metrics",
+            "--pred",
+            "ids",
+            "--gt",
+            gt.to_str().unwrap(),
+            "--num-classes",
+            "23",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["files"].as_u64(), Some(frames as u64), "{v}");
+    assert!(v["mIoU"].is_number(), "{v}");
+
     // Resuming a finished run does no more steps and prints the same tables.
     let mut args = vec!["train", "--out", "runs/tiny", "--resume"];
     args.extend_from_slice(&["--set", "train.device=cpu"]);

@@ -61,10 +61,21 @@ pub fn sequence_frames(input: &Path) -> Result<Vec<PathBuf>> {
     Ok(frames)
 }
 
+/// What `predict` writes for each frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    /// The prediction in the data set's palette.
+    Colour,
+    /// The prediction in the palette, to the right of the frame.
+    SideBySide,
+    /// 8-bit grey PNGs of the class ids (what `advent-cli metrics` reads).
+    Ids,
+}
+
 /// Predicts every frame of `input` with the run at `run` into `out` (created), one PNG per
-/// frame under the frame's file name; with `side_by_side` the frame is on the left.
-/// Returns the number of frames written.
-pub fn predict(run: &Path, input: &Path, out: &Path, side_by_side: bool, observer: &mut dyn Observer) -> Result<usize> {
+/// frame under the frame's file name, at the frame's size. Returns the number of frames
+/// written.
+pub fn predict(run: &Path, input: &Path, out: &Path, output: Output, observer: &mut dyn Observer) -> Result<usize> {
     let (cfg, net, device) = load_run(run)?;
     let classes = class_set(&cfg);
     let frames = sequence_frames(input)?;
@@ -87,10 +98,17 @@ pub fn predict(run: &Path, input: &Path, out: &Path, side_by_side: bool, observe
             logits.argmax(1)?.to_dtype(DType::U32)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
         let small = LabelMap { width: w as u32, height: h as u32, data: ids.iter().map(|&v| v as u8).collect() };
         let label = resize_nearest(&small, rgb.height as usize, rgb.width as usize);
-        let png = render(&rgb, &label, &classes, side_by_side);
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| format!("{i:06}"));
         let target = out.join(format!("{name}.png"));
-        png.save(&target).map_err(|e| TrainError::io(&target, std::io::Error::other(e)))?;
+        let saved = match output {
+            Output::Ids => image::GrayImage::from_raw(label.width, label.height, label.data)
+                .expect("a label map holds width × height ids")
+                .save(&target),
+            Output::Colour | Output::SideBySide => {
+                render(&rgb, &label, &classes, output == Output::SideBySide).save(&target)
+            }
+        };
+        saved.map_err(|e| TrainError::io(&target, std::io::Error::other(e)))?;
         observer.eval_progress(advent_data::Split::Test, i + 1, frames.len());
     }
     Ok(frames.len())
