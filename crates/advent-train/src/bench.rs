@@ -66,7 +66,7 @@ pub fn bench(cfg: &Config, iterations: usize) -> Result<BenchReport> {
     let mut times = Vec::new();
     for i in 0..=iterations {
         let t = Instant::now();
-        let y = net.eval_logits(&one, EvalLabels::LabelFree, None)?;
+        let y = net.eval_logits(&one, EvalLabels::LabelFree, None, &[0])?;
         let _ = y.argmax(1)?.to_device(&candle_core::Device::Cpu)?;
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());

@@ -89,7 +89,8 @@ pub fn evaluate(
     for chunk in segs.chunks(cfg.eval.batch_size) {
         let batch = batcher.batch(ds, chunk, None, device)?;
         let truth = (labels == EvalLabels::Oracle).then_some(&batch.labels);
-        let logits = net.eval_logits(&batch.frames, labels, truth)?;
+        let keys: Vec<u64> = chunk.iter().map(|s| Network::frame_key(s.seq, s.t)).collect();
+        let logits = net.eval_logits(&batch.frames, labels, truth, &keys)?;
         // (B, H, W)
         let pred = logits.argmax(1)?.to_dtype(DType::U32)?.to_device(&Device::Cpu)?;
         let (b, h, w) = pred.dims3()?;

@@ -95,25 +95,47 @@ impl Network {
     }
 
     /// Output logits `(B, C, H, W)` of a window at evaluation. With URs, `labels` selects
-    /// what the unfolding sees: `LabelFree` never reads `truth`; `Oracle` needs it.
-    pub fn eval_logits(&self, frames: &[Tensor], labels: EvalLabels, truth: Option<&Tensor>) -> Result<Tensor> {
+    /// what the unfolding sees: `LabelFree` never reads `truth`; `Oracle` needs it. `keys`
+    /// names each image (a frame's identity, one per image): the unfolding's anchors of an
+    /// image depend on its key alone, so a frame gets the same output in any batch.
+    pub fn eval_logits(
+        &self,
+        frames: &[Tensor],
+        labels: EvalLabels,
+        truth: Option<&Tensor>,
+        keys: &[u64],
+    ) -> Result<Tensor> {
         let x0 = self.model.forward(frames, Mode::Eval)?;
-        self.finish(&x0, labels, truth)
+        self.finish(&x0, labels, truth, keys)
     }
 
     /// The output of the model's logits `x0`: `x0` itself, or the unfolding's `x⁽⁰⁾ + x⁽ᴷ⁾`
-    /// with the labels `labels` asks for (see [`Network::eval_logits`]).
-    pub fn finish(&self, x0: &Tensor, labels: EvalLabels, truth: Option<&Tensor>) -> Result<Tensor> {
+    /// image by image, with the labels `labels` asks for (see [`Network::eval_logits`]).
+    pub fn finish(&self, x0: &Tensor, labels: EvalLabels, truth: Option<&Tensor>, keys: &[u64]) -> Result<Tensor> {
         let Some(u) = &self.unfold else { return Ok(x0.clone()) };
-        let seed = seed_of(self.seed, Stream::EvalAnchors, 0);
-        let out = match (labels, truth) {
-            (EvalLabels::LabelFree, _) => u.forward(x0, RegLabels::Predicted, seed)?,
-            (EvalLabels::Oracle, Some(t)) => u.forward(x0, RegLabels::Truth(t), seed)?,
-            (EvalLabels::Oracle, None) => {
-                return Err(crate::TrainError::config("reg.eval_labels", "oracle evaluation needs ground truth"))
-            }
-        };
-        Ok(out)
+        let b = x0.dim(0)?;
+        if keys.len() != b {
+            return Err(crate::TrainError::config("eval", format!("{} image keys for a batch of {b}", keys.len())));
+        }
+        let mut out = Vec::with_capacity(b);
+        for (i, &key) in keys.iter().enumerate() {
+            // (1, C, H, W)
+            let xi = x0.narrow(0, i, 1)?;
+            let seed = seed_of(self.seed, Stream::EvalAnchors, key);
+            out.push(match (labels, truth) {
+                (EvalLabels::LabelFree, _) => u.forward(&xi, RegLabels::Predicted, seed)?,
+                (EvalLabels::Oracle, Some(t)) => u.forward(&xi, RegLabels::Truth(&t.narrow(0, i, 1)?), seed)?,
+                (EvalLabels::Oracle, None) => {
+                    return Err(crate::TrainError::config("reg.eval_labels", "oracle evaluation needs ground truth"))
+                }
+            });
+        }
+        Ok(Tensor::cat(&out, 0)?)
+    }
+
+    /// The key [`Network::eval_logits`] wants for frame `t` of sequence `seq`.
+    pub fn frame_key(seq: usize, t: usize) -> u64 {
+        advent_data::rng::hash(&[seq as u64, t as u64])
     }
 
     /// Whether the output depends on the choice of evaluation labels (only URs do).

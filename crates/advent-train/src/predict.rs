@@ -93,7 +93,7 @@ pub fn predict(run: &Path, input: &Path, out: &Path, output: Output, observer: &
             Some(s) => net.model.forward_units(&s.push(&x)?, Mode::Eval)?,
             None => net.model.forward_frame(&x, Mode::Eval)?,
         };
-        let logits = net.finish(&x0, EvalLabels::LabelFree, None)?;
+        let logits = net.finish(&x0, EvalLabels::LabelFree, None, &[Network::frame_key(0, i)])?;
         let ids: Vec<u32> =
             logits.argmax(1)?.to_dtype(DType::U32)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
         let small = LabelMap { width: w as u32, height: h as u32, data: ids.iter().map(|&v| v as u8).collect() };

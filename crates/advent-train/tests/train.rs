@@ -186,7 +186,7 @@ fn label_free_evaluation_ignores_the_ground_truth_and_oracle_reads_it() {
     };
     let (a, b) = (labels(1), labels(2));
     let out = |mode, t: &Tensor| -> Vec<f32> {
-        net.eval_logits(&frames, mode, Some(t)).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        net.eval_logits(&frames, mode, Some(t), &[1, 2]).unwrap().flatten_all().unwrap().to_vec1().unwrap()
     };
     assert_eq!(
         out(EvalLabels::LabelFree, &a),
@@ -235,5 +235,23 @@ fn fi_sequential_backward_difference_and_no_lsm_runs_train() {
         let out = advent_train::train(&cfg, &runs().join(name), false, &mut Quiet).unwrap();
         assert!(out.epochs[0].train_loss.is_finite(), "{sets:?}");
         assert!(out.evals[0].overall.miou.is_some(), "{sets:?}");
+    }
+}
+
+#[test]
+fn a_frame_scores_the_same_in_any_evaluation_batch() {
+    let cfg = config(&["reg.kind=urs", "reg.layers=2", "reg.anchors_per_class=4", "train.epochs=1", "eval.every=0"]);
+    let run = runs().join("batching");
+    advent_train::train(&cfg, &run, false, &mut Quiet).unwrap();
+    let (_, net, dev) = advent_train::predict::load_run(&run).unwrap();
+    let ds = advent_train::data::open(&cfg, &mut Quiet).unwrap();
+    let confusion = |batch: usize, labels| {
+        let mut c = cfg.clone();
+        c.eval.batch_size = batch;
+        let ev = advent_train::evaluate(&net, &ds, &c, advent_data::Split::Test, labels, &dev, &mut Quiet).unwrap();
+        ev.overall.counts().to_vec()
+    };
+    for labels in [EvalLabels::LabelFree, EvalLabels::Oracle] {
+        assert_eq!(confusion(1, labels), confusion(5, labels), "{labels:?}: batch 1 and batch 5 disagree");
     }
 }
