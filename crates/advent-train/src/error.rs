@@ -62,6 +62,17 @@ pub enum TrainError {
         /// The checkpoint `--resume` would start from.
         checkpoint: Option<PathBuf>,
     },
+    /// A variable became NaN or infinite (a non-finite gradient with a finite loss): the
+    /// run stops before writing it into a checkpoint.
+    #[error("variable `{name}` is not finite after step {step}; last good checkpoint: {}", checkpoint.as_ref().map_or("none yet".to_string(), |p| p.display().to_string()))]
+    NonFiniteWeights {
+        /// Steps taken.
+        step: u64,
+        /// The first variable (by name) with a non-finite value.
+        name: String,
+        /// The checkpoint `--resume` would start from.
+        checkpoint: Option<PathBuf>,
+    },
     /// A data set problem (it names the file).
     #[error(transparent)]
     Data(#[from] advent_data::DataError),

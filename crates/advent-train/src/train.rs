@@ -16,7 +16,7 @@ use advent_data::window::segments;
 use advent_data::{Dataset, OnBadInput, Split};
 use advent_gsm::{Sampler, ShortBatch};
 use advent_nn::optim::{split_decay, Adam, AdamConfig, LrSchedule};
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 
 use crate::checkpoint::{self, LoopState};
 use crate::config::{Config, DeviceKind, EvalLabels, OptimizerKind, ScheduleKind};
@@ -271,7 +271,28 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
+    /// Writes a checkpoint, unless a variable is no longer finite (then the previous
+    /// checkpoint stays the last good one and the run stops).
     fn save(&mut self, dir: &RunDir) -> Result<()> {
+        let vars: Vec<(String, Tensor)> = {
+            let data =
+                self.net.vars.varmap().data().lock().map_err(|_| TrainError::checkpoint(&dir.root, "lock poisoned"))?;
+            data.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect()
+        };
+        let mut bad: Vec<&String> = Vec::new();
+        for (name, t) in &vars {
+            let sum = t.to_dtype(candle_core::DType::F64)?.sum_all()?.to_scalar::<f64>()?;
+            if !sum.is_finite() {
+                bad.push(name);
+            }
+        }
+        if let Some(name) = bad.into_iter().min() {
+            return Err(TrainError::NonFiniteWeights {
+                step: self.state.step,
+                name: name.clone(),
+                checkpoint: self.last_checkpoint.clone(),
+            });
+        }
         let p = dir.checkpoint();
         checkpoint::save(&p, self.net.vars.varmap(), &self.optim, &self.state, &self.cfg.to_toml())?;
         self.last_checkpoint = Some(p);

@@ -156,17 +156,44 @@ fn a_batch_larger_than_the_data_is_refused_before_training() {
 }
 
 #[test]
-fn a_non_finite_loss_stops_the_run_naming_the_step_and_checkpoint() {
-    let cfg = config(&["train.lr=3e38", "train.epochs=3", "train.checkpoint_every=1"]);
-    match advent_train::train(&cfg, &runs().join("nan"), false, &mut Quiet) {
-        Err(TrainError::NonFiniteLoss { step, checkpoint, .. }) => {
-            assert!(step >= 1, "step 0 starts from finite weights");
-            let msg = TrainError::NonFiniteLoss { step, epoch: 0, loss: f64::NAN, checkpoint: checkpoint.clone() }
-                .to_string();
-            assert!(msg.contains(&format!("step {step}")), "{msg}");
-            assert!(checkpoint.is_some_and(|c| c.is_file()), "the last good checkpoint exists");
+fn a_diverging_run_stops_naming_the_step_and_a_good_checkpoint() {
+    // lr 1e15: the first step leaves huge but finite weights (checkpointed); a later step's
+    // loss or weights overflow. Either way the run stops, names the step, and the checkpoint
+    // it names holds finite values only.
+    let cfg = config(&["train.lr=1e15", "train.epochs=3", "train.checkpoint_every=1"]);
+    let (step, checkpoint, msg) = match advent_train::train(&cfg, &runs().join("nan"), false, &mut Quiet) {
+        Err(e @ TrainError::NonFiniteLoss { .. }) | Err(e @ TrainError::NonFiniteWeights { .. }) => {
+            let msg = e.to_string();
+            match e {
+                TrainError::NonFiniteLoss { step, checkpoint, .. }
+                | TrainError::NonFiniteWeights { step, checkpoint, .. } => (step, checkpoint, msg),
+                _ => unreachable!(),
+            }
         }
-        other => panic!("expected a non-finite loss, got {other:?}"),
+        other => panic!("expected the run to stop on non-finite values, got {other:?}"),
+    };
+    assert!(step >= 1, "step 0 starts from finite weights");
+    assert!(msg.contains(&format!("step {step}")), "{msg}");
+    let checkpoint = checkpoint.expect("a checkpoint was written after the first step");
+    assert!(msg.contains(&checkpoint.display().to_string()), "{msg}");
+    for (name, t) in checkpoint::load(&checkpoint, &Device::Cpu).unwrap().model {
+        let sum = t.to_dtype(candle_core::DType::F64).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(sum.is_finite(), "the named checkpoint holds a non-finite `{name}`");
+    }
+}
+
+#[test]
+fn non_finite_weights_are_never_checkpointed() {
+    // lr 3e38: the first step pushes some weights past f32's range while its loss was finite.
+    let cfg = config(&["train.lr=3e38", "train.epochs=3", "train.checkpoint_every=1"]);
+    let run = runs().join("inf-weights");
+    match advent_train::train(&cfg, &run, false, &mut Quiet) {
+        Err(e @ TrainError::NonFiniteWeights { step: 1, checkpoint: None, .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains("after step 1") && msg.contains("none yet"), "{msg}");
+            assert!(!RunDir::new(&run).checkpoint().exists(), "no checkpoint holds the broken weights");
+        }
+        other => panic!("expected non-finite weights at the first checkpoint, got {other:?}"),
     }
 }
 
