@@ -7,6 +7,7 @@
 //! network only in oracle mode; label-free evaluation reads them after the forward pass,
 //! for the confusion matrix alone.
 
+use std::collections::btree_map::Entry;
 use std::collections::BTreeMap;
 
 use advent_data::batch::Batcher;
@@ -100,14 +101,11 @@ pub fn evaluate(
             let r = i * h * w..(i + 1) * h * w;
             overall.accumulate(&pred[r.clone()], &gt[r.clone()], ignore)?;
             let weather = ds.sequences[seg.seq].weather.clone().unwrap_or_else(|| "unknown".to_string());
-            match by_weather.get_mut(&weather) {
-                Some(m) => m.accumulate(&pred[r.clone()], &gt[r], ignore)?,
-                None => {
-                    let mut m = ConfusionMatrix::new(c)?;
-                    m.accumulate(&pred[r.clone()], &gt[r], ignore)?;
-                    by_weather.insert(weather, m);
-                }
-            }
+            let m = match by_weather.entry(weather) {
+                Entry::Occupied(e) => e.into_mut(),
+                Entry::Vacant(e) => e.insert(ConfusionMatrix::new(c)?),
+            };
+            m.accumulate(&pred[r.clone()], &gt[r], ignore)?;
         }
         done += chunk.len();
         observer.eval_progress(split, done, segs.len());
