@@ -135,7 +135,7 @@ impl Aspp {
         let mut branches = Vec::with_capacity(5);
         branches.push(self.branch0.forward_t(x, train)?);
         for (conv, bn) in &self.separable {
-            branches.push(bn.forward_t(&conv.forward(x)?, train)?.relu()?);
+            branches.push(bn.forward_relu_t(&conv.forward(x)?, train)?);
         }
         // (B, Cin, 1, 1): AdaptiveAvgPool2d(1)
         let pooled = x.mean_keepdim(3)?.mean_keepdim(2)?;
@@ -317,14 +317,14 @@ impl DeepLabV3Plus {
     fn decode_with(&self, layer1: &Tensor, layer4: &Tensor, train: bool, dropout: AsppDropout) -> Result<Tensor> {
         // (B, 256, H/16, W/16)
         let y = self.aspp.forward(layer4, train, dropout)?;
-        let y = self.aspp_bn.forward_t(&self.aspp_sep.forward(&y)?, train)?.relu()?;
+        let y = self.aspp_bn.forward_relu_t(&self.aspp_sep.forward(&y)?, train)?;
         // decoder.up: (B, 256, H/4, W/4)
         let (_, _, yh, yw) = y.dims4()?;
         let y = resize_bilinear(&y, (4 * yh, 4 * yw), true)?;
         // (B, 48, H/4, W/4)
         let skip = self.block1.forward_t(layer1, train)?;
         let y = Tensor::cat(&[&y, &skip], 1)?;
-        let y = self.block2_bn.forward_t(&self.block2_sep.forward(&y)?, train)?.relu()?;
+        let y = self.block2_bn.forward_relu_t(&self.block2_sep.forward(&y)?, train)?;
         // (B, classes, H/4, W/4) → ×4 (segmentation_head.1) → (B, classes, H, W)
         let y = self.head.forward(&y)?;
         let (_, _, yh, yw) = y.dims4()?;

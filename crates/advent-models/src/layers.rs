@@ -135,7 +135,7 @@ impl ConvBnRelu {
     /// (B, Cin, H, W) → (B, Cout, Ho, Wo). `train` selects BatchNorm's batch statistics
     /// (updating the running ones).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
+        self.bn.forward_relu_t(&self.conv.forward(x)?, train)
     }
 }
 

@@ -268,16 +268,14 @@ impl Block {
         let last = self.convs.len() - 1;
         let mut y = x.clone();
         for (i, (conv, bn)) in self.convs.iter().zip(&self.bns).enumerate() {
-            y = bn.forward_t(&conv.forward(&y)?, train)?;
-            if i < last {
-                y = y.relu()?;
-            }
+            let z = conv.forward(&y)?;
+            y = if i < last { bn.forward_relu_t(&z, train)? } else { bn.forward_t(&z, train)? };
         }
         let shortcut = match &self.downsample {
             Some((conv, bn)) => bn.forward_t(&conv.forward(x)?, train)?,
             None => x.clone(),
         };
-        (y + shortcut)?.relu()
+        advent_nn::act::add_relu(&y, &shortcut)
     }
 }
 
@@ -324,7 +322,7 @@ impl ResNet {
         let mut feats = Vec::with_capacity(6);
         feats.push(x.clone());
         // (B, stem, H/2, W/2)
-        let mut y = self.bn1.forward_t(&self.conv1.forward(x)?, train)?.relu()?;
+        let mut y = self.bn1.forward_relu_t(&self.conv1.forward(x)?, train)?;
         feats.push(y.clone());
         // (B, stem, H/4, W/4): nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
         y = advent_nn::pool::max_pool2d(&y, 3, 2, 1)?;

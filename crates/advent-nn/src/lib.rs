@@ -6,7 +6,9 @@
 //! differentiable ops (the `*_portable` functions), which is what non-CPU devices run; where
 //! that is slow on CPU, a custom op with its own backward (module `cpu`, and `conv`) takes
 //! over for CPU tensors in f32/f64. Both paths have finite-difference gradient tests in
-//! `tests/`. Dropout draws its mask on the host from a seed (`dropout`), so that training is
+//! `tests/`. ReLU, the residual `relu(a + b)` and BatchNorm followed by ReLU are single
+//! passes with a one-pass backward (`act`, `norm`), because candle's ReLU backward alone is
+//! five passes over the activations. Dropout draws its mask on the host from a seed (`dropout`), so that training is
 //! reproducible. This crate knows nothing of models, data or the training loop.
 
 /// `match dtype { F32 => f::<f32>(..), F64 => f::<f64>(..), other => error }` for the CPU kernels.
@@ -20,6 +22,7 @@ macro_rules! float_dispatch {
     };
 }
 
+pub mod act;
 pub mod conv;
 mod cpu;
 pub mod dropout;

@@ -94,12 +94,24 @@ impl BatchNorm2d {
     /// `(B, C, H, W)` → the same shape. `train` normalises with the batch statistics and
     /// updates the running ones (at least two values per channel are needed then).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_impl(x, train, false)
+    }
+
+    /// `relu(self.forward_t(x, train))` as one op on CPU: the ReLU is applied in the same pass
+    /// and its backward (`g ⊙ [y > 0]`) is one more, instead of candle's five
+    /// ([`crate::act`]). Elsewhere [`BatchNorm2d::forward_portable`] and candle's `relu`.
+    pub fn forward_relu_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_impl(x, train, true)
+    }
+
+    fn forward_impl(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
         let (b, _, h, w) = self.check(x)?;
         if train && b * h * w < 2 {
             bail!("BatchNorm2d in training needs more than one value per channel, got {:?}", x.dims())
         }
         if !fast(x) {
-            return self.forward_portable(x, train);
+            let y = self.forward_portable(x, train)?;
+            return if relu { y.relu() } else { Ok(y) };
         }
         let x = x.contiguous()?;
         let (mean, var) = if train {
@@ -112,7 +124,7 @@ impl BatchNorm2d {
             (m, v)
         };
         let invstd = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
-        x.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, BnApply { mean, invstd, train })
+        x.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, BnApply { mean, invstd, train, relu })
     }
 
     /// The same computation in candle ops only (what non-CPU devices run).
@@ -190,11 +202,13 @@ impl CustomOp1 for ChannelStats {
     }
 }
 
-/// `y = (x − mean)·invstd·w + b` per channel, with the closed-form backward.
+/// `y = (x − mean)·invstd·w + b` per channel (then `max(y, 0)` with `relu`), with the
+/// closed-form backward.
 struct BnApply {
     mean: Vec<f64>,
     invstd: Vec<f64>,
     train: bool,
+    relu: bool,
 }
 
 impl CustomOp3 for BnApply {
@@ -228,8 +242,16 @@ impl CustomOp3 for BnApply {
                 let ch = i % c;
                 let scale = op.invstd[ch] * wt[ch].to_f64();
                 let shift = bs[ch].to_f64() - op.mean[ch] * scale;
-                for (o, v) in o.iter_mut().zip(xp) {
-                    *o = T::from_f64(v.to_f64() * scale + shift);
+                if op.relu {
+                    // `<=` keeps a NaN as NaN, as PyTorch's ReLU does.
+                    for (o, v) in o.iter_mut().zip(xp) {
+                        let y = v.to_f64() * scale + shift;
+                        *o = T::from_f64(if y <= 0.0 { 0.0 } else { y });
+                    }
+                } else {
+                    for (o, v) in o.iter_mut().zip(xp) {
+                        *o = T::from_f64(v.to_f64() * scale + shift);
+                    }
                 }
             });
             Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
@@ -242,10 +264,11 @@ impl CustomOp3 for BnApply {
         x: &Tensor,
         w: &Tensor,
         _b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
+        // Through the ReLU first: the gradient of the normalised values.
+        let grad = if self.relu { crate::act::relu_grad(grad, res)? } else { grad.contiguous()? };
         let c = self.mean.len();
         // (2, C): Σ g and Σ g·x̂ per channel.
         let sums = x.apply_op2_no_bwd(&grad, &BnSums { mean: self.mean.clone(), invstd: self.invstd.clone() })?;
