@@ -12,7 +12,9 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
-use candle_core::{bail, DType, Device, Result, Tensor, Var};
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Tensor, Var, WithDType};
+use rayon::prelude::*;
 use candle_nn::VarMap;
 
 /// Variables that share a weight decay and a learning-rate multiplier.
@@ -151,7 +153,21 @@ impl Adam {
 
     /// One update of every variable that has a gradient in `grads`; the others (and their
     /// moments and step counts) stay as they are, as in PyTorch.
+    ///
+    /// For CPU variables in f32 or f64 the update is three in-place passes (the two moments,
+    /// then the variable) in the variable's dtype; elsewhere it is
+    /// [`Adam::step_portable`]'s candle ops. The two agree to rounding.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_with(grads, false)
+    }
+
+    /// [`Adam::step`] as a composition of candle ops on every device (what non-CPU devices
+    /// run): a dozen passes and temporaries per variable. For tests and comparisons.
+    pub fn step_portable(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_with(grads, true)
+    }
+
+    fn step_with(&mut self, grads: &GradStore, portable: bool) -> Result<()> {
         let AdamConfig { lr, beta1, beta2, eps, decay } = self.config;
         for group in &mut self.groups {
             let lr = lr * group.lr_scale;
@@ -160,21 +176,24 @@ impl Adam {
                 let Some(grad) = grads.get(slot.var.as_tensor()) else { continue };
                 slot.step += 1;
                 let t = slot.step as f64;
-                let mut theta = slot.var.as_detached_tensor();
-                let grad = match decay {
-                    DecayMode::L2 if wd != 0.0 => (grad + theta.affine(wd, 0.0)?)?,
-                    _ => grad.clone(),
+                let c = Coef {
+                    beta1,
+                    beta2,
+                    eps,
+                    l2: if decay == DecayMode::L2 { wd } else { 0.0 },
+                    shrink: if decay == DecayMode::Decoupled { 1.0 - lr * wd } else { 1.0 },
+                    step_size: lr / (1.0 - beta1.powf(t)),
+                    sqrt_bias2: (1.0 - beta2.powf(t)).sqrt(),
                 };
-                if decay == DecayMode::Decoupled && wd != 0.0 {
-                    theta = theta.affine(1.0 - lr * wd, 0.0)?;
+                if !portable && fused_ok(slot, grad) {
+                    let grad = grad.contiguous()?;
+                    let theta = slot.var.as_detached_tensor();
+                    slot.exp_avg.inplace_op3(&grad, &theta, &Moment { c, second: false })?;
+                    slot.exp_avg_sq.inplace_op3(&grad, &theta, &Moment { c, second: true })?;
+                    theta.inplace_op3(&slot.exp_avg, &slot.exp_avg_sq, &Update { c })?;
+                } else {
+                    portable_update(slot, grad, &c)?;
                 }
-                slot.exp_avg = (slot.exp_avg.affine(beta1, 0.0)? + grad.affine(1.0 - beta1, 0.0)?)?;
-                slot.exp_avg_sq = (slot.exp_avg_sq.affine(beta2, 0.0)? + grad.sqr()?.affine(1.0 - beta2, 0.0)?)?;
-                let bias1 = 1.0 - beta1.powf(t);
-                let bias2 = 1.0 - beta2.powf(t);
-                let denom = slot.exp_avg_sq.sqrt()?.affine(1.0 / bias2.sqrt(), eps)?;
-                let theta = (theta - (&slot.exp_avg / denom)?.affine(lr / bias1, 0.0)?)?;
-                slot.var.set(&theta)?;
             }
         }
         self.steps += 1;
@@ -188,8 +207,9 @@ impl Adam {
         let i64_scalar = |v: u64| Tensor::new(&[v as i64], &Device::Cpu);
         out.insert(STEPS_KEY.to_string(), i64_scalar(self.steps)?);
         for slot in self.groups.iter().flat_map(|g| &g.slots) {
-            out.insert(key("exp_avg", &slot.name), slot.exp_avg.clone());
-            out.insert(key("exp_avg_sq", &slot.name), slot.exp_avg_sq.clone());
+            // Copies: the moments are updated in place by later steps.
+            out.insert(key("exp_avg", &slot.name), slot.exp_avg.copy()?);
+            out.insert(key("exp_avg_sq", &slot.name), slot.exp_avg_sq.copy()?);
             out.insert(key("step", &slot.name), i64_scalar(slot.step)?);
         }
         Ok(out)
@@ -325,5 +345,184 @@ impl LrSchedule {
                 }
             }
         }
+    }
+}
+
+/// The per-step constants of one variable's update.
+#[derive(Clone, Copy, Debug)]
+struct Coef {
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    /// The L2 weight decay added to the gradient (Adam); 0 for AdamW.
+    l2: f64,
+    /// The decoupled decay factor `1 − lr·λ` applied to the variable (AdamW); 1 for Adam.
+    shrink: f64,
+    /// `lr / (1 − β1ᵗ)`.
+    step_size: f64,
+    /// `sqrt(1 − β2ᵗ)`.
+    sqrt_bias2: f64,
+}
+
+/// Whether the in-place CPU kernels can update `slot` with `grad`: CPU tensors of one float
+/// dtype, all contiguous (the moments always are; a variable could be a view).
+fn fused_ok(slot: &Slot, grad: &Tensor) -> bool {
+    let dt = slot.var.dtype();
+    slot.var.device().is_cpu()
+        && grad.device().is_cpu()
+        && matches!(dt, DType::F32 | DType::F64)
+        && grad.dtype() == dt
+        && slot.exp_avg.dtype() == dt
+        && slot.exp_avg_sq.dtype() == dt
+        && slot.var.is_contiguous()
+        && slot.exp_avg.is_contiguous()
+        && slot.exp_avg_sq.is_contiguous()
+}
+
+/// The update as candle ops (PyTorch's `torch.optim.Adam(W)` formulas).
+fn portable_update(slot: &mut Slot, grad: &Tensor, c: &Coef) -> Result<()> {
+    let mut theta = slot.var.as_detached_tensor();
+    let grad = if c.l2 != 0.0 { (grad + theta.affine(c.l2, 0.0)?)? } else { grad.clone() };
+    if c.shrink != 1.0 {
+        theta = theta.affine(c.shrink, 0.0)?;
+    }
+    slot.exp_avg = (slot.exp_avg.affine(c.beta1, 0.0)? + grad.affine(1.0 - c.beta1, 0.0)?)?;
+    slot.exp_avg_sq = (slot.exp_avg_sq.affine(c.beta2, 0.0)? + grad.sqr()?.affine(1.0 - c.beta2, 0.0)?)?;
+    let denom = slot.exp_avg_sq.sqrt()?.affine(1.0 / c.sqrt_bias2, c.eps)?;
+    let theta = (theta - (&slot.exp_avg / denom)?.affine(c.step_size, 0.0)?)?;
+    slot.var.set(&theta)
+}
+
+/// Elements per rayon task of the in-place kernels.
+const CHUNK: usize = 1 << 15;
+
+/// The contiguous elements of a CPU storage under `l`.
+fn host<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => bail!("Adam {what}: an operand is not contiguous"),
+    }
+}
+
+/// Runs `f(dst, [a, b])` over matching chunks of a mutable f32 or f64 storage and two
+/// read-only ones of the same dtype and length.
+fn zip3<F32F, F64F>(
+    dst: &mut CpuStorage,
+    dl: &Layout,
+    (s2, l2): (&CpuStorage, &Layout),
+    (s3, l3): (&CpuStorage, &Layout),
+    what: &str,
+    f32f: F32F,
+    f64f: F64F,
+) -> Result<()>
+where
+    F32F: Fn(&mut f32, f32, f32) + Sync,
+    F64F: Fn(&mut f64, f64, f64) + Sync,
+{
+    fn go<T: WithDType>(d: &mut [T], a: &[T], b: &[T], what: &str, f: impl Fn(&mut T, T, T) + Sync) -> Result<()> {
+        if a.len() != d.len() || b.len() != d.len() {
+            bail!("Adam {what}: operands of {}, {} and {} elements", d.len(), a.len(), b.len())
+        }
+        d.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(d, (a, b))| {
+            for ((d, &a), &b) in d.iter_mut().zip(a).zip(b) {
+                f(d, a, b);
+            }
+        });
+        Ok(())
+    }
+    let Some((lo, hi)) = dl.contiguous_offsets() else { bail!("Adam {what}: the updated tensor is not contiguous") };
+    match dst {
+        CpuStorage::F32(v) => go(&mut v[lo..hi], host::<f32>(s2, l2, what)?, host::<f32>(s3, l3, what)?, what, f32f),
+        CpuStorage::F64(v) => go(&mut v[lo..hi], host::<f64>(s2, l2, what)?, host::<f64>(s3, l3, what)?, what, f64f),
+        other => bail!("Adam {what}: unsupported dtype {:?}", other.dtype()),
+    }
+}
+
+/// `m ← β1·m + (1−β1)·g'` (or, `second`, `v ← β2·v + (1−β2)·g'²`) in place, with
+/// `g' = g + l2·θ`; the operands are `[g, θ]`. Arithmetic in the variable's dtype, the
+/// constants rounded to it first, as PyTorch does (so f32 overflows where PyTorch's does).
+struct Moment {
+    c: Coef,
+    second: bool,
+}
+
+impl InplaceOp3 for Moment {
+    fn name(&self) -> &'static str {
+        "advent-adam-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<()> {
+        let c = &self.c;
+        let (beta, l2c) = (if self.second { c.beta2 } else { c.beta1 }, c.l2);
+        let (b32, l32) = (beta as f32, l2c as f32);
+        if self.second {
+            zip3(
+                s1,
+                l1,
+                (s2, l2),
+                (s3, l3),
+                "moment",
+                |v, g, th| {
+                    let g = g + l32 * th;
+                    *v = b32 * *v + (1.0 - b32) * (g * g)
+                },
+                |v, g, th| {
+                    let g = g + l2c * th;
+                    *v = beta * *v + (1.0 - beta) * (g * g)
+                },
+            )
+        } else {
+            zip3(
+                s1,
+                l1,
+                (s2, l2),
+                (s3, l3),
+                "moment",
+                |m, g, th| *m = b32 * *m + (1.0 - b32) * (g + l32 * th),
+                |m, g, th| *m = beta * *m + (1.0 - beta) * (g + l2c * th),
+            )
+        }
+    }
+}
+
+/// `θ ← shrink·θ − step_size · m / (sqrt(v)/sqrt(1−β2ᵗ) + eps)` in place; the operands are
+/// `[m, v]`. Arithmetic in the variable's dtype, as [`Moment`].
+struct Update {
+    c: Coef,
+}
+
+impl InplaceOp3 for Update {
+    fn name(&self) -> &'static str {
+        "advent-adam-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<()> {
+        let c = self.c;
+        let (shrink, step, sb2, eps) = (c.shrink as f32, c.step_size as f32, c.sqrt_bias2 as f32, c.eps as f32);
+        zip3(
+            s1,
+            l1,
+            (s2, l2),
+            (s3, l3),
+            "update",
+            |th, m, v| *th = shrink * *th - step * (m / (v.sqrt() / sb2 + eps)),
+            |th, m, v| *th = c.shrink * *th - c.step_size * (m / (v.sqrt() / c.sqrt_bias2 + c.eps)),
+        )
     }
 }

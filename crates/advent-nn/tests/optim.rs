@@ -199,7 +199,54 @@ fn case_schedules(_dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// The in-place kernels of `step` against `step_portable`'s candle ops: five steps of a
+/// quadratic loss on two tensors in f32 and f64, Adam and AdamW, a frozen group among them;
+/// and a state taken mid-run does not move with later (in-place) steps.
+fn case_fused_matches_portable(dev: &Device) -> Result<()> {
+    for dtype in [DType::F64, DType::F32] {
+        for cfg in [AdamConfig::adam(0.05), AdamConfig::adamw(0.05)] {
+            let make = || -> Result<(Var, Var, Adam)> {
+                let a = Var::from_tensor(&rand_tensor(&[3, 5, 7], 1, dev)?.to_dtype(dtype)?)?;
+                let b = Var::from_tensor(&rand_tensor(&[40_000], 2, dev)?.to_dtype(dtype)?)?;
+                let groups = vec![
+                    ParamGroup::new(vec![("a".into(), a.clone())], 0.1),
+                    ParamGroup::new(vec![("b".into(), b.clone())], 0.0),
+                ];
+                Ok((a.clone(), b.clone(), Adam::new(groups, cfg.clone())?))
+            };
+            let (a1, b1, mut fused) = make()?;
+            let (a2, b2, mut portable) = make()?;
+            let target = rand_tensor(&[3, 5, 7], 3, dev)?.to_dtype(dtype)?;
+            let loss = |a: &Var, b: &Var| -> Result<Tensor> {
+                let la = (a.as_tensor() - &target)?.sqr()?.sum_all()?;
+                la + (b.as_tensor().sqr()?.sum_all()? * 1e-3)?
+            };
+            let mut snapshot = None;
+            for k in 0..5 {
+                fused.step(&loss(&a1, &b1)?.backward()?)?;
+                portable.step_portable(&loss(&a2, &b2)?.backward()?)?;
+                if k == 1 {
+                    snapshot = Some((fused.state()?, to_vec(&fused.state()?["exp_avg/a"])?));
+                }
+            }
+            let tol = if dtype == DType::F64 { 1e-13 } else { 2e-6 };
+            let what = format!("{dtype:?} {:?}", cfg.decay);
+            assert_close(&to_vec(a1.as_tensor())?, &to_vec(a2.as_tensor())?, tol, &format!("a {what}"));
+            assert_close(&to_vec(b1.as_tensor())?, &to_vec(b2.as_tensor())?, tol, &format!("b {what}"));
+            let (sf, sp) = (fused.state()?, portable.state()?);
+            for k in ["exp_avg/a", "exp_avg_sq/a", "exp_avg/b", "exp_avg_sq/b"] {
+                assert_close(&to_vec(&sf[k])?, &to_vec(&sp[k])?, tol, &format!("{k} {what}"));
+            }
+            let (old, old_m) = snapshot.unwrap();
+            assert_eq!(to_vec(&old["exp_avg/a"])?, old_m, "a saved state changed under later steps");
+            assert_ne!(old_m, to_vec(&sf["exp_avg/a"])?, "the moments did move");
+        }
+    }
+    Ok(())
+}
+
 device_tests!(
+    case_fused_matches_portable,
     case_two_steps_by_hand,
     case_groups,
     case_split_decay,
