@@ -37,16 +37,24 @@ fn main() -> Result<()> {
     let y = Tensor::rand(0f32, classes as f32, (batch, h, w), &dev)?.floor()?.to_dtype(DType::U32)?; // (B, H, W)
     let [decay, no_decay] = split_decay(&vm, 1e-4)?;
     let mut opt = Adam::new(vec![decay, no_decay], AdamConfig::adam(3e-4))?;
-    let mut times = Vec::new();
+    let (mut times, mut fwd, mut bwd, mut upd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for step in 0..=steps {
         let t = Instant::now();
         let loss = cross_entropy2d(&model.forward_t(&x, true)?, &y, IGNORE_INDEX, None)?;
-        opt.backward_step(&loss)?;
+        let t_fwd = t.elapsed().as_secs_f64();
+        let grads = loss.backward()?;
+        let t_bwd = t.elapsed().as_secs_f64();
+        opt.step(&grads)?;
+        drop(grads);
         if step > 0 {
             times.push(t.elapsed().as_secs_f64());
+            fwd.push(t_fwd);
+            bwd.push(t_bwd - t_fwd);
+            upd.push(times[times.len() - 1] - t_bwd);
         }
     }
     let step_s = median(times);
+    let (fwd, bwd, upd) = (median(fwd), median(bwd), median(upd));
     let x1 = x.narrow(0, 0, 1)?;
     let mut inf = Vec::new();
     for rep in 0..=reps {
@@ -64,5 +72,6 @@ fn main() -> Result<()> {
         inf_s * 1e3,
         1.0 / inf_s
     );
+    println!("  of the step (medians): forward + loss {fwd:.3} s, backward {bwd:.3} s, Adam {upd:.3} s");
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! Times conv2d forward + backward (f32, CPU) on 8×64×128×128, 3×3, 64→64, padding 1:
 //! candle's own backward against `advent_nn::conv::conv2d` (with and without the input
-//! gradient), and depthwise convs at DeepLabv3+ sizes against candle's grouped conv.
+//! gradient), depthwise convs at DeepLabv3+ sizes against candle's grouped conv, and the
+//! two orientations of the weight gradient's gemm.
 //! Run: `cargo run -p advent-nn --example bench_conv`.
 
 use std::time::Instant;
@@ -24,6 +25,7 @@ fn main() -> Result<()> {
     let image = x.as_tensor().detach();
     let w = Var::from_tensor(&Tensor::randn(0f32, 0.05, (64, 64, 3, 3), &dev)?)?;
     let p = ConvParams { stride: 1, padding: 1, dilation: 1 };
+    time("advent conv2d forward", 3, || conv2d(x.as_tensor(), w.as_tensor(), p).map(|_| ()))?;
     time("candle conv2d forward", 3, || x.as_tensor().conv2d(w.as_tensor(), 1, 1, 1, 1).map(|_| ()))?;
     time("candle conv2d fwd+bwd (dx, dw)", 2, || {
         x.as_tensor().conv2d(w.as_tensor(), 1, 1, 1, 1)?.sum_all()?.backward().map(|_| ())
@@ -45,5 +47,15 @@ fn main() -> Result<()> {
             depthwise_conv2d(x.as_tensor(), k.as_tensor(), p)?.sum_all()?.backward().map(|_| ())
         })?;
     }
+    // The weight gradient's gemm in its two orientations, for the shapes of the conv above
+    // (per image: G (64, 16384), columns (576, 16384)); conv2d's backward takes the second.
+    let g = Tensor::randn(0f32, 1.0, (8, 64, 128 * 128), &dev)?;
+    let cols = Tensor::randn(0f32, 1.0, (8, 576, 128 * 128), &dev)?;
+    time("dW gemm G·colsᵀ (64x576), 8 images", 3, || {
+        (0..8).try_for_each(|i| g.get(i)?.matmul(&cols.get(i)?.t()?).map(|_| ()))
+    })?;
+    time("dWᵀ gemm cols·Gᵀ (576x64), 8 images", 3, || {
+        (0..8).try_for_each(|i| cols.get(i)?.matmul(&g.get(i)?.t()?).map(|_| ()))
+    })?;
     Ok(())
 }

@@ -96,6 +96,25 @@ fn valid(outs: usize, tap: usize, p: ConvParams, len: usize) -> (usize, usize, u
     (lo, hi, (lo * s + off).saturating_sub(p.padding))
 }
 
+/// `Σ a_i b_i` over two slices of one length, in eight interleaved partial sums (added in a
+/// fixed order) so that the loop vectorises; a single running sum is one long dependency
+/// chain.
+fn dot<T: WithDType>(a: &[T], b: &[T]) -> T {
+    let mut part = [T::zero(); 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            part[l] += x[l] * y[l];
+        }
+    }
+    let mut acc = T::zero();
+    for (&x, &y) in ra.iter().zip(rb) {
+        acc += x * y;
+    }
+    part.iter().fold(acc, |s, &p| s + p)
+}
+
 /// The `n` cells of `line` from `first` on, every `s`-th.
 fn cells<T>(line: &[T], first: usize, n: usize, s: usize) -> impl Iterator<Item = &T> {
     line[first..].iter().step_by(s).take(n)
@@ -244,7 +263,10 @@ impl CustomOp2 for Conv2dGemm {
             let gi = grad.narrow(0, i, 1)?.reshape((cout, ho * wo))?; // (Cout, Ho·Wo)
             if want_dw {
                 let cols = x.narrow(0, i, 1)?.apply_op1_no_bwd(&Im2Col(g))?; // (C·kh·kw, Ho·Wo)
-                let dwi = gi.matmul(&cols.t()?)?; // (Cout, C·kh·kw)
+                // dWᵀ = cols · Gᵀ, (C·kh·kw, Cout), transposed once at the end: gemm runs this
+                // tall product 3–6× faster than the short, wide G · colsᵀ (for a 3×3 64→64
+                // conv on 8 images of 128×128: 0.07–0.13 s against 0.41–0.46 s).
+                let dwi = cols.matmul(&gi.t()?)?;
                 dw = Some(match dw {
                     None => dwi,
                     Some(acc) => (acc + dwi)?,
@@ -256,7 +278,7 @@ impl CustomOp2 for Conv2dGemm {
             }
         }
         let dw = match dw {
-            Some(dw) => Some(dw.reshape(weight.dims())?),
+            Some(dwt) => Some(dwt.t()?.contiguous()?.reshape(weight.dims())?),
             None => None,
         };
         let dx = if want_dx { Some(Tensor::cat(&dx, 0)?) } else { None };
@@ -284,8 +306,12 @@ impl Im2Col {
                 let line = &plane[sh * g.w..(sh + 1) * g.w];
                 let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
                 let dst = &mut out[oh * g.wo + lo..oh * g.wo + hi];
-                for (d, &v) in dst.iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
-                    *d = v;
+                if g.p.stride == 1 {
+                    dst.copy_from_slice(&line[first..first + (hi - lo)]);
+                } else {
+                    for (d, &v) in dst.iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
+                        *d = v;
+                    }
                 }
             }
         });
@@ -326,8 +352,14 @@ impl Col2Im {
                     let line = &mut plane[sh * g.w..(sh + 1) * g.w];
                     let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
                     let src = &col[oh * g.wo + lo..oh * g.wo + hi];
-                    for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(src) {
-                        *d += v;
+                    if g.p.stride == 1 {
+                        for (d, &v) in line[first..first + (hi - lo)].iter_mut().zip(src) {
+                            *d += v;
+                        }
+                    } else {
+                        for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(src) {
+                            *d += v;
+                        }
                     }
                 }
             }
@@ -421,8 +453,15 @@ impl Depthwise {
                     for j in 0..g.kw {
                         let wv = wc[i * g.kw + j];
                         let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                        for (d, &v) in dst[lo..hi].iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
-                            *d += wv * v;
+                        if g.p.stride == 1 {
+                            // Contiguous slices: this loop vectorises, a `step_by` does not.
+                            for (d, &v) in dst[lo..hi].iter_mut().zip(&line[first..first + (hi - lo)]) {
+                                *d += wv * v;
+                            }
+                        } else {
+                            for (d, &v) in dst[lo..hi].iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
+                                *d += wv * v;
+                            }
                         }
                     }
                 }
@@ -487,8 +526,14 @@ impl DepthwiseInputGrad {
                     for j in 0..g.kw {
                         let wv = wc[i * g.kw + j];
                         let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                        for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(&src[lo..hi]) {
-                            *d += wv * v;
+                        if g.p.stride == 1 {
+                            for (d, &v) in line[first..first + (hi - lo)].iter_mut().zip(&src[lo..hi]) {
+                                *d += wv * v;
+                            }
+                        } else {
+                            for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(&src[lo..hi]) {
+                                *d += wv * v;
+                            }
                         }
                     }
                 }
@@ -549,8 +594,12 @@ impl DepthwiseWeightGrad {
                             let line = &plane[sh * g.w..(sh + 1) * g.w];
                             let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
                             let dyr = &dyp[oh * g.wo + lo..oh * g.wo + hi];
-                            for (&v, &x) in dyr.iter().zip(cells(line, first, hi - lo, g.p.stride)) {
-                                acc += v * x;
+                            if g.p.stride == 1 {
+                                acc += dot(dyr, &line[first..first + (hi - lo)]);
+                            } else {
+                                for (&v, &x) in dyr.iter().zip(cells(line, first, hi - lo, g.p.stride)) {
+                                    acc += v * x;
+                                }
                             }
                         }
                         dw[i * g.kw + j] += acc;
