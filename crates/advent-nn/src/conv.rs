@@ -167,7 +167,7 @@ fn forward_gemm(x: &Tensor, weight: &Tensor, g: Geom) -> Result<Tensor> {
     let cols = if pointwise {
         x.reshape((b, g.c, g.h * g.w))?
     } else {
-        x.apply_op1_no_bwd(&Im2Col(g))?.reshape((b, k, g.ho * g.wo))?
+        x.apply_op1_no_bwd(&Im2Col { g, batch_cols: false })?.reshape((b, k, g.ho * g.wo))?
     };
     let w = weight.reshape((1, cout, k))?.broadcast_as((b, cout, k))?;
     // (B, Cout, Ho·Wo)
@@ -253,34 +253,30 @@ impl CustomOp2 for Conv2dGemm {
         let ckk = g.c * g.kh * g.kw;
         let w2 = weight.reshape((cout, ckk))?; // (Cout, C·kh·kw)
         let w2t = w2.t()?; // (C·kh·kw, Cout)
-                           // Leave out what nothing needs: the image's gradient, a frozen weight's.
+        // Leave out what nothing needs: the image's gradient, a frozen weight's.
         let (want_dx, want_dw) = (x.track_op(), weight.track_op());
         let x = x.detach().contiguous()?;
         let grad = grad.contiguous()?;
-        let mut dw: Option<Tensor> = None;
+        // dWᵀ = cols · Gᵀ with the whole batch side by side, (C·kh·kw, B·Ho·Wo) · (B·Ho·Wo, Cout),
+        // transposed once at the end. gemm runs this tall product with its one long reduction
+        // 4× faster than the short, wide G · colsᵀ (`examples/bench_conv`), and one product
+        // over the batch writes the (C·kh·kw, Cout) result once instead of once per image
+        // (3× faster for ResNet's layer4 at 128×256, where each image has 32 positions).
+        let dw = if want_dw {
+            let cols = x.apply_op1_no_bwd(&Im2Col { g, batch_cols: true })?; // (C·kh·kw, B·Ho·Wo)
+            let gt = grad.transpose(0, 1)?.contiguous()?.reshape((cout, b * ho * wo))?; // (Cout, B·Ho·Wo)
+            Some(cols.matmul(&gt.t()?)?.t()?.contiguous()?.reshape(weight.dims())?)
+        } else {
+            None
+        };
         let mut dx = Vec::with_capacity(if want_dx { b } else { 0 });
-        for i in 0..b {
-            let gi = grad.narrow(0, i, 1)?.reshape((cout, ho * wo))?; // (Cout, Ho·Wo)
-            if want_dw {
-                let cols = x.narrow(0, i, 1)?.apply_op1_no_bwd(&Im2Col(g))?; // (C·kh·kw, Ho·Wo)
-                // dWᵀ = cols · Gᵀ, (C·kh·kw, Cout), transposed once at the end: gemm runs this
-                // tall product 3–6× faster than the short, wide G · colsᵀ (for a 3×3 64→64
-                // conv on 8 images of 128×128: 0.07–0.13 s against 0.41–0.46 s).
-                let dwi = cols.matmul(&gi.t()?)?;
-                dw = Some(match dw {
-                    None => dwi,
-                    Some(acc) => (acc + dwi)?,
-                });
-            }
-            if want_dx {
+        if want_dx {
+            for i in 0..b {
+                let gi = grad.narrow(0, i, 1)?.reshape((cout, ho * wo))?; // (Cout, Ho·Wo)
                 let dcols = w2t.matmul(&gi)?; // (C·kh·kw, Ho·Wo)
                 dx.push(dcols.apply_op1_no_bwd(&Col2Im(g))?); // (1, C, H, W)
             }
         }
-        let dw = match dw {
-            Some(dwt) => Some(dwt.t()?.contiguous()?.reshape(weight.dims())?),
-            None => None,
-        };
         let dx = if want_dx { Some(Tensor::cat(&dx, 0)?) } else { None };
         Ok((dx, dw))
     }
@@ -288,18 +284,26 @@ impl CustomOp2 for Conv2dGemm {
 
 /// Images (B, C, H, W) → their columns (B·C·kh·kw, Ho·Wo): row (b, c, i, j), column
 /// (oh, ow) holds the input cell tap (i, j) of output (oh, ow) of image b reads, 0 on padding.
-struct Im2Col(Geom);
+/// With `batch_cols` the images sit side by side instead, (C·kh·kw, B·Ho·Wo): row (c, i, j),
+/// column (b, oh, ow), the left operand of the weight gradient's one gemm over the batch.
+struct Im2Col {
+    g: Geom,
+    batch_cols: bool,
+}
 
 impl Im2Col {
     fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
+        let g = self.g;
         let x = slice::<T>(s, l)?;
         let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let rows = x.len() / hw * kk;
+        let planes = x.len() / hw;
+        let rows = planes * kk;
+        let images = planes / g.c.max(1);
         let mut out = vec![T::zero(); rows * howo];
-        out.par_chunks_mut(howo).enumerate().for_each(|(row, out)| {
-            // Row (b, c, i, j): plane b·C + c of the input.
-            let (plane, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
+        out.par_chunks_mut(howo).enumerate().for_each(|(seg, out)| {
+            // Segment (b, c, i, j), or (c, i, j, b) with `batch_cols`: plane b·C + c.
+            let (row, b) = if self.batch_cols { (seg / images, seg % images) } else { (seg % (g.c * kk), seg / (g.c * kk)) };
+            let (plane, i, j) = (b * g.c + row / kk, row % kk / g.kw, row % g.kw);
             let plane = &x[plane * hw..(plane + 1) * hw];
             for oh in 0..g.ho {
                 let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
@@ -315,7 +319,8 @@ impl Im2Col {
                 }
             }
         });
-        Ok((T::to_cpu_storage_owned(out), Shape::from((rows, howo))))
+        let shape = if self.batch_cols { Shape::from((g.c * kk, images * howo)) } else { Shape::from((rows, howo)) };
+        Ok((T::to_cpu_storage_owned(out), shape))
     }
 }
 

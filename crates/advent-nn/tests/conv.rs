@@ -63,6 +63,8 @@ type Spd = (usize, usize, usize);
 
 const CONV_CASES: &[([usize; 4], [usize; 4], Spd)] = &[
     ([1, 2, 7, 9], [3, 2, 3, 3], (1, 1, 1)),
+    // A batch at stride 1: the weight gradient's columns lay the images side by side.
+    ([3, 2, 5, 7], [3, 2, 3, 3], (1, 1, 1)),
     ([2, 2, 7, 9], [3, 2, 3, 3], (2, 1, 1)),
     ([1, 3, 9, 10], [2, 3, 3, 3], (2, 1, 1)),
     ([1, 2, 8, 7], [2, 2, 3, 3], (1, 2, 2)),
