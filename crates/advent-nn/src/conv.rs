@@ -262,22 +262,15 @@ impl CustomOp2 for Conv2dGemm {
         // 4× faster than the short, wide G · colsᵀ (`examples/bench_conv`), and one product
         // over the batch writes the (C·kh·kw, Cout) result once instead of once per image
         // (3× faster for ResNet's layer4 at 128×256, where each image has 32 positions).
+        let gt = grad.transpose(0, 1)?.contiguous()?.reshape((cout, b * ho * wo))?; // (Cout, B·Ho·Wo)
         let dw = if want_dw {
             let cols = x.apply_op1_no_bwd(&Im2Col { g, batch_cols: true })?; // (C·kh·kw, B·Ho·Wo)
-            let gt = grad.transpose(0, 1)?.contiguous()?.reshape((cout, b * ho * wo))?; // (Cout, B·Ho·Wo)
             Some(cols.matmul(&gt.t()?)?.t()?.contiguous()?.reshape(weight.dims())?)
         } else {
             None
         };
-        let mut dx = Vec::with_capacity(if want_dx { b } else { 0 });
-        if want_dx {
-            for i in 0..b {
-                let gi = grad.narrow(0, i, 1)?.reshape((cout, ho * wo))?; // (Cout, Ho·Wo)
-                let dcols = w2t.matmul(&gi)?; // (C·kh·kw, Ho·Wo)
-                dx.push(dcols.apply_op1_no_bwd(&Col2Im(g))?); // (1, C, H, W)
-            }
-        }
-        let dx = if want_dx { Some(Tensor::cat(&dx, 0)?) } else { None };
+        // dX = col2im(Wᵀ · G), one product for the batch, scattered image by image.
+        let dx = if want_dx { Some(w2t.matmul(&gt)?.apply_op1_no_bwd(&Col2Im(g))?) } else { None };
         Ok((dx, dw))
     }
 }
@@ -338,8 +331,9 @@ fn run_im2col<T: WithDType>(op: &Im2Col, s: &CpuStorage, l: &Layout) -> Result<(
     op.run::<T>(s, l)
 }
 
-/// Columns (C·kh·kw, Ho·Wo) → one image gradient (1, C, H, W): each column entry added to
-/// the input cell it was read from (the adjoint of [`Im2Col`]).
+/// Columns with the images side by side (C·kh·kw, B·Ho·Wo) → the input gradient
+/// (B, C, H, W): each entry added to the input cell it was read from (the adjoint of
+/// [`Im2Col`] with `batch_cols`).
 struct Col2Im(Geom);
 
 impl Col2Im {
@@ -347,11 +341,15 @@ impl Col2Im {
         let g = self.0;
         let cols = slice::<T>(s, l)?;
         let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let mut out = vec![T::zero(); g.c * hw];
-        out.par_chunks_mut(hw).enumerate().for_each(|(c, plane)| {
+        let images = cols.len() / (g.c * kk * howo).max(1);
+        let mut out = vec![T::zero(); images * g.c * hw];
+        out.par_chunks_mut(hw).enumerate().for_each(|(plane_idx, plane)| {
+            let (b, c) = (plane_idx / g.c, plane_idx % g.c);
             for q in 0..kk {
                 let (i, j) = (q / g.kw, q % g.kw);
-                let col = &cols[(c * kk + q) * howo..(c * kk + q + 1) * howo];
+                // Row (c, i, j), the segment of image b.
+                let at = ((c * kk + q) * images + b) * howo;
+                let col = &cols[at..at + howo];
                 for oh in 0..g.ho {
                     let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
                     let line = &mut plane[sh * g.w..(sh + 1) * g.w];
@@ -369,7 +367,7 @@ impl Col2Im {
                 }
             }
         });
-        Ok((T::to_cpu_storage_owned(out), Shape::from((1, g.c, g.h, g.w))))
+        Ok((T::to_cpu_storage_owned(out), Shape::from((images, g.c, g.h, g.w))))
     }
 }
 
