@@ -11,11 +11,11 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::backprop::GradStore;
 use candle_core::backend::BackendStorage;
+use candle_core::backprop::GradStore;
 use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Tensor, Var, WithDType};
-use rayon::prelude::*;
 use candle_nn::VarMap;
+use rayon::prelude::*;
 
 /// Variables that share a weight decay and a learning-rate multiplier.
 #[derive(Clone, Debug)]
@@ -188,9 +188,15 @@ impl Adam {
                 if !portable && fused_ok(slot, grad) {
                     let grad = grad.contiguous()?;
                     let theta = slot.var.as_detached_tensor();
-                    slot.exp_avg.inplace_op3(&grad, &theta, &Moment { c, second: false })?;
-                    slot.exp_avg_sq.inplace_op3(&grad, &theta, &Moment { c, second: true })?;
-                    theta.inplace_op3(&slot.exp_avg, &slot.exp_avg_sq, &Update { c })?;
+                    let first = InPlace { kernel: Moment { c, second: false }, name: "advent-adam-moment" };
+                    let second = InPlace { kernel: Moment { c, second: true }, name: "advent-adam-moment-sq" };
+                    slot.exp_avg.inplace_op3(&grad, &theta, &first)?;
+                    slot.exp_avg_sq.inplace_op3(&grad, &theta, &second)?;
+                    theta.inplace_op3(
+                        &slot.exp_avg,
+                        &slot.exp_avg_sq,
+                        &InPlace { kernel: Update { c }, name: "advent-adam-update" },
+                    )?;
                 } else {
                     portable_update(slot, grad, &c)?;
                 }
@@ -404,36 +410,51 @@ fn host<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&
     }
 }
 
-/// Runs `f(dst, [a, b])` over matching chunks of a mutable f32 or f64 storage and two
-/// read-only ones of the same dtype and length.
-fn zip3<F32F, F64F>(
+/// f32 and f64, with what the in-place update needs.
+trait Real: WithDType {
+    fn sqrt_(self) -> Self;
+}
+
+impl Real for f32 {
+    fn sqrt_(self) -> Self {
+        self.sqrt()
+    }
+}
+
+impl Real for f64 {
+    fn sqrt_(self) -> Self {
+        self.sqrt()
+    }
+}
+
+/// An elementwise update `d ← f(d, a, b)` of a chunk, with its constants in `T`.
+trait Elementwise3: Sync {
+    fn apply<T: Real>(&self, d: &mut [T], a: &[T], b: &[T]);
+}
+
+/// Runs `k` over matching chunks of a mutable f32 or f64 storage and two read-only ones of
+/// the same dtype and length, in parallel.
+fn in_place<K: Elementwise3>(
+    k: &K,
     dst: &mut CpuStorage,
     dl: &Layout,
     (s2, l2): (&CpuStorage, &Layout),
     (s3, l3): (&CpuStorage, &Layout),
     what: &str,
-    f32f: F32F,
-    f64f: F64F,
-) -> Result<()>
-where
-    F32F: Fn(&mut f32, f32, f32) + Sync,
-    F64F: Fn(&mut f64, f64, f64) + Sync,
-{
-    fn go<T: WithDType>(d: &mut [T], a: &[T], b: &[T], what: &str, f: impl Fn(&mut T, T, T) + Sync) -> Result<()> {
+) -> Result<()> {
+    fn go<T: Real, K: Elementwise3>(k: &K, d: &mut [T], a: &[T], b: &[T], what: &str) -> Result<()> {
         if a.len() != d.len() || b.len() != d.len() {
             bail!("Adam {what}: operands of {}, {} and {} elements", d.len(), a.len(), b.len())
         }
         d.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(d, (a, b))| {
-            for ((d, &a), &b) in d.iter_mut().zip(a).zip(b) {
-                f(d, a, b);
-            }
+            k.apply(d, a, b);
         });
         Ok(())
     }
     let Some((lo, hi)) = dl.contiguous_offsets() else { bail!("Adam {what}: the updated tensor is not contiguous") };
     match dst {
-        CpuStorage::F32(v) => go(&mut v[lo..hi], host::<f32>(s2, l2, what)?, host::<f32>(s3, l3, what)?, what, f32f),
-        CpuStorage::F64(v) => go(&mut v[lo..hi], host::<f64>(s2, l2, what)?, host::<f64>(s3, l3, what)?, what, f64f),
+        CpuStorage::F32(v) => go(k, &mut v[lo..hi], host::<f32>(s2, l2, what)?, host::<f32>(s3, l3, what)?, what),
+        CpuStorage::F64(v) => go(k, &mut v[lo..hi], host::<f64>(s2, l2, what)?, host::<f64>(s3, l3, what)?, what),
         other => bail!("Adam {what}: unsupported dtype {:?}", other.dtype()),
     }
 }
@@ -446,49 +467,13 @@ struct Moment {
     second: bool,
 }
 
-impl InplaceOp3 for Moment {
-    fn name(&self) -> &'static str {
-        "advent-adam-moment"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<()> {
-        let c = &self.c;
-        let (beta, l2c) = (if self.second { c.beta2 } else { c.beta1 }, c.l2);
-        let (b32, l32) = (beta as f32, l2c as f32);
-        if self.second {
-            zip3(
-                s1,
-                l1,
-                (s2, l2),
-                (s3, l3),
-                "moment",
-                |v, g, th| {
-                    let g = g + l32 * th;
-                    *v = b32 * *v + (1.0 - b32) * (g * g)
-                },
-                |v, g, th| {
-                    let g = g + l2c * th;
-                    *v = beta * *v + (1.0 - beta) * (g * g)
-                },
-            )
-        } else {
-            zip3(
-                s1,
-                l1,
-                (s2, l2),
-                (s3, l3),
-                "moment",
-                |m, g, th| *m = b32 * *m + (1.0 - b32) * (g + l32 * th),
-                |m, g, th| *m = beta * *m + (1.0 - beta) * (g + l2c * th),
-            )
+impl Elementwise3 for Moment {
+    fn apply<T: Real>(&self, d: &mut [T], grad: &[T], theta: &[T]) {
+        let beta = T::from_f64(if self.second { self.c.beta2 } else { self.c.beta1 });
+        let (keep, l2) = (T::one() - beta, T::from_f64(self.c.l2));
+        for ((m, &g), &th) in d.iter_mut().zip(grad).zip(theta) {
+            let g = g + l2 * th;
+            *m = beta * *m + keep * if self.second { g * g } else { g };
         }
     }
 }
@@ -499,9 +484,26 @@ struct Update {
     c: Coef,
 }
 
-impl InplaceOp3 for Update {
+impl Elementwise3 for Update {
+    fn apply<T: Real>(&self, d: &mut [T], m: &[T], v: &[T]) {
+        let c = &self.c;
+        let (shrink, step) = (T::from_f64(c.shrink), T::from_f64(c.step_size));
+        let (sb2, eps) = (T::from_f64(c.sqrt_bias2), T::from_f64(c.eps));
+        for ((th, &m), &v) in d.iter_mut().zip(m).zip(v) {
+            *th = shrink * *th - step * (m / (v.sqrt_() / sb2 + eps));
+        }
+    }
+}
+
+/// One of the two kernels as candle's in-place op (`name` for its errors).
+struct InPlace<K> {
+    kernel: K,
+    name: &'static str,
+}
+
+impl<K: Elementwise3> InplaceOp3 for InPlace<K> {
     fn name(&self) -> &'static str {
-        "advent-adam-update"
+        self.name
     }
 
     fn cpu_fwd(
@@ -513,16 +515,6 @@ impl InplaceOp3 for Update {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<()> {
-        let c = self.c;
-        let (shrink, step, sb2, eps) = (c.shrink as f32, c.step_size as f32, c.sqrt_bias2 as f32, c.eps as f32);
-        zip3(
-            s1,
-            l1,
-            (s2, l2),
-            (s3, l3),
-            "update",
-            |th, m, v| *th = shrink * *th - step * (m / (v.sqrt() / sb2 + eps)),
-            |th, m, v| *th = c.shrink * *th - c.step_size * (m / (v.sqrt() / c.sqrt_bias2 + c.eps)),
-        )
+        in_place(&self.kernel, s1, l1, (s2, l2), (s3, l3), self.name)
     }
 }
