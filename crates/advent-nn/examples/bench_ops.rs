@@ -69,8 +69,12 @@ fn main() -> Result<()> {
     time("candle BatchNorm train (8,64,64,128) fwd+bwd", 3, || {
         fwd_bwd(&stem, |t| candle_nn::ModuleT::forward_t(&theirs, t, true))
     })?;
-    time("batch_norm2d train + candle relu (8,64,64,128) fwd+bwd", 5, || fwd_bwd(&stem, |t| ours.forward_t(t, true)?.relu()))?;
-    time("batch_norm2d train with fused relu (8,64,64,128) fwd+bwd", 5, || fwd_bwd(&stem, |t| ours.forward_relu_t(t, true)))?;
+    time("batch_norm2d train + candle relu (8,64,64,128) fwd+bwd", 5, || {
+        fwd_bwd(&stem, |t| ours.forward_t(t, true)?.relu())
+    })?;
+    time("batch_norm2d train with fused relu (8,64,64,128) fwd+bwd", 5, || {
+        fwd_bwd(&stem, |t| ours.forward_relu_t(t, true))
+    })?;
     time("relu (8,64,64,128) fwd+bwd", 5, || fwd_bwd(&stem, act::relu))?;
     time("candle relu (8,64,64,128) fwd+bwd", 5, || fwd_bwd(&stem, |t| t.relu()))?;
     time("add_relu (8,64,64,128) fwd+bwd", 5, || fwd_bwd(&stem, |t| act::add_relu(t, &t.affine(0.5, 0.0)?)))?;

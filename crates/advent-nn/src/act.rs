@@ -68,12 +68,16 @@ pub(crate) fn relu_grad(grad: &Tensor, y: &Tensor) -> Result<Tensor> {
 fn relu_run<T: WithDType>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
     let x = slice_of::<T>(s, l)?;
     // An indexed collect writes straight into the new vector, with no zeroing pass first.
-    let out: Vec<T> =
-        x.par_iter().with_min_len(CHUNK).map(|&v| if v <= T::zero() { T::zero() } else { v }).collect();
+    let out: Vec<T> = x.par_iter().with_min_len(CHUNK).map(|&v| if v <= T::zero() { T::zero() } else { v }).collect();
     Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
 }
 
-fn add_relu_run<T: WithDType>(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+fn add_relu_run<T: WithDType>(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, Shape)> {
     let (a, b) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
     if a.len() != b.len() {
         bail!("add_relu: {} and {} elements", a.len(), b.len())
@@ -94,7 +98,12 @@ fn add_relu_run<T: WithDType>(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2:
     Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
 }
 
-fn relu_grad_run<T: WithDType>(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+fn relu_grad_run<T: WithDType>(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, Shape)> {
     let (g, y) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
     if g.len() != y.len() {
         bail!("relu backward: gradient of {} elements for an output of {}", g.len(), y.len())

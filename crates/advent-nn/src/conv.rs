@@ -253,7 +253,7 @@ impl CustomOp2 for Conv2dGemm {
         let ckk = g.c * g.kh * g.kw;
         let w2 = weight.reshape((cout, ckk))?; // (Cout, C·kh·kw)
         let w2t = w2.t()?; // (C·kh·kw, Cout)
-        // Leave out what nothing needs: the image's gradient, a frozen weight's.
+                           // Leave out what nothing needs: the image's gradient, a frozen weight's.
         let (want_dx, want_dw) = (x.track_op(), weight.track_op());
         let x = x.detach().contiguous()?;
         let grad = grad.contiguous()?;
@@ -295,7 +295,8 @@ impl Im2Col {
         let mut out = vec![T::zero(); rows * howo];
         out.par_chunks_mut(howo).enumerate().for_each(|(seg, out)| {
             // Segment (b, c, i, j), or (c, i, j, b) with `batch_cols`: plane b·C + c.
-            let (row, b) = if self.batch_cols { (seg / images, seg % images) } else { (seg % (g.c * kk), seg / (g.c * kk)) };
+            let (row, b) =
+                if self.batch_cols { (seg / images, seg % images) } else { (seg % (g.c * kk), seg / (g.c * kk)) };
             let (plane, i, j) = (b * g.c + row / kk, row % kk / g.kw, row % g.kw);
             let plane = &x[plane * hw..(plane + 1) * hw];
             for oh in 0..g.ho {

@@ -94,7 +94,7 @@ fn batch_norm_with_fused_relu_matches_the_composition_and_finite_differences() -
             let what = format!("{dims:?} train={train}");
             assert_close(&y, &yc, 1e-12, &format!("fused relu values {what}"));
             assert_close(&g, &gc, 1e-10, &format!("fused relu input gradient {what}"));
-            assert!(y.iter().any(|&v| v == 0.0) && y.iter().any(|&v| v > 0.0), "both sides of the kink {what}");
+            assert!(y.contains(&0.0) && y.iter().any(|&v| v > 0.0), "both sides of the kink {what}");
             check_grad(|x| bn()?.forward_relu_t(x, train), &x, 1e-6)?;
         }
     }
