@@ -13,10 +13,11 @@
 //! - `Tensor::conv2d_with_algo` (`src/conv.rs`) runs groups > 1 as `chunk` + one conv per
 //!   group + `cat`: a depthwise conv over C channels is C tiny convs.
 //!
-//! How: the forward is candle's own conv2d (im2col + gemm) on detached tensors, attached to
-//! the graph by a custom op whose backward does, per image, `dW += G · colsᵀ` and
-//! `dX = col2im(Wᵀ · G)` with the im2col / col2im kernels below and candle's matmul (gemm).
-//! On other devices [`conv2d`] is candle's conv2d ([`conv2d_taps`] for shapes where candle's
+//! How: the forward is our parallel im2col and one batched gemm (candle's matmul) straight
+//! into NCHW, on detached tensors, attached to the graph by a custom op whose backward lays
+//! the batch side by side, `cols` (C·kh·kw, B·Ho·Wo) and `G` (Cout, B·Ho·Wo), and does
+//! `dWᵀ = cols · Gᵀ` and `dX = col2im(Wᵀ · G)`: two gemms for the whole batch, each in the
+//! orientation gemm runs fastest (`examples/bench_conv`). On other devices [`conv2d`] is candle's conv2d ([`conv2d_taps`] for shapes where candle's
 //! backward fails) and [`depthwise_conv2d`] a composition of shifted strided views (module
 //! `pool`'s windows), both differentiable there.
 
