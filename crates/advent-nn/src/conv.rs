@@ -17,9 +17,10 @@
 //! into NCHW, on detached tensors, attached to the graph by a custom op whose backward lays
 //! the batch side by side, `cols` (C·kh·kw, B·Ho·Wo) and `G` (Cout, B·Ho·Wo), and does
 //! `dWᵀ = cols · Gᵀ` and `dX = col2im(Wᵀ · G)`: two gemms for the whole batch, each in the
-//! orientation gemm runs fastest (`examples/bench_conv`). On other devices [`conv2d`] is candle's conv2d ([`conv2d_taps`] for shapes where candle's
-//! backward fails) and [`depthwise_conv2d`] a composition of shifted strided views (module
-//! `pool`'s windows), both differentiable there.
+//! orientation gemm runs fastest (`examples/bench_conv`). On other devices [`conv2d`] is
+//! candle's conv2d ([`conv2d_taps`] for shapes where candle's backward fails) and
+//! [`depthwise_conv2d`] a composition of shifted strided views (module `pool`'s windows),
+//! both differentiable there.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
@@ -116,14 +117,28 @@ fn dot<T: WithDType>(a: &[T], b: &[T]) -> T {
     part.iter().fold(acc, |s, &p| s + p)
 }
 
-/// The `n` cells of `line` from `first` on, every `s`-th.
-fn cells<T>(line: &[T], first: usize, n: usize, s: usize) -> impl Iterator<Item = &T> {
-    line[first..].iter().step_by(s).take(n)
+/// `f(d, v)` for each `d` of `dst` and the `dst.len()` cells `v` of `line` from `first` on,
+/// every `s`-th. Stride 1 takes a contiguous slice, whose loop vectorises (a `step_by` does
+/// not).
+#[inline(always)]
+fn read_cells<T: Copy, D>(dst: &mut [D], line: &[T], first: usize, s: usize, mut f: impl FnMut(&mut D, T)) {
+    if s == 1 {
+        let n = dst.len();
+        dst.iter_mut().zip(&line[first..first + n]).for_each(|(d, &v)| f(d, v));
+    } else {
+        dst.iter_mut().zip(line[first..].iter().step_by(s)).for_each(|(d, &v)| f(d, v));
+    }
 }
 
-/// [`cells`], mutable.
-fn cells_mut<T>(line: &mut [T], first: usize, n: usize, s: usize) -> impl Iterator<Item = &mut T> {
-    line[first..].iter_mut().step_by(s).take(n)
+/// `f(c, v)` for the `src.len()` cells `c` of `line` from `first` on, every `s`-th, and each
+/// `v` of `src` (the adjoint access of [`read_cells`]).
+#[inline(always)]
+fn write_cells<T, S: Copy>(line: &mut [T], first: usize, s: usize, src: &[S], mut f: impl FnMut(&mut T, S)) {
+    if s == 1 {
+        line[first..first + src.len()].iter_mut().zip(src).for_each(|(c, &v)| f(c, v));
+    } else {
+        line[first..].iter_mut().step_by(s).zip(src).for_each(|(c, &v)| f(c, v));
+    }
 }
 
 fn fast(x: &Tensor, w: &Tensor) -> bool {
@@ -304,14 +319,7 @@ impl Im2Col {
                 let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
                 let line = &plane[sh * g.w..(sh + 1) * g.w];
                 let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                let dst = &mut out[oh * g.wo + lo..oh * g.wo + hi];
-                if g.p.stride == 1 {
-                    dst.copy_from_slice(&line[first..first + (hi - lo)]);
-                } else {
-                    for (d, &v) in dst.iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
-                        *d = v;
-                    }
-                }
+                read_cells(&mut out[oh * g.wo + lo..oh * g.wo + hi], line, first, g.p.stride, |d, v| *d = v);
             }
         });
         let shape = if self.batch_cols { Shape::from((g.c * kk, images * howo)) } else { Shape::from((rows, howo)) };
@@ -356,16 +364,7 @@ impl Col2Im {
                     let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
                     let line = &mut plane[sh * g.w..(sh + 1) * g.w];
                     let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                    let src = &col[oh * g.wo + lo..oh * g.wo + hi];
-                    if g.p.stride == 1 {
-                        for (d, &v) in line[first..first + (hi - lo)].iter_mut().zip(src) {
-                            *d += v;
-                        }
-                    } else {
-                        for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(src) {
-                            *d += v;
-                        }
-                    }
+                    write_cells(line, first, g.p.stride, &col[oh * g.wo + lo..oh * g.wo + hi], |d, v| *d += v);
                 }
             }
         });
@@ -458,16 +457,7 @@ impl Depthwise {
                     for j in 0..g.kw {
                         let wv = wc[i * g.kw + j];
                         let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                        if g.p.stride == 1 {
-                            // Contiguous slices: this loop vectorises, a `step_by` does not.
-                            for (d, &v) in dst[lo..hi].iter_mut().zip(&line[first..first + (hi - lo)]) {
-                                *d += wv * v;
-                            }
-                        } else {
-                            for (d, &v) in dst[lo..hi].iter_mut().zip(cells(line, first, hi - lo, g.p.stride)) {
-                                *d += wv * v;
-                            }
-                        }
+                        read_cells(&mut dst[lo..hi], line, first, g.p.stride, |d, v| *d += wv * v);
                     }
                 }
             }
@@ -531,15 +521,7 @@ impl DepthwiseInputGrad {
                     for j in 0..g.kw {
                         let wv = wc[i * g.kw + j];
                         let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                        if g.p.stride == 1 {
-                            for (d, &v) in line[first..first + (hi - lo)].iter_mut().zip(&src[lo..hi]) {
-                                *d += wv * v;
-                            }
-                        } else {
-                            for (d, &v) in cells_mut(line, first, hi - lo, g.p.stride).zip(&src[lo..hi]) {
-                                *d += wv * v;
-                            }
-                        }
+                        write_cells(line, first, g.p.stride, &src[lo..hi], |d, v| *d += wv * v);
                     }
                 }
             }
@@ -602,7 +584,7 @@ impl DepthwiseWeightGrad {
                             if g.p.stride == 1 {
                                 acc += dot(dyr, &line[first..first + (hi - lo)]);
                             } else {
-                                for (&v, &x) in dyr.iter().zip(cells(line, first, hi - lo, g.p.stride)) {
+                                for (&v, &x) in dyr.iter().zip(line[first..].iter().step_by(g.p.stride)) {
                                     acc += v * x;
                                 }
                             }
