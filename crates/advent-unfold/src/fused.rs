@@ -2,7 +2,13 @@
 //! vector-Jacobian product, as candle custom ops: [`bd_grad_fused`] computes `G_BD` in two
 //! passes over each image (softmax and the class sums `P_X`, then the per-pixel update),
 //! where the composition of candle ops of [`crate::bd::bd_grad_portable`] makes a dozen
-//! full-size passes, and its backward is one more kernel of three passes.
+//! full-size passes, and its backward is one more kernel of three passes. The unfolding's
+//! layers use the same kernels as one op per layer (`BdLayerOp`: the step `x − σ G_BD` with
+//! the scaled InfoNCE term added at the anchors in the same pass) and gather the anchors'
+//! logits with an op whose backward is one sparse tensor (`GatherOp`). Every per-tile loop
+//! runs under pulp's run-time dispatch (`vectorized`), so that it is compiled for AVX-512
+//! or AVX2 where the machine has them: `G_BD`'s forward and backward took 28% less CPU time
+//! for it on this AVX-512 machine.
 //!
 //! The kernels run only for CPU tensors in f32 or f64; [`crate::bd_grad`] sends every other
 //! device to the portable composition (the "portability rule"), and the tests check both
@@ -52,6 +58,7 @@ pub(crate) trait Real: WithDType {
 
 impl Real for f32 {
     const NEG_INFINITY: Self = f32::NEG_INFINITY;
+    #[inline(always)]
     fn exp_(self) -> Self {
         exp_f32(self)
     }
@@ -97,6 +104,7 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
 
 impl Real for f64 {
     const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    #[inline(always)]
     fn exp_(self) -> Self {
         self.exp()
     }
@@ -217,8 +225,38 @@ fn valid_of(lab: &BdLabels, (img, start, len): Pos) -> &[bool] {
     &lab.valid[img * lab.p + start..img * lab.p + start + len]
 }
 
-/// Writes the softmax over channels of the tile's logits into its rows `out`, and returns
+/// Runs a tile's work, a [`pulp::WithSimd`], compiled for the best vector extension of the
+/// machine (AVX-512 or AVX2 where there is one; this crate itself compiles for baseline
+/// x86-64, SSE2). Every kernel below is a struct whose `with_simd` is `#[inline(always)]`, so
+/// that its body, and everything it calls with `#[inline(always)]`, is compiled into pulp's
+/// `#[target_feature]` functions. A closure is not inlined there (measured: it stayed a call
+/// into SSE2 code), which is why the kernels are not closures.
+#[inline(always)]
+pub(crate) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
+    pulp::Arch::new().dispatch(kernel)
+}
+
+/// Writes the softmax over channels of the tile's logits `x` into its rows `out`, and returns
 /// `Σ_p m_p s_pc` over the tile per channel (f64).
+struct SoftmaxTile<'a, 'b, T> {
+    x: &'a [T],
+    out: &'a mut [&'b mut [T]],
+    pos: Pos,
+    lab: &'a BdLabels,
+}
+
+impl<T: Real> pulp::WithSimd for SoftmaxTile<'_, '_, T> {
+    type Output = Vec<f64>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> Vec<f64> {
+        let Self { x, out, pos, lab } = self;
+        softmax_tile(x, out, pos, lab)
+    }
+}
+
+/// The body of [`SoftmaxTile`].
+#[inline(always)]
 fn softmax_tile<T: Real>(x: &[T], out: &mut [&mut [T]], pos: Pos, lab: &BdLabels) -> Vec<f64> {
     let (c, p, len) = (lab.c, lab.p, pos.2);
     let xrows = rows_of(x, pos, c, p);
@@ -264,7 +302,7 @@ fn softmax_pass<T: Real>(x: &[T], lab: &BdLabels) -> (Vec<T>, Vec<f64>) {
     let partial: Vec<Vec<f64>> = tiles_mut(&mut s, lab)
         .into_par_iter()
         .zip(pos.par_iter())
-        .map(|(mut rows, &pos)| softmax_tile(x, &mut rows, pos, lab))
+        .map(|(mut rows, &pos)| vectorized(SoftmaxTile { x, out: &mut rows, pos, lab }))
         .collect();
     (s, per_image(&pos, &partial, b, c))
 }
@@ -322,15 +360,38 @@ struct BdCache {
 /// The forward kernel on contiguous logits `x` (B, C, P): `G_BD`, or `x − σ · G_BD` when
 /// `step` is `Some(σ)`; with the softmax and the class sums for the backward.
 fn bd_forward<T: Real>(x: &[T], lab: &BdLabels, step: Option<T>) -> (Vec<T>, BdCache) {
-    let (c, p) = (lab.c, lab.p);
+    let c = lab.c;
     let (s, sums) = softmax_pass(x, lab);
     let g: Vec<T> = ImageBd::all(&sums, lab).into_iter().flat_map(|i| i.g).map(T::from_f64).collect();
     let pos = positions(lab);
     let mut out = vec![T::zero(); x.len()];
     tiles_mut(&mut out, lab).into_par_iter().zip(pos.par_iter()).for_each(|(mut rows, &pos)| {
-        let g = &g[pos.0 * c..(pos.0 + 1) * c];
+        vectorized(ForwardTile { x, s: &s, g: &g[pos.0 * c..(pos.0 + 1) * c], rows: &mut rows, pos, lab, step });
+    });
+    (out, BdCache { s: T::to_cpu_storage_owned(s), sums })
+}
+
+/// The second pass of [`bd_forward`] over a tile: `G_BD` (or `x − σ G_BD`) into its rows.
+struct ForwardTile<'a, 'b, T> {
+    x: &'a [T],
+    s: &'a [T],
+    /// `g_c` of the tile's image.
+    g: &'a [T],
+    rows: &'a mut [&'b mut [T]],
+    pos: Pos,
+    lab: &'a BdLabels,
+    step: Option<T>,
+}
+
+impl<T: Real> pulp::WithSimd for ForwardTile<'_, '_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Self { x, s, g, rows, pos, lab, step } = self;
+        let (c, p) = (lab.c, lab.p);
         let valid = valid_of(lab, pos);
-        let srows = rows_of(&s, pos, c, p);
+        let srows = rows_of(s, pos, c, p);
         let mut r = vec![T::zero(); pos.2];
         for (sr, &gc) in srows.iter().zip(g) {
             for (r, &s) in r.iter_mut().zip(sr.iter()) {
@@ -349,8 +410,7 @@ fn bd_forward<T: Real>(x: &[T], lab: &BdLabels, step: Option<T>) -> (Vec<T>, BdC
                 }
             }
         }
-    });
-    (out, BdCache { s: T::to_cpu_storage_owned(s), sums })
+    }
 }
 
 /// What the first backward pass leaves per tile: `r_p`, `w_p`, the tile's part of `h_c`
@@ -367,7 +427,7 @@ fn bd_backward<T: Real>(
     step: Option<T>,
     cache: Option<BdCache>,
 ) -> Result<(Vec<T>, f64)> {
-    let (c, p) = (lab.c, lab.p);
+    let c = lab.c;
     let recomputed;
     let (s, sums): (&[T], &[f64]) = match &cache {
         Some(BdCache { s, sums }) => (s.as_slice::<T>()?, sums),
@@ -382,41 +442,7 @@ fn bd_backward<T: Real>(
     // Pass 1: r_p, w_p per pixel; per tile h_c = Σ_p m_p s_pc (u_pc − w_p) and Σ u · G.
     let pass1: Vec<Pass1<T>> = pos
         .par_iter()
-        .map(|&pos| {
-            let g = &g[pos.0 * c..(pos.0 + 1) * c];
-            let valid = valid_of(lab, pos);
-            let (srows, urows) = (rows_of(s, pos, c, p), rows_of(u, pos, c, p));
-            let mut r = vec![T::zero(); pos.2];
-            let mut w = vec![T::zero(); pos.2];
-            let mut q = vec![T::zero(); pos.2];
-            for ((sr, ur), &gc) in srows.iter().zip(&urows).zip(g) {
-                for ((((r, w), q), &s), &uu) in
-                    r.iter_mut().zip(w.iter_mut()).zip(q.iter_mut()).zip(sr.iter()).zip(ur.iter())
-                {
-                    *r += s * gc;
-                    *w += s * uu;
-                    *q += s * uu * gc;
-                }
-            }
-            let mut h = vec![0f64; c];
-            for ((sr, ur), h) in srows.iter().zip(&urows).zip(&mut h) {
-                let mut acc = T::zero();
-                for (((&s, &uu), &w), &ok) in sr.iter().zip(ur.iter()).zip(&w).zip(valid) {
-                    if ok {
-                        acc += s * (uu - w);
-                    }
-                }
-                *h = acc.to_f64();
-            }
-            // Σ_c u_pc G_pc = m_p (Σ_c u_pc s_pc g_c − r_p w_p).
-            let mut ug = T::zero();
-            for (((&q, &r), &w), &ok) in q.iter().zip(&r).zip(&w).zip(valid) {
-                if ok {
-                    ug += q - r * w;
-                }
-            }
-            (r, w, h, ug.to_f64())
-        })
+        .map(|&pos| vectorized(Pass1Tile { s, u, g: &g[pos.0 * c..(pos.0 + 1) * c], pos, lab }))
         .collect();
     let hs: Vec<Vec<f64>> = pass1.iter().map(|t| t.2.clone()).collect();
     let hs = per_image(&pos, &hs, lab.b, c);
@@ -437,14 +463,95 @@ fn bd_backward<T: Real>(
                 .collect::<Vec<_>>()
         })
         .collect();
-    // Pass 2: z_pc = m_p (u_pc (g_c − r_p) − g_c w_p + k_c / N), then the softmax VJP.
-    let mut out = vec![T::zero(); x.len()];
+    // Pass 2: z_pc = m_p (u_pc (g_c − r_p) − g_c w_p + k_c / N), then the softmax VJP. One
+    // spare slot: the step's kernel appends `∂/∂σ` without moving the vector.
+    let mut out = Vec::with_capacity(x.len() + 1);
+    out.resize(x.len(), T::zero());
     tiles_mut(&mut out, lab).into_par_iter().zip(pos.par_iter().zip(&pass1)).for_each(|(mut rows, (&pos, t))| {
-        let g = &g[pos.0 * c..(pos.0 + 1) * c];
-        let kn = &k_over_n[pos.0 * c..(pos.0 + 1) * c];
+        let (g, kn) = (&g[pos.0 * c..(pos.0 + 1) * c], &k_over_n[pos.0 * c..(pos.0 + 1) * c]);
+        vectorized(Pass2Tile { s, u, g, kn, r: &t.0, w: &t.1, rows: &mut rows, pos, lab, step });
+    });
+    Ok((out, -ug))
+}
+
+/// The first pass of [`bd_backward`] over a tile: `r_p`, `w_p`, the tile's part of `h_c` and
+/// of `Σ u · G`.
+struct Pass1Tile<'a, T> {
+    s: &'a [T],
+    u: &'a [T],
+    /// `g_c` of the tile's image.
+    g: &'a [T],
+    pos: Pos,
+    lab: &'a BdLabels,
+}
+
+impl<T: Real> pulp::WithSimd for Pass1Tile<'_, T> {
+    type Output = Pass1<T>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> Pass1<T> {
+        let Self { s, u, g, pos, lab } = self;
+        let (c, p) = (lab.c, lab.p);
         let valid = valid_of(lab, pos);
         let (srows, urows) = (rows_of(s, pos, c, p), rows_of(u, pos, c, p));
-        let (r, w) = (&t.0, &t.1);
+        let mut r = vec![T::zero(); pos.2];
+        let mut w = vec![T::zero(); pos.2];
+        let mut q = vec![T::zero(); pos.2];
+        for ((sr, ur), &gc) in srows.iter().zip(&urows).zip(g) {
+            for ((((r, w), q), &s), &uu) in
+                r.iter_mut().zip(w.iter_mut()).zip(q.iter_mut()).zip(sr.iter()).zip(ur.iter())
+            {
+                *r += s * gc;
+                *w += s * uu;
+                *q += s * uu * gc;
+            }
+        }
+        let mut h = vec![0f64; c];
+        for ((sr, ur), h) in srows.iter().zip(&urows).zip(&mut h) {
+            let mut acc = T::zero();
+            for (((&s, &uu), &w), &ok) in sr.iter().zip(ur.iter()).zip(&w).zip(valid) {
+                if ok {
+                    acc += s * (uu - w);
+                }
+            }
+            *h = acc.to_f64();
+        }
+        // Σ_c u_pc G_pc = m_p (Σ_c u_pc s_pc g_c − r_p w_p).
+        let mut ug = T::zero();
+        for (((&q, &r), &w), &ok) in q.iter().zip(&r).zip(&w).zip(valid) {
+            if ok {
+                ug += q - r * w;
+            }
+        }
+        (r, w, h, ug.to_f64())
+    }
+}
+
+/// The second pass of [`bd_backward`] over a tile: the VJP (or `u − σ · VJP`) into its rows.
+struct Pass2Tile<'a, 'b, T> {
+    s: &'a [T],
+    u: &'a [T],
+    /// `g_c` and `k_c / N` of the tile's image.
+    g: &'a [T],
+    kn: &'a [T],
+    /// `r_p` and `w_p` of the tile from [`Pass1Tile`].
+    r: &'a [T],
+    w: &'a [T],
+    rows: &'a mut [&'b mut [T]],
+    pos: Pos,
+    lab: &'a BdLabels,
+    step: Option<T>,
+}
+
+impl<T: Real> pulp::WithSimd for Pass2Tile<'_, '_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Self { s, u, g, kn, r, w, rows, pos, lab, step } = self;
+        let (c, p) = (lab.c, lab.p);
+        let valid = valid_of(lab, pos);
+        let (srows, urows) = (rows_of(s, pos, c, p), rows_of(u, pos, c, p));
         let z = |uu: T, r: T, w: T, gc: T, kc: T| uu * (gc - r) - gc * w + kc;
         let mut sz = vec![T::zero(); pos.2];
         for (((sr, ur), &gc), &kc) in srows.iter().zip(&urows).zip(g).zip(kn) {
@@ -461,8 +568,7 @@ fn bd_backward<T: Real>(
                 };
             }
         }
-    });
-    Ok((out, -ug))
+    }
 }
 
 /// The cache left by a forward kernel, if it is still there and of this dtype.
@@ -655,6 +761,140 @@ impl CustomOp3 for BdVjp {
 pub(crate) fn bd_step_with(x: &Tensor, step: &Tensor, labels: &Arc<BdLabels>) -> Result<Tensor> {
     let op = BdStepOp { labels: labels.clone(), cache: Arc::default() };
     x.contiguous()?.apply_op2(&step.contiguous()?, op)
+}
+
+/// A whole unfolded layer on the CPU, `x − σ · G_BD(x) + scatter(v)`: the step of
+/// [`BdStepOp`] with the InfoNCE term added at the anchors' flat indices `idx` in the same
+/// pass, where `index_add` would copy the whole tensor and add three full-size nodes to the
+/// graph (each a zeroed tensor and an addition in candle's backward). Inputs `(x, σ, v)` with
+/// `v` (N·C) the already scaled `−η γ G_con` at `idx`; backward to all three: `x` and `σ`
+/// through [`BdVjp`], `v` gathers the upstream gradient at `idx`.
+pub(crate) struct BdLayerOp {
+    step: BdStepOp,
+    idx: Arc<Vec<u32>>,
+}
+
+impl BdLayerOp {
+    fn run<T: Real>(
+        &self,
+        x: (&CpuStorage, &Layout),
+        step: (&CpuStorage, &Layout),
+        v: (&CpuStorage, &Layout),
+    ) -> Result<(CpuStorage, Shape)> {
+        let what = "Unfolding layer";
+        let lab = &self.step.labels;
+        lab.check(x.1, what)?;
+        let (mut out, cache) = bd_forward(slice::<T>(x.0, x.1, what)?, lab, Some(scalar::<T>(step.0, step.1, what)?));
+        if let Ok(mut c) = self.step.cache.lock() {
+            *c = Some(cache);
+        }
+        let v = slice::<T>(v.0, v.1, what)?;
+        if v.len() != self.idx.len() {
+            bail!("{what}: {} InfoNCE values for {} anchor indices", v.len(), self.idx.len());
+        }
+        for (&i, &val) in self.idx.iter().zip(v) {
+            match out.get_mut(i as usize) {
+                Some(o) => *o += val,
+                None => bail!("{what}: anchor index {i} outside the {} logits", out.len()),
+            }
+        }
+        Ok((T::to_cpu_storage_owned(out), x.1.shape().clone()))
+    }
+}
+
+impl CustomOp3 for BdLayerOp {
+    fn name(&self) -> &'static str {
+        "advent-unfold-layer"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        same_dtype(s1, s2, "Unfolding layer")?;
+        same_dtype(s1, s3, "Unfolding layer")?;
+        match s1.dtype() {
+            DType::F32 => self.run::<f32>((s1, l1), (s2, l2), (s3, l3)),
+            DType::F64 => self.run::<f64>((s1, l1), (s2, l2), (s3, l3)),
+            d => bail!("Unfolding layer CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        step: &Tensor,
+        _v: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dstep) = CustomOp2::bwd(&self.step, x, step, res, grad)?;
+        let idx = Tensor::from_slice(&self.idx, self.idx.len(), grad.device())?;
+        let dv = grad.flatten_all()?.index_select(&idx, 0)?;
+        Ok((dx, dstep, Some(dv)))
+    }
+}
+
+/// The values of `x` (any shape) at the flat indices `idx`, (N,), as a custom op whose
+/// backward scatters into one zeroed tensor, where `flatten_all` and `index_select` would
+/// make two full-size gradients in candle's backward.
+struct GatherOp {
+    idx: Arc<Vec<u32>>,
+}
+
+impl GatherOp {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice::<T>(s, l, "anchor gather")?;
+        let out =
+            self.idx.iter().map(|&i| x.get(i as usize).copied()).collect::<Option<Vec<T>>>().ok_or_else(|| {
+                candle_core::Error::Msg(format!("anchor gather: an index is outside the {} logits", x.len()))
+            })?;
+        Ok((T::to_cpu_storage_owned(out), Shape::from(self.idx.len())))
+    }
+}
+
+impl CustomOp1 for GatherOp {
+    fn name(&self) -> &'static str {
+        "advent-anchor-gather"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        match s.dtype() {
+            DType::F32 => self.run::<f32>(s, l),
+            DType::F64 => self.run::<f64>(s, l),
+            d => bail!("anchor gather CPU kernel: unsupported dtype {d:?}"),
+        }
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let idx = Tensor::from_slice(&self.idx, self.idx.len(), x.device())?;
+        let zeros = Tensor::zeros(x.elem_count(), x.dtype(), x.device())?;
+        Ok(Some(zeros.index_add(&idx, &grad.flatten_all()?, 0)?.reshape(x.shape())?))
+    }
+}
+
+/// One unfolded layer through [`BdLayerOp`]: `x − step · G_BD(x)` plus `v` (N·C, scaled
+/// `G_con`) added at the flat indices `idx` of `x` (B, C, …). Differentiable with respect
+/// to `x`, `step` and `v`. The caller checks [`fast`].
+pub(crate) fn bd_layer_with(
+    x: &Tensor,
+    step: &Tensor,
+    v: &Tensor,
+    idx: &Arc<Vec<u32>>,
+    labels: &Arc<BdLabels>,
+) -> Result<Tensor> {
+    let op = BdLayerOp { step: BdStepOp { labels: labels.clone(), cache: Arc::default() }, idx: idx.clone() };
+    x.contiguous()?.apply_op3(&step.contiguous()?, &v.contiguous()?, op)
+}
+
+/// `x` (any shape, CPU, f32 or f64) at the flat indices `idx`, (N,); differentiable.
+pub(crate) fn gather_with(x: &Tensor, idx: &Arc<Vec<u32>>) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(GatherOp { idx: idx.clone() })
 }
 
 /// `G_BD` of `logits` (B, C, …, contiguous or not) through the fused kernel, for labels

@@ -12,7 +12,7 @@
 //! alone, so it can be used on its own): it takes logits `(B, C, H, W)` (f32 or f64) and
 //! labels `(B, H, W)` (u32) and returns tensors.
 //!
-//! Modules: [`bd`] (§3.1), [`fused`] (the fused CPU kernel of `G_BD` and its backward),
+//! Modules: [`bd`] (§3.1), [`fused`] (the fused CPU kernels of `G_BD` and of a whole layer),
 //! [`contrast`] (§3.2), [`unfold`] (§3.3 and VRs); everything public is re-exported here.
 
 pub mod bd;

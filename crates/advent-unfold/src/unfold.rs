@@ -5,14 +5,17 @@
 //! Each layer computes exactly the `G_BD` of [`crate::bd_grad`] and the `G_con` of
 //! [`crate::info_nce_grad`] (the tests hold it to them), but fused for speed: `P_Y` and the
 //! class buckets of the labels computed once per call, the anchors of the whole batch
-//! gathered with one `index_select` of the raw logits (the softmax is taken at the anchors
-//! only), and `G_con` scattered straight into the layer's output with one `index_add`. On
-//! CPU tensors in f32 or f64 the step `x − ηα G_BD(x)` is one kernel of [`crate::fused`]
-//! with an analytic backward, and the InfoNCE attention goes through the kernel of
-//! `crate::nce` (gemm for the similarities, one host pass for both masked softmaxes, its
-//! own backward). Elsewhere ([`Unfolding::forward_portable`]) both are candle ops: one
-//! softmax per layer for `G_BD`, and the `U_a` softmaxes done per class block rather than on
-//! the full anchor-by-anchor matrix.
+//! gathered in one pass over the raw logits (the softmax is taken at the anchors only), and
+//! `G_con` added straight into the layer's output. On CPU tensors in f32 or f64 a whole
+//! layer is one op of [`crate::fused`], `x − ηα G_BD(x)` with the scaled `G_con` added at
+//! the anchors in the same pass and an analytic backward; the anchors' logits come through
+//! a gather op whose backward is one sparse tensor, and the InfoNCE attention through the
+//! block kernel of `crate::nce` (gemms for the similarities, one host pass for both masked
+//! softmaxes, its own backward). Fewer full-size nodes matter: candle's backward makes a
+//! zeroed tensor and an addition for each. Elsewhere ([`Unfolding::forward_portable`])
+//! everything is candle ops: one softmax per layer for `G_BD`, the anchors gathered with
+//! `index_select` and scattered with `index_add`, and the `U_a` softmaxes done per class
+//! block rather than on the full anchor-by-anchor matrix.
 //!
 //! Invariants: the labels ŷ (ground truth, or `argmax_C x⁽⁰⁾` in label-free mode) are fixed
 //! for the whole call; the anchors of layer k depend only on ŷ, the configuration and
@@ -27,7 +30,7 @@ use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
 use crate::contrast::{bucket_by_class, draw_anchors, splitmix64, ClassPixels, ImageAnchors};
-use crate::fused::{bd_step_with, fast, BdLabels};
+use crate::fused::{bd_layer_with, bd_step_with, fast, gather_with, BdLabels};
 use crate::nce::{attend_diff, ImageRuns};
 use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, softmax_rows, spread_c, ContrastConfig};
 use crate::{BC_FLOOR, NEG_BIG, PX_FLOOR};
@@ -154,9 +157,9 @@ impl Unfolding {
     /// [`layer_seed`]`(cfg.contrast.seed, seed, k)`, so the same seed, labels and config give
     /// the same output, and a trainer passes a fresh seed per step.
     ///
-    /// CPU logits in f32 or f64 compute `G_BD` with the fused kernel of
-    /// [`crate::bd_grad_fused`]; every other device with [`Unfolding::forward_portable`]'s
-    /// composition of candle ops. `G_con` is candle ops on both paths.
+    /// CPU logits in f32 or f64 run each layer as the fused kernels of the module
+    /// documentation (the `G_BD` of [`crate::bd_grad_fused`], the InfoNCE block kernel);
+    /// every other device runs [`Unfolding::forward_portable`]'s composition of candle ops.
     pub fn forward(&self, logits: &Tensor, labels: RegLabels<'_>, seed: u64) -> Result<Tensor> {
         self.run(logits, labels, seed, !fast(logits), "Unfolding::forward")
     }
@@ -289,6 +292,14 @@ fn layer(
     seed: u64,
 ) -> Result<Tensor> {
     let (b, c, p) = x.dims3()?;
+    let anchors = draw_anchors(&prep.buckets, ccfg.anchors_per_class, seed);
+    let plan = AnchorPlan::new(&anchors, b, c, p)?;
+    if let (BdPath::Fused(labels), Some(plan)) = (&prep.bd, &plan) {
+        // One op for the whole layer; the InfoNCE term rides in its output pass.
+        let g_con = plan.g_con(x, ccfg.tau, true)?; // (N, C)
+        let v = g_con.broadcast_mul(&step_con.neg()?)?.flatten_all()?;
+        return bd_layer_with(x, step_bd, &v, &plan.idx, labels);
+    }
     let x_bd = match &prep.bd {
         BdPath::Fused(labels) => bd_step_with(x, step_bd, labels)?,
         BdPath::Portable { mask, n_safe, sqrt_py } => {
@@ -310,13 +321,12 @@ fn layer(
             (x - (&sm * g.broadcast_sub(&spread_c(&sg, c)?)?)?)?
         }
     };
-    let anchors = draw_anchors(&prep.buckets, ccfg.anchors_per_class, seed);
-    match AnchorPlan::new(&anchors, b, c, p)? {
+    match plan {
         None => Ok(x_bd),
         Some(plan) => {
-            let fused = matches!(prep.bd, BdPath::Fused(_));
-            let (idx, g_con) = plan.g_con(x, ccfg.tau, fused)?; // u32 (N·C,), (N, C)
+            let g_con = plan.g_con(x, ccfg.tau, false)?; // (N, C)
             let src = g_con.broadcast_mul(&step_con.neg()?)?.flatten_all()?;
+            let idx = Tensor::from_slice(&plan.idx, plan.idx.len(), x.device())?;
             x_bd.flatten_all()?.index_add(&idx, &src, 0)?.reshape((b, c, p))
         }
     }
@@ -331,7 +341,7 @@ struct AnchorPlan {
     /// Number of anchors N.
     n: usize,
     /// `b·C·P + c·P + p_i` for anchor i and channel c, anchor-major: (N·C,).
-    idx: Vec<u32>,
+    idx: Arc<Vec<u32>>,
     /// `[U_a ≠ ∅ and V_a ≠ ∅]` per anchor.
     valid: Vec<f64>,
     /// The image layout: (B, n_max) slots.
@@ -434,18 +444,29 @@ impl AnchorPlan {
         if !valid.iter().any(|&v| v > 0.0) {
             return Ok(None);
         }
-        Ok(Some(Self { n, idx, valid, img: Padded::new(&images, n), grp: Padded::new(&groups, n), runs }))
+        Ok(Some(Self {
+            n,
+            idx: Arc::new(idx),
+            valid,
+            img: Padded::new(&images, n),
+            grp: Padded::new(&groups, n),
+            runs,
+        }))
     }
 
-    /// The flat indices of the anchors' logits and `G_con` at them, (N, C) in the same
-    /// anchor-major order, from the logits `x` (B, C, P): the softmax is taken only at the
-    /// anchors, after gathering their logits. `fused`: the attention through the CPU kernel
-    /// of [`crate::nce`] (CPU tensors in f32 or f64 only), else through candle ops.
-    fn g_con(&self, x: &Tensor, tau: f64, fused: bool) -> Result<(Tensor, Tensor)> {
+    /// `G_con` at the anchors, (N, C) in the anchor-major order of `idx`, from the logits `x`
+    /// (B, C, P): the softmax is taken only at the anchors, after gathering their logits.
+    /// `fused`: the gather and the attention through the CPU kernels ([`gather_with`],
+    /// [`crate::nce`]; CPU tensors in f32 or f64 only), else through candle ops.
+    fn g_con(&self, x: &Tensor, tau: f64, fused: bool) -> Result<Tensor> {
         let (dev, dt) = (x.device(), x.dtype());
         let c = x.dim(1)?;
-        let idx = Tensor::from_slice(&self.idx, self.idx.len(), dev)?;
-        let e = softmax_rows(&x.flatten_all()?.index_select(&idx, 0)?.reshape((self.n, c))?)?; // e_a, (N, C)
+        let logits = if fused {
+            gather_with(x, &self.idx)?
+        } else {
+            x.flatten_all()?.index_select(&Tensor::from_slice(&self.idx, self.idx.len(), dev)?, 0)?
+        };
+        let e = softmax_rows(&logits.reshape((self.n, c))?)?; // e_a, (N, C)
         let diff = if fused {
             attend_diff(&e, &self.runs, tau)?
         } else {
@@ -456,8 +477,7 @@ impl AnchorPlan {
         let h = (diff / tau)?; // h_a, (N, C)
         let eh = (&e * &h)?.sum_keepdim(1)?; // (N, 1)
         let valid = Tensor::from_slice(&self.valid, (self.n, 1), dev)?.to_dtype(dt)?;
-        let g = (&e * h.broadcast_sub(&eh)?)?.broadcast_mul(&valid)?;
-        Ok((idx, g))
+        (&e * h.broadcast_sub(&eh)?)?.broadcast_mul(&valid)
     }
 }
 
