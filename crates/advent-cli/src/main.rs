@@ -91,7 +91,7 @@ fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
 }
 
 fn main() -> Result<()> {
-    advent_nn::pin_thread_count();
+    advent_nn::process::tune();
     let cli = Cli::parse();
     match cli.command {
         Command::Data { command } => match command {

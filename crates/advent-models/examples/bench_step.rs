@@ -27,7 +27,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<()> {
-    advent_nn::pin_thread_count();
+    advent_nn::process::tune();
     let (batch, steps, width, reps) = (arg(1, 8usize), arg(2, 5usize), arg(3, 1.0f64), arg(4, 10usize));
     let (h, w, classes) = (128, 256, 23);
     let dev = Device::Cpu;

@@ -23,7 +23,7 @@ fn arg<T: std::str::FromStr>(i: usize, default: T) -> T {
 }
 
 fn main() -> Result<()> {
-    advent_nn::pin_thread_count();
+    advent_nn::process::tune();
     let (width, steps, batch, lr) = (arg(1, 1.0f64), arg(2, 200usize), arg(3, 2usize), arg(4, 3e-3f64));
     let (h, w, classes) = (128, 256, 23);
     let dev = Device::Cpu;

@@ -30,22 +30,5 @@ pub mod loss;
 pub mod norm;
 pub mod optim;
 pub mod pool;
+pub mod process;
 pub mod resize;
-
-/// Sets `RAYON_NUM_THREADS` to candle's own CPU thread count when it is unset, and returns the
-/// count. Call it first thing in `main`, before any thread is spawned.
-///
-/// Why: candle 0.11 asks for its thread count on every CPU matmul
-/// (`candle_core::utils::get_num_threads`), and unless `RAYON_NUM_THREADS` is set that parses
-/// `/proc/cpuinfo` each time (`num_cpus::get_physical`): measured at about 7% of the InfoNCE
-/// attention of the unfolding, which makes thousands of small matmuls a step. Side effect:
-/// rayon's pool then also has one thread per physical core (candle's count) rather than one
-/// per logical core.
-pub fn pin_thread_count() -> usize {
-    if let Some(n) = std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse::<usize>().ok()).filter(|&n| n > 0) {
-        return n;
-    }
-    let n = candle_core::utils::get_num_threads();
-    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    n
-}

@@ -58,11 +58,8 @@ fn median_ms(mut f: impl FnMut() -> Result<()>, runs: usize) -> Result<f64> {
 }
 
 fn main() -> Result<()> {
-    // candle parses /proc/cpuinfo on every CPU matmul unless RAYON_NUM_THREADS is set
-    // (advent_nn::pin_thread_count says more; this crate does not depend on advent-nn).
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", candle_core::utils::get_num_threads().to_string());
-    }
+    // What advent-cli does too: no /proc/cpuinfo parse per matmul, freed memory kept.
+    advent_nn::process::tune();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let flag = |name: &str, default: usize| -> usize {
         args.iter()
