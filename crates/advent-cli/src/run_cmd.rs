@@ -114,6 +114,10 @@ pub struct BenchArgs {
     /// Timed repetitions of each measurement (their median is reported).
     #[arg(long, default_value_t = 5)]
     iterations: usize,
+    /// Labels of the training step: `world` (the built-in weather world's, about 15 classes
+    /// a frame) or `random` (every class in every image: the unfolding's worst case).
+    #[arg(long, default_value = "world")]
+    labels: advent_train::bench::BenchLabels,
     /// Also write the report as JSON here.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -307,13 +311,16 @@ pub fn predict(args: &PredictArgs) -> Result<()> {
 /// Runs `advent-cli bench`.
 pub fn bench(args: &BenchArgs) -> Result<()> {
     let cfg = args.config.load()?;
-    let r = advent_train::bench::bench(&cfg, args.iterations)?;
+    let r = advent_train::bench::bench(&cfg, args.iterations, args.labels)?;
     println!("device            {}", r.device);
     println!("input             {}×{}, batch {}", r.size[0], r.size[1], r.batch_size);
     println!("parameters        {:.3} M", r.parameters as f64 / 1e6);
     println!("GFLOPs / image    {:.3}", r.gflops);
     println!("inference         {:.1} ms ({:.1} frames/s, batch 1)", 1e3 * r.inference_s, r.inference_fps);
-    println!("training step     {:.3} s ({:.1} images/s)", r.train_step_s, r.train_images_per_s);
+    println!(
+        "training step     {:.3} s ({:.1} images/s; {} labels, {:.1} classes an image)",
+        r.train_step_s, r.train_images_per_s, r.labels, r.classes_per_image
+    );
     println!("(medians of {} runs after a warm-up)", r.iterations);
     if let Some(p) = &args.json {
         write_json(p, &r)?;

@@ -146,9 +146,14 @@ fn bench_reports_the_cost_of_a_config() {
     let o = cli(dir.path(), &args);
     assert!(o.status.success() && text(&o).contains("GFLOPs"), "{}", text(&o));
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    for key in ["parameters", "gflops", "inference_fps", "train_images_per_s"] {
+    for key in ["parameters", "gflops", "inference_fps", "train_images_per_s", "classes_per_image"] {
         assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
     }
+    assert_eq!(v["labels"], "world", "{v}");
+    let mut bad = vec!["bench", "--iterations", "1", "--labels", "pixels"];
+    bad.extend_from_slice(TINY);
+    let o = cli(dir.path(), &bad);
+    assert!(!o.status.success() && text(&o).contains("--labels") && text(&o).contains("random"), "{}", text(&o));
 }
 
 /// The model tensors of a run's checkpoint, by name.

@@ -2,12 +2,16 @@
 //! counting), inference frames per second (batch 1, evaluation mode, the whole output
 //! including a label-free unfolding) and training images per second (forward, backward and
 //! Adam step at `train.batch_size`), as medians over repeated runs on synthetic inputs. No
-//! data set is read.
+//! data set is read: the training step's labels are the built-in weather world's, rendered
+//! on the fly, or uniformly random ([`BenchLabels`]). They matter only with the unfolding,
+//! whose InfoNCE cost grows with the square of the anchors an image has (at most M for each
+//! class present).
 
 use std::time::Instant;
 
+use advent_data::world::{RenderConfig, Scene};
 use advent_nn::optim::{split_decay, Adam, AdamConfig};
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, EvalLabels};
@@ -15,6 +19,75 @@ use crate::error::Result;
 use crate::network::Network;
 use crate::predict::class_set;
 use crate::train::device;
+
+/// The labels of the timed training step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BenchLabels {
+    /// Label maps of the built-in weather world at the config's size (frame 0 of scenes
+    /// 0, 1, …, ClearNoon): what training on it sees, about 15 classes a frame. Tags the
+    /// config's class set does not have are ignored.
+    #[default]
+    World,
+    /// A uniformly random class at every pixel: every class in every image, so the most
+    /// anchors the unfolding can have (the worst case).
+    Random,
+}
+
+impl std::fmt::Display for BenchLabels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::World => "world",
+            Self::Random => "random",
+        })
+    }
+}
+
+impl std::str::FromStr for BenchLabels {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "world" => Ok(Self::World),
+            "random" => Ok(Self::Random),
+            other => Err(format!("bench labels must be \"world\" or \"random\", got {other:?}")),
+        }
+    }
+}
+
+/// The labels (B, H, W) u32 for `labels` and the mean number of classes present an image.
+fn bench_labels(
+    labels: BenchLabels,
+    b: usize,
+    classes: usize,
+    [h, w]: [usize; 2],
+    dev: &Device,
+) -> Result<(Tensor, f64)> {
+    let host: Vec<u32> = match labels {
+        BenchLabels::Random => {
+            let t = (Tensor::rand(0f32, classes as f32, (b, h, w), dev)?.floor()?).to_dtype(DType::U32)?;
+            t.clamp(0u32, classes as u32 - 1)?.flatten_all()?.to_vec1()?
+        }
+        BenchLabels::World => {
+            let render = RenderConfig { height: h as u32, width: w as u32, ..RenderConfig::default() };
+            let weather = advent_data::weather::preset("ClearNoon")
+                .ok_or_else(|| candle_core::Error::Msg("bench: the ClearNoon weather preset is missing".into()))?;
+            let frames: Vec<_> =
+                (0..b as u64).map(|i| Scene::generate(0, i, 1, render.fps).render(0, &weather, &render, i)).collect();
+            let tag = |t: u8| if (t as usize) < classes { t as u32 } else { advent_data::IGNORE as u32 };
+            frames.iter().flat_map(|f| f.label.iter().map(|&t| tag(t))).collect()
+        }
+    };
+    let present: usize = host
+        .chunks(h * w)
+        .map(|img| {
+            let mut seen = vec![false; classes];
+            img.iter().filter(|&&y| (y as usize) < classes).for_each(|&y| seen[y as usize] = true);
+            seen.iter().filter(|&&s| s).count()
+        })
+        .sum();
+    Ok((Tensor::from_vec(host, (b, h, w), dev)?, present as f64 / b.max(1) as f64))
+}
 
 /// What `advent-cli bench` prints and writes as JSON.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -34,6 +107,10 @@ pub struct BenchReport {
     pub inference_s: f64,
     /// 1 / `inference_s`.
     pub inference_fps: f64,
+    /// The training step's labels.
+    pub labels: BenchLabels,
+    /// Mean number of classes present in an image of those labels.
+    pub classes_per_image: f64,
     /// Median seconds of one training step.
     pub train_step_s: f64,
     /// `batch_size / train_step_s`.
@@ -47,8 +124,10 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Measures `cfg`'s network with `iterations` timed runs (after one warm-up) of each.
-pub fn bench(cfg: &Config, iterations: usize) -> Result<BenchReport> {
+/// Measures `cfg`'s network with `iterations` timed runs (after one warm-up) of each, the
+/// training step on `labels`.
+pub fn bench(cfg: &Config, iterations: usize, labels: BenchLabels) -> Result<BenchReport> {
+    let label_kind = labels;
     let iterations = iterations.max(1);
     let dev = device(cfg.train.device)?;
     let classes = class_set(cfg).len();
@@ -60,7 +139,7 @@ pub fn bench(cfg: &Config, iterations: usize) -> Result<BenchReport> {
     let window = |n: usize| -> Result<Vec<Tensor>> {
         (0..=depth).map(|_| Ok(Tensor::randn(0f32, 1.0, (n, 3, h, w), &dev)?)).collect()
     };
-    let labels = (Tensor::rand(0f32, classes as f32, (b, h, w), &dev)?.floor()?).to_dtype(DType::U32)?;
+    let (labels, classes_per_image) = bench_labels(label_kind, b, classes, [h, w], &dev)?;
 
     let one = window(1)?;
     let mut times = Vec::new();
@@ -97,8 +176,30 @@ pub fn bench(cfg: &Config, iterations: usize) -> Result<BenchReport> {
         gflops: counts.flops as f64 / 1e9,
         inference_s,
         inference_fps: 1.0 / inference_s,
+        labels: label_kind,
+        classes_per_image,
         train_step_s,
         train_images_per_s: b as f64 / train_step_s,
         iterations,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{bench_labels, BenchLabels};
+    use candle_core::Device;
+
+    /// Random labels hit every class of an image this large; the weather world's frames have
+    /// fewer, every label is a class or ignored, and both kinds parse from their names.
+    #[test]
+    fn labels_and_their_classes() {
+        let (t, k) = bench_labels(BenchLabels::Random, 2, 23, [32, 64], &Device::Cpu).unwrap();
+        assert_eq!((t.dims(), k), (&[2usize, 32, 64][..], 23.0));
+        let (t, k) = bench_labels(BenchLabels::World, 3, 23, [128, 256], &Device::Cpu).unwrap();
+        assert!((5.0..23.0).contains(&k), "{k} classes an image");
+        let host = t.flatten_all().unwrap().to_vec1::<u32>().unwrap();
+        assert!(host.iter().all(|&y| y < 23 || y == advent_data::IGNORE as u32));
+        assert_eq!("random".parse::<BenchLabels>(), Ok(BenchLabels::Random));
+        assert!("all".parse::<BenchLabels>().unwrap_err().contains("world"));
+    }
 }
