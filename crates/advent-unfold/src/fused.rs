@@ -3,9 +3,8 @@
 //! passes over each image (softmax and the class sums `P_X`, then the per-pixel update),
 //! where the composition of candle ops of [`crate::bd::bd_grad_portable`] makes a dozen
 //! full-size passes, and its backward is one more kernel of three passes. The unfolding's
-//! layers use the same kernels as one op per layer (`BdLayerOp`: the step `x − σ G_BD` with
-//! the scaled InfoNCE term added at the anchors in the same pass) and gather the anchors'
-//! logits with an op whose backward is one sparse tensor (`GatherOp`). Every per-tile loop
+//! one op (`crate::whole`) calls the same kernels for the step `x − σ G_BD(x)` of each
+//! layer and its vector-Jacobian product (`bd_forward`, `bd_backward`). Every per-tile loop
 //! runs under pulp's run-time dispatch (`vectorized`), so that it is compiled for AVX-512
 //! or AVX2 where the machine has them: `G_BD`'s forward and backward took 28% less CPU time
 //! for it on this AVX-512 machine.
@@ -36,7 +35,7 @@
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use crate::{check_inputs, BC_FLOOR, PX_FLOOR};
@@ -161,7 +160,12 @@ impl BdLabels {
         Self::new(&labels, Some(ignore_index), b, c, h * w)
     }
 
-    fn check(&self, l: &Layout, what: &str) -> Result<()> {
+    /// The number of classes C.
+    pub(crate) fn c(&self) -> usize {
+        self.c
+    }
+
+    pub(crate) fn check(&self, l: &Layout, what: &str) -> Result<()> {
         let n = l.shape().elem_count();
         if n != self.b * self.c * self.p || l.dims().len() < 2 || l.dims()[0] != self.b || l.dims()[1] != self.c {
             bail!(
@@ -177,7 +181,7 @@ impl BdLabels {
 }
 
 /// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
-fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
         None => bail!("{what}: input is not contiguous"),
@@ -352,14 +356,14 @@ impl ImageBd {
 
 /// What the forward kernel leaves for the backward: the softmax (B·C·P, in the logits'
 /// dtype) and the per-image class sums (B·C).
-struct BdCache {
+pub(crate) struct BdCache {
     s: CpuStorage,
     sums: Vec<f64>,
 }
 
 /// The forward kernel on contiguous logits `x` (B, C, P): `G_BD`, or `x − σ · G_BD` when
 /// `step` is `Some(σ)`; with the softmax and the class sums for the backward.
-fn bd_forward<T: Real>(x: &[T], lab: &BdLabels, step: Option<T>) -> (Vec<T>, BdCache) {
+pub(crate) fn bd_forward<T: Real>(x: &[T], lab: &BdLabels, step: Option<T>) -> (Vec<T>, BdCache) {
     let c = lab.c;
     let (s, sums) = softmax_pass(x, lab);
     let g: Vec<T> = ImageBd::all(&sums, lab).into_iter().flat_map(|i| i.g).map(T::from_f64).collect();
@@ -420,16 +424,16 @@ type Pass1<T> = (Vec<T>, Vec<T>, Vec<f64>, f64);
 /// The backward kernel at contiguous logits `x` (B, C, P) for the upstream gradient `u`
 /// (B, C, P): the VJP of `G_BD` and `−Σ u · G_BD`; with `step = Some(σ)` the first is
 /// `u − σ · VJP` (the gradient of `x − σ · G_BD`). See the module documentation.
-fn bd_backward<T: Real>(
+pub(crate) fn bd_backward<T: Real>(
     x: &[T],
     u: &[T],
     lab: &BdLabels,
     step: Option<T>,
-    cache: Option<BdCache>,
+    cache: Option<&BdCache>,
 ) -> Result<(Vec<T>, f64)> {
     let c = lab.c;
     let recomputed;
-    let (s, sums): (&[T], &[f64]) = match &cache {
+    let (s, sums): (&[T], &[f64]) = match cache {
         Some(BdCache { s, sums }) => (s.as_slice::<T>()?, sums),
         None => {
             recomputed = softmax_pass(x, lab);
@@ -615,60 +619,6 @@ impl CustomOp1 for BdGradOp {
     }
 }
 
-/// One unfolding step of the Bhattacharyya term, `x − σ · G_BD(x)`, on logits (B, C, …) and a
-/// rank-0 step `σ` of their dtype; backward (to both) through [`BdVjp`].
-pub(crate) struct BdStepOp {
-    labels: Arc<BdLabels>,
-    cache: Arc<Mutex<Option<BdCache>>>,
-}
-
-/// The rank-0 step of the dtype `T` from its storage.
-fn scalar<T: Real>(s: &CpuStorage, l: &Layout, what: &str) -> Result<T> {
-    if l.shape().elem_count() != 1 {
-        bail!("{what}: the step must be a scalar, got shape {:?}", l.dims());
-    }
-    Ok(slice::<T>(s, l, what)?[0])
-}
-
-impl BdStepOp {
-    fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let what = "Unfolding G_BD step";
-        self.labels.check(l1, what)?;
-        let x = slice::<T>(s1, l1, what)?;
-        let (out, cache) = bd_forward(x, &self.labels, Some(scalar::<T>(s2, l2, what)?));
-        if let Ok(mut c) = self.cache.lock() {
-            *c = Some(cache);
-        }
-        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
-    }
-}
-
-impl CustomOp2 for BdStepOp {
-    fn name(&self) -> &'static str {
-        "advent-bd-step"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        if s1.dtype() != s2.dtype() {
-            bail!("Unfolding G_BD step: step dtype {:?} differs from the logits' {:?}", s2.dtype(), s1.dtype());
-        }
-        match s1.dtype() {
-            DType::F32 => self.run::<f32>(s1, l1, s2, l2),
-            DType::F64 => self.run::<f64>(s1, l1, s2, l2),
-            d => bail!("Unfolding G_BD step CPU kernel: unsupported dtype {d:?}"),
-        }
-    }
-
-    fn bwd(&self, x: &Tensor, step: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let vjp = BdVjp { labels: self.labels.clone(), cache: self.cache.clone() };
-        let both = x.contiguous()?.apply_op3_no_bwd(&grad.contiguous()?, &step.contiguous()?, &vjp)?;
-        let n = x.elem_count();
-        let dx = both.narrow(0, 0, n)?.reshape(x.shape())?;
-        let dstep = both.narrow(0, n, 1)?.reshape(step.shape())?;
-        Ok((Some(dx), Some(dstep)))
-    }
-}
-
 /// The backward kernels of [`BdGradOp`] and [`BdStepOp`], forward only. As a `CustomOp2` on
 /// `(x, u)`: `∂(Σ u · G_BD)/∂x`. As a `CustomOp3` on `(x, u, σ)`: the gradients of
 /// `Σ u · (x − σ G_BD)` for `x` and then `σ`, flat in one vector of `B·C·P + 1` entries.
@@ -690,11 +640,11 @@ impl BdVjp {
             bail!("{what}: gradient shape {:?} differs from the logits' {:?}", u.1.dims(), x.1.dims());
         }
         let (xs, us) = (slice::<T>(x.0, x.1, what)?, slice::<T>(u.0, u.1, what)?);
-        bd_backward(xs, us, &self.labels, step, take_cache(&self.cache, T::DTYPE))
+        bd_backward(xs, us, &self.labels, step, take_cache(&self.cache, T::DTYPE).as_ref())
     }
 }
 
-fn same_dtype(a: &CpuStorage, b: &CpuStorage, what: &str) -> Result<()> {
+pub(crate) fn same_dtype(a: &CpuStorage, b: &CpuStorage, what: &str) -> Result<()> {
     if a.dtype() != b.dtype() {
         bail!("{what}: dtype {:?} differs from the logits' {:?}", b.dtype(), a.dtype());
     }
@@ -718,183 +668,6 @@ impl CustomOp2 for BdVjp {
             d => bail!("bd_grad_fused backward CPU kernel: unsupported dtype {d:?}"),
         }
     }
-}
-
-impl CustomOp3 for BdVjp {
-    fn name(&self) -> &'static str {
-        "advent-bd-step-vjp"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        fn go<T: Real>(
-            op: &BdVjp,
-            a: (&CpuStorage, &Layout),
-            b: (&CpuStorage, &Layout),
-            c: (&CpuStorage, &Layout),
-        ) -> Result<(CpuStorage, Shape)> {
-            let step = scalar::<T>(c.0, c.1, "Unfolding G_BD step backward")?;
-            let (mut dx, dstep) = op.run::<T>(a, b, Some(step))?;
-            dx.push(T::from_f64(dstep));
-            let n = dx.len();
-            Ok((T::to_cpu_storage_owned(dx), Shape::from(n)))
-        }
-        same_dtype(s1, s2, "Unfolding G_BD step backward")?;
-        same_dtype(s1, s3, "Unfolding G_BD step backward")?;
-        match s1.dtype() {
-            DType::F32 => go::<f32>(self, (s1, l1), (s2, l2), (s3, l3)),
-            DType::F64 => go::<f64>(self, (s1, l1), (s2, l2), (s3, l3)),
-            d => bail!("Unfolding G_BD step backward CPU kernel: unsupported dtype {d:?}"),
-        }
-    }
-}
-
-/// `x − step · G_BD(x)` for logits `x` (B, C, …) through the fused kernel, `step` a rank-0
-/// tensor of the logits' dtype; differentiable with respect to both. The caller checks [`fast`].
-pub(crate) fn bd_step_with(x: &Tensor, step: &Tensor, labels: &Arc<BdLabels>) -> Result<Tensor> {
-    let op = BdStepOp { labels: labels.clone(), cache: Arc::default() };
-    x.contiguous()?.apply_op2(&step.contiguous()?, op)
-}
-
-/// A whole unfolded layer on the CPU, `x − σ · G_BD(x) + scatter(v)`: the step of
-/// [`BdStepOp`] with the InfoNCE term added at the anchors' flat indices `idx` in the same
-/// pass, where `index_add` would copy the whole tensor and add three full-size nodes to the
-/// graph (each a zeroed tensor and an addition in candle's backward). Inputs `(x, σ, v)` with
-/// `v` (N·C) the already scaled `−η γ G_con` at `idx`; backward to all three: `x` and `σ`
-/// through [`BdVjp`], `v` gathers the upstream gradient at `idx`.
-pub(crate) struct BdLayerOp {
-    step: BdStepOp,
-    idx: Arc<Vec<u32>>,
-}
-
-impl BdLayerOp {
-    fn run<T: Real>(
-        &self,
-        x: (&CpuStorage, &Layout),
-        step: (&CpuStorage, &Layout),
-        v: (&CpuStorage, &Layout),
-    ) -> Result<(CpuStorage, Shape)> {
-        let what = "Unfolding layer";
-        let lab = &self.step.labels;
-        lab.check(x.1, what)?;
-        let (mut out, cache) = bd_forward(slice::<T>(x.0, x.1, what)?, lab, Some(scalar::<T>(step.0, step.1, what)?));
-        if let Ok(mut c) = self.step.cache.lock() {
-            *c = Some(cache);
-        }
-        let v = slice::<T>(v.0, v.1, what)?;
-        if v.len() != self.idx.len() {
-            bail!("{what}: {} InfoNCE values for {} anchor indices", v.len(), self.idx.len());
-        }
-        for (&i, &val) in self.idx.iter().zip(v) {
-            match out.get_mut(i as usize) {
-                Some(o) => *o += val,
-                None => bail!("{what}: anchor index {i} outside the {} logits", out.len()),
-            }
-        }
-        Ok((T::to_cpu_storage_owned(out), x.1.shape().clone()))
-    }
-}
-
-impl CustomOp3 for BdLayerOp {
-    fn name(&self) -> &'static str {
-        "advent-unfold-layer"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        same_dtype(s1, s2, "Unfolding layer")?;
-        same_dtype(s1, s3, "Unfolding layer")?;
-        match s1.dtype() {
-            DType::F32 => self.run::<f32>((s1, l1), (s2, l2), (s3, l3)),
-            DType::F64 => self.run::<f64>((s1, l1), (s2, l2), (s3, l3)),
-            d => bail!("Unfolding layer CPU kernel: unsupported dtype {d:?}"),
-        }
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        step: &Tensor,
-        _v: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dstep) = CustomOp2::bwd(&self.step, x, step, res, grad)?;
-        let idx = Tensor::from_slice(&self.idx, self.idx.len(), grad.device())?;
-        let dv = grad.flatten_all()?.index_select(&idx, 0)?;
-        Ok((dx, dstep, Some(dv)))
-    }
-}
-
-/// The values of `x` (any shape) at the flat indices `idx`, (N,), as a custom op whose
-/// backward scatters into one zeroed tensor, where `flatten_all` and `index_select` would
-/// make two full-size gradients in candle's backward.
-struct GatherOp {
-    idx: Arc<Vec<u32>>,
-}
-
-impl GatherOp {
-    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice::<T>(s, l, "anchor gather")?;
-        let out =
-            self.idx.iter().map(|&i| x.get(i as usize).copied()).collect::<Option<Vec<T>>>().ok_or_else(|| {
-                candle_core::Error::Msg(format!("anchor gather: an index is outside the {} logits", x.len()))
-            })?;
-        Ok((T::to_cpu_storage_owned(out), Shape::from(self.idx.len())))
-    }
-}
-
-impl CustomOp1 for GatherOp {
-    fn name(&self) -> &'static str {
-        "advent-anchor-gather"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("anchor gather CPU kernel: unsupported dtype {d:?}"),
-        }
-    }
-
-    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let idx = Tensor::from_slice(&self.idx, self.idx.len(), x.device())?;
-        let zeros = Tensor::zeros(x.elem_count(), x.dtype(), x.device())?;
-        Ok(Some(zeros.index_add(&idx, &grad.flatten_all()?, 0)?.reshape(x.shape())?))
-    }
-}
-
-/// One unfolded layer through [`BdLayerOp`]: `x − step · G_BD(x)` plus `v` (N·C, scaled
-/// `G_con`) added at the flat indices `idx` of `x` (B, C, …). Differentiable with respect
-/// to `x`, `step` and `v`. The caller checks [`fast`].
-pub(crate) fn bd_layer_with(
-    x: &Tensor,
-    step: &Tensor,
-    v: &Tensor,
-    idx: &Arc<Vec<u32>>,
-    labels: &Arc<BdLabels>,
-) -> Result<Tensor> {
-    let op = BdLayerOp { step: BdStepOp { labels: labels.clone(), cache: Arc::default() }, idx: idx.clone() };
-    x.contiguous()?.apply_op3(&step.contiguous()?, &v.contiguous()?, op)
-}
-
-/// `x` (any shape, CPU, f32 or f64) at the flat indices `idx`, (N,); differentiable.
-pub(crate) fn gather_with(x: &Tensor, idx: &Arc<Vec<u32>>) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(GatherOp { idx: idx.clone() })
 }
 
 /// `G_BD` of `logits` (B, C, …, contiguous or not) through the fused kernel, for labels

@@ -3,16 +3,17 @@
 //! per-pixel gradients `G_BD` and `G_con`. Every formula is differentiable, so training can
 //! back-propagate *through* the gradients: a composition of candle's tensor ops on every
 //! device, and on CPU tensors in f32 or f64 fused kernels with analytic backwards for the
-//! hot parts (`G_BD`, [`fused`]; the InfoNCE attention of the unfolding) — the
-//! "portability rule", both paths tested against each other and finite differences.
+//! hot parts (`G_BD`, [`fused`]; the whole unfolding, one op built on them and on a block
+//! kernel of the InfoNCE attention) — the "portability rule", both paths tested against each
+//! other and finite differences.
 //!
 //! On top of them, [`Unfolding`] is the K-layer unfolding of §3.3 (paper Algorithm 1, eq. 4)
 //! with its learnable `(α_k, γ_k, η_k)`, and [`vrs_penalty`] the vanilla-regularizer
-//! ablation. This crate knows nothing of data, models or training (it depends on candle
-//! alone, so it can be used on its own): it takes logits `(B, C, H, W)` (f32 or f64) and
-//! labels `(B, H, W)` (u32) and returns tensors.
+//! ablation. This crate knows nothing of data, models or training (it depends on no other
+//! crate of the workspace, so it can be used on its own): it takes logits `(B, C, H, W)`
+//! (f32 or f64) and labels `(B, H, W)` (u32) and returns tensors.
 //!
-//! Modules: [`bd`] (§3.1), [`fused`] (the fused CPU kernels of `G_BD` and of a whole layer),
+//! Modules: [`bd`] (§3.1), [`fused`] (the fused CPU kernels of `G_BD` and its backward),
 //! [`contrast`] (§3.2), [`unfold`] (§3.3 and VRs); everything public is re-exported here.
 
 pub mod bd;
@@ -20,6 +21,7 @@ pub mod contrast;
 pub mod fused;
 mod nce;
 pub mod unfold;
+mod whole;
 
 pub use bd::{bd_grad, bd_grad_portable, bd_loss};
 pub use contrast::{info_nce_grad, info_nce_loss, sample_anchors, ContrastConfig, ImageAnchors};

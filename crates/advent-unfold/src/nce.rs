@@ -21,9 +21,7 @@
 //! `[w^B − w^A; S̄]ᵀ [Ȳ_blk; E_blk / τ]`; the contributions are added in block order, so the
 //! result does not depend on the thread count. Used only for CPU tensors in f32 or f64.
 
-use std::sync::{Arc, Mutex};
-
-use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Storage, StorageRef, Tensor, WithDType};
+use candle_core::{bail, Result, Storage, StorageRef, Tensor, WithDType};
 use rayon::prelude::*;
 
 use crate::fused::Real;
@@ -301,7 +299,7 @@ fn add_rows<T: Real>(out: &mut [T], t: &Tensor, row: usize) -> Result<()> {
 
 /// The forward over all images, `e` (N, C) detached and contiguous: `Y` (N, C), blocks in
 /// parallel; rows outside every image are 0.
-fn forward_all<T: Real>(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
+pub(crate) fn forward_all<T: Real>(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
     let (n_all, c) = e.dims2()?;
     let ims = images_of(e, images)?;
     let blks = blocks_of(&ims);
@@ -316,7 +314,7 @@ fn forward_all<T: Real>(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Te
 /// The backward over all images: `Ē` (N, C) for the upstream gradient `grad` (N, C), blocks
 /// in parallel, their contributions added in a fixed order (so the result does not depend on
 /// the thread count).
-fn backward_all<T: Real>(e: &Tensor, grad: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
+pub(crate) fn backward_all<T: Real>(e: &Tensor, grad: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
     let (n_all, c) = e.dims2()?;
     let ims = images_of(e, images)?;
     let ybars: Vec<Tensor> =
@@ -333,58 +331,63 @@ fn backward_all<T: Real>(e: &Tensor, grad: &Tensor, images: &[ImageRuns], tau: f
     Tensor::from_vec(out, (n_all, c), e.device())
 }
 
-/// Hands the precomputed forward result to the graph of `e`, with the backward above.
-struct NceAttach {
-    out: Mutex<Option<Tensor>>,
-    images: Arc<Vec<ImageRuns>>,
-    tau: f64,
-}
+#[cfg(test)]
+mod tests {
+    use std::sync::{Arc, Mutex};
 
-fn take_out<T: WithDType>(y: &Tensor) -> Result<(CpuStorage, Shape)> {
-    Ok((T::to_cpu_storage_owned(y.flatten_all()?.to_vec1::<T>()?), y.shape().clone()))
-}
-
-impl CustomOp1 for NceAttach {
-    fn name(&self) -> &'static str {
-        "advent-info-nce-attend"
+    use super::{backward_all, forward_all, ImageRuns};
+    use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, WithDType};
+    /// The kernels as one differentiable op, for the tests: hands the precomputed forward
+    /// result to the graph of `e`, with [`backward_all`] as its backward.
+    struct NceAttach {
+        out: Mutex<Option<Tensor>>,
+        images: Arc<Vec<ImageRuns>>,
+        tau: f64,
     }
 
-    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
-        let y = self.out.lock().map_err(|_| candle_core::Error::Msg("InfoNCE attend: poisoned lock".into()))?.take();
-        let Some(y) = y else { bail!("InfoNCE attend: the forward result was already taken") };
-        match y.dtype() {
-            DType::F32 => take_out::<f32>(&y),
-            DType::F64 => take_out::<f64>(&y),
-            d => bail!("InfoNCE attend CPU kernel: unsupported dtype {d:?}"),
+    fn take_out<T: WithDType>(y: &Tensor) -> Result<(CpuStorage, Shape)> {
+        Ok((T::to_cpu_storage_owned(y.flatten_all()?.to_vec1::<T>()?), y.shape().clone()))
+    }
+
+    impl CustomOp1 for NceAttach {
+        fn name(&self) -> &'static str {
+            "advent-info-nce-attend"
+        }
+
+        fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+            let y =
+                self.out.lock().map_err(|_| candle_core::Error::Msg("InfoNCE attend: poisoned lock".into()))?.take();
+            let Some(y) = y else { bail!("InfoNCE attend: the forward result was already taken") };
+            match y.dtype() {
+                DType::F32 => take_out::<f32>(&y),
+                DType::F64 => take_out::<f64>(&y),
+                d => bail!("InfoNCE attend CPU kernel: unsupported dtype {d:?}"),
+            }
+        }
+
+        fn bwd(&self, e: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+            let e = e.detach().contiguous()?;
+            Ok(Some(match e.dtype() {
+                DType::F32 => backward_all::<f32>(&e, grad, &self.images, self.tau)?,
+                DType::F64 => backward_all::<f64>(&e, grad, &self.images, self.tau)?,
+                d => bail!("InfoNCE attend backward: unsupported dtype {d:?}"),
+            }))
         }
     }
 
-    fn bwd(&self, e: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let e = e.detach().contiguous()?;
-        Ok(Some(match e.dtype() {
-            DType::F32 => backward_all::<f32>(&e, grad, &self.images, self.tau)?,
-            DType::F64 => backward_all::<f64>(&e, grad, &self.images, self.tau)?,
-            d => bail!("InfoNCE attend backward: unsupported dtype {d:?}"),
-        }))
+    /// `Σ_k w^B_ak e_k − Σ_u w^A_au e_u` for every anchor of `e` (N, C), a CPU tensor in f32 or
+    /// f64, images and class groups given by `images` (covering the rows of `e` in order);
+    /// rows of anchors without a loss are 0. Differentiable with respect to `e` (keys included).
+    fn attend_diff(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
+        let ed = e.detach().contiguous()?;
+        let y = match e.dtype() {
+            DType::F32 => forward_all::<f32>(&ed, images, tau)?,
+            DType::F64 => forward_all::<f64>(&ed, images, tau)?,
+            d => bail!("InfoNCE attend: unsupported dtype {d:?}"),
+        };
+        e.apply_op1(NceAttach { out: Mutex::new(Some(y)), images: Arc::new(images.to_vec()), tau })
     }
-}
 
-/// `Σ_k w^B_ak e_k − Σ_u w^A_au e_u` for every anchor of `e` (N, C), a CPU tensor in f32 or
-/// f64, images and class groups given by `images` (covering the rows of `e` in order);
-/// rows of anchors without a loss are 0. Differentiable with respect to `e` (keys included).
-pub(crate) fn attend_diff(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
-    let ed = e.detach().contiguous()?;
-    let y = match e.dtype() {
-        DType::F32 => forward_all::<f32>(&ed, images, tau)?,
-        DType::F64 => forward_all::<f64>(&ed, images, tau)?,
-        d => bail!("InfoNCE attend: unsupported dtype {d:?}"),
-    };
-    e.apply_op1(NceAttach { out: Mutex::new(Some(y)), images: Arc::new(images.to_vec()), tau })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{attend_diff, ImageRuns};
     use advent_testkit::{assert_close, check_grad, rand_tensor, to_vec};
     use candle_core::{DType, Device, Result, Tensor, Var};
 

@@ -6,16 +6,17 @@
 //! [`crate::info_nce_grad`] (the tests hold it to them), but fused for speed: `P_Y` and the
 //! class buckets of the labels computed once per call, the anchors of the whole batch
 //! gathered in one pass over the raw logits (the softmax is taken at the anchors only), and
-//! `G_con` added straight into the layer's output. On CPU tensors in f32 or f64 a whole
-//! layer is one op of [`crate::fused`], `x − ηα G_BD(x)` with the scaled `G_con` added at
-//! the anchors in the same pass and an analytic backward; the anchors' logits come through
-//! a gather op whose backward is one sparse tensor, and the InfoNCE attention through the
-//! block kernel of `crate::nce` (gemms for the similarities, one host pass for both masked
-//! softmaxes, its own backward). Fewer full-size nodes matter: candle's backward makes a
-//! zeroed tensor and an addition for each. Elsewhere ([`Unfolding::forward_portable`])
-//! everything is candle ops: one softmax per layer for `G_BD`, the anchors gathered with
-//! `index_select` and scattered with `index_add`, and the `U_a` softmaxes done per class
-//! block rather than on the full anchor-by-anchor matrix.
+//! `G_con` added straight into the layer's output. On CPU tensors in f32 or f64 all K layers
+//! are one op (`crate::whole`) with a hand-written backward that runs the upstream gradient
+//! back through the layers in one buffer: the kernels of [`crate::fused`] for
+//! `x − ηα G_BD(x)`, the block kernel of `crate::nce` for the InfoNCE attention (gemms for
+//! the similarities, one host pass for both masked softmaxes), and host loops for the
+//! anchors' softmax and `G_con`. One op matters because candle's backward makes a zeroed
+//! tensor and an addition for every full-size node. Elsewhere
+//! ([`Unfolding::forward_portable`]) everything is candle ops, layer by layer: one softmax
+//! per layer for `G_BD`, the anchors gathered with `index_select` and scattered with
+//! `index_add`, and the `U_a` softmaxes done per class block rather than on the full
+//! anchor-by-anchor matrix.
 //!
 //! Invariants: the labels ŷ (ground truth, or `argmax_C x⁽⁰⁾` in label-free mode) are fixed
 //! for the whole call; the anchors of layer k depend only on ŷ, the configuration and
@@ -30,8 +31,9 @@ use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
 use crate::contrast::{bucket_by_class, draw_anchors, splitmix64, ClassPixels, ImageAnchors};
-use crate::fused::{bd_layer_with, bd_step_with, fast, gather_with, BdLabels};
-use crate::nce::{attend_diff, ImageRuns};
+use crate::fused::{fast, BdLabels};
+use crate::nce::ImageRuns;
+use crate::whole::{LayerAnchors, UnfoldOp};
 use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, softmax_rows, spread_c, ContrastConfig};
 use crate::{BC_FLOOR, NEG_BIG, PX_FLOOR};
 
@@ -157,9 +159,9 @@ impl Unfolding {
     /// [`layer_seed`]`(cfg.contrast.seed, seed, k)`, so the same seed, labels and config give
     /// the same output, and a trainer passes a fresh seed per step.
     ///
-    /// CPU logits in f32 or f64 run each layer as the fused kernels of the module
-    /// documentation (the `G_BD` of [`crate::bd_grad_fused`], the InfoNCE block kernel);
-    /// every other device runs [`Unfolding::forward_portable`]'s composition of candle ops.
+    /// CPU logits in f32 or f64 run all layers as the one op of the module documentation
+    /// (the kernels of [`crate::bd_grad_fused`] and the InfoNCE block kernel inside); every
+    /// other device runs [`Unfolding::forward_portable`]'s composition of candle ops.
     pub fn forward(&self, logits: &Tensor, labels: RegLabels<'_>, seed: u64) -> Result<Tensor> {
         self.run(logits, labels, seed, !fast(logits), "Unfolding::forward")
     }
@@ -175,6 +177,9 @@ impl Unfolding {
         let dt = logits.dtype();
         let prep = Prepared::new(logits, labels, &self.cfg.contrast, portable, what)?;
         let x0 = logits.reshape((b, c, h * w))?; // (B, C, P)
+        if let BdPath::Fused(bd_labels) = &prep.bd {
+            return self.run_fused(&x0, &prep, bd_labels, seed)?.reshape(logits.shape());
+        }
         let mut x = x0.clone();
         for (k, [alpha, gamma, eta]) in self.params.iter().enumerate() {
             let eta = eta.to_dtype(dt)?;
@@ -184,6 +189,30 @@ impl Unfolding {
             x = layer(&x, &prep, &step_bd, &step_con, &self.cfg.contrast, seed_k)?;
         }
         (x0 + x)?.reshape(logits.shape())
+    }
+
+    /// All K layers as the one CPU op of `crate::whole`, on `x0` (B, C, P).
+    fn run_fused(&self, x0: &Tensor, prep: &Prepared, bd_labels: &Arc<BdLabels>, seed: u64) -> Result<Tensor> {
+        let (b, c, p) = x0.dims3()?;
+        let dt = x0.dtype();
+        let mut steps = Vec::with_capacity(self.params.len());
+        let mut layers = Vec::with_capacity(self.params.len());
+        for (k, [alpha, gamma, eta]) in self.params.iter().enumerate() {
+            let eta = eta.to_dtype(dt)?;
+            let pair = [(&eta * alpha.to_dtype(dt)?)?, (&eta * gamma.to_dtype(dt)?)?]; // η_k α_k, η_k γ_k
+            steps.push(Tensor::stack(&pair, 0)?);
+            let seed_k = layer_seed(self.cfg.contrast.seed, seed, k);
+            let anchors = draw_anchors(&prep.buckets, self.cfg.contrast.anchors_per_class, seed_k);
+            layers.push(AnchorPlan::new(&anchors, b, c, p)?.map(|plan| LayerAnchors {
+                idx: plan.idx,
+                n: plan.n,
+                valid: plan.valid.iter().map(|&v| v > 0.0).collect(),
+                runs: plan.runs,
+            }));
+        }
+        let steps = Tensor::stack(&steps, 0)?; // (K, 2)
+        let op = UnfoldOp::new(bd_labels.clone(), layers, self.cfg.contrast.tau);
+        x0.contiguous()?.apply_op2(&steps, op)
     }
 
     /// The current `(α_k, γ_k, η_k)` of every layer, for the per-epoch log.
@@ -292,39 +321,33 @@ fn layer(
     seed: u64,
 ) -> Result<Tensor> {
     let (b, c, p) = x.dims3()?;
+    let BdPath::Portable { mask, n_safe, sqrt_py } = &prep.bd else {
+        candle_core::bail!("Unfolding: the fused path runs as one op (crate::whole), not layer by layer")
+    };
     let anchors = draw_anchors(&prep.buckets, ccfg.anchors_per_class, seed);
     let plan = AnchorPlan::new(&anchors, b, c, p)?;
-    if let (BdPath::Fused(labels), Some(plan)) = (&prep.bd, &plan) {
-        // One op for the whole layer; the InfoNCE term rides in its output pass.
-        let g_con = plan.g_con(x, ccfg.tau, true)?; // (N, C)
-        let v = g_con.broadcast_mul(&step_con.neg()?)?.flatten_all()?;
-        return bd_layer_with(x, step_bd, &v, &plan.idx, labels);
-    }
-    let x_bd = match &prep.bd {
-        BdPath::Fused(labels) => bd_step_with(x, step_bd, labels)?,
-        BdPath::Portable { mask, n_safe, sqrt_py } => {
-            // s (B, C, P); G_BD = m ⊙ s ⊙ (g − Σ_c s g) = sm ⊙ (g − Σ_c sm g) with sm = m ⊙ s,
-            // m ∈ {0, 1}.
-            let s = softmax_dim1(x)?;
-            let sm = match mask {
-                Some(m) => s.broadcast_mul(m)?,
-                None => s,
-            };
-            let px = sm.sum_keepdim(2)?.broadcast_div(n_safe)?; // (B, C, 1)
-            let sqrt_px = px.maximum(PX_FLOOR)?.sqrt()?;
-            // BC (B, 1, 1); g divided in two steps so that no divisor squared in the backward
-            // underflows in f32.
-            let bc = (&sqrt_px * sqrt_py)?.sum_keepdim(1)?.maximum(BC_FLOOR)?;
-            let g = (sqrt_py / &sqrt_px)?.broadcast_div(&(bc * 2.0)?)?.neg()?; // (B, C, 1)
-            let g = g.broadcast_mul(step_bd)?; // η α g, (B, C, 1)
-            let sg = g.reshape((b, 1, c))?.matmul(&sm)?; // Σ_c sm g, (B, 1, P)
-            (x - (&sm * g.broadcast_sub(&spread_c(&sg, c)?)?)?)?
-        }
+    let x_bd = {
+        // s (B, C, P); G_BD = m ⊙ s ⊙ (g − Σ_c s g) = sm ⊙ (g − Σ_c sm g) with sm = m ⊙ s,
+        // m ∈ {0, 1}.
+        let s = softmax_dim1(x)?;
+        let sm = match mask {
+            Some(m) => s.broadcast_mul(m)?,
+            None => s,
+        };
+        let px = sm.sum_keepdim(2)?.broadcast_div(n_safe)?; // (B, C, 1)
+        let sqrt_px = px.maximum(PX_FLOOR)?.sqrt()?;
+        // BC (B, 1, 1); g divided in two steps so that no divisor squared in the backward
+        // underflows in f32.
+        let bc = (&sqrt_px * sqrt_py)?.sum_keepdim(1)?.maximum(BC_FLOOR)?;
+        let g = (sqrt_py / &sqrt_px)?.broadcast_div(&(bc * 2.0)?)?.neg()?; // (B, C, 1)
+        let g = g.broadcast_mul(step_bd)?; // η α g, (B, C, 1)
+        let sg = g.reshape((b, 1, c))?.matmul(&sm)?; // Σ_c sm g, (B, 1, P)
+        (x - (&sm * g.broadcast_sub(&spread_c(&sg, c)?)?)?)?
     };
     match plan {
         None => Ok(x_bd),
         Some(plan) => {
-            let g_con = plan.g_con(x, ccfg.tau, false)?; // (N, C)
+            let g_con = plan.g_con(x, ccfg.tau)?; // (N, C)
             let src = g_con.broadcast_mul(&step_con.neg()?)?.flatten_all()?;
             let idx = Tensor::from_slice(&plan.idx, plan.idx.len(), x.device())?;
             x_bd.flatten_all()?.index_add(&idx, &src, 0)?.reshape((b, c, p))
@@ -455,25 +478,16 @@ impl AnchorPlan {
     }
 
     /// `G_con` at the anchors, (N, C) in the anchor-major order of `idx`, from the logits `x`
-    /// (B, C, P): the softmax is taken only at the anchors, after gathering their logits.
-    /// `fused`: the gather and the attention through the CPU kernels ([`gather_with`],
-    /// [`crate::nce`]; CPU tensors in f32 or f64 only), else through candle ops.
-    fn g_con(&self, x: &Tensor, tau: f64, fused: bool) -> Result<Tensor> {
+    /// (B, C, P), in candle ops: the softmax is taken only at the anchors, after gathering
+    /// their logits.
+    fn g_con(&self, x: &Tensor, tau: f64) -> Result<Tensor> {
         let (dev, dt) = (x.device(), x.dtype());
         let c = x.dim(1)?;
-        let logits = if fused {
-            gather_with(x, &self.idx)?
-        } else {
-            x.flatten_all()?.index_select(&Tensor::from_slice(&self.idx, self.idx.len(), dev)?, 0)?
-        };
+        let logits = x.flatten_all()?.index_select(&Tensor::from_slice(&self.idx, self.idx.len(), dev)?, 0)?;
         let e = softmax_rows(&logits.reshape((self.n, c))?)?; // e_a, (N, C)
-        let diff = if fused {
-            attend_diff(&e, &self.runs, tau)?
-        } else {
-            let hb = self.img.attend(&e, tau)?; // Σ_k w^B_k e_k
-            let ha = self.grp.attend(&e, tau)?; // Σ_u w^A_u e_u
-            (hb - ha)?
-        };
+        let hb = self.img.attend(&e, tau)?; // Σ_k w^B_k e_k
+        let ha = self.grp.attend(&e, tau)?; // Σ_u w^A_u e_u
+        let diff = (hb - ha)?;
         let h = (diff / tau)?; // h_a, (N, C)
         let eh = (&e * &h)?.sum_keepdim(1)?; // (N, 1)
         let valid = Tensor::from_slice(&self.valid, (self.n, 1), dev)?.to_dtype(dt)?;

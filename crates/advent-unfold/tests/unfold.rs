@@ -335,7 +335,29 @@ fn errors(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// Two backward passes through one forward give the same gradients, for the logits and
+/// every scalar (the CPU op keeps what its backward needs instead of consuming it).
+fn backward_twice(dev: &Device) -> Result<()> {
+    let t = target(dev)?;
+    let (vm, u) = build(&ucfg(3, 3, 0), dev)?;
+    let x = Var::from_tensor(&logits(95, dev)?)?;
+    let r = rand_tensor(&[B, C, H, W], 96, dev)?;
+    let loss = (u.forward(x.as_tensor(), RegLabels::Truth(&t), 4)? * &r)?.sum_all()?;
+    let (g1, g2) = (loss.backward()?, loss.backward()?);
+    let mut tensors = vec![x.as_tensor().clone()];
+    for k in 0..3 {
+        for n in ["alpha", "gamma", "eta"] {
+            tensors.push(var(&vm, &format!("unfold.{k}.{n}")).as_tensor().clone());
+        }
+    }
+    for v in &tensors {
+        assert_eq!(to_vec(g1.get(v).expect("gradient"))?, to_vec(g2.get(v).expect("gradient"))?);
+    }
+    Ok(())
+}
+
 device_tests!(
+    backward_twice,
     layers_by_hand,
     gradients_reach_every_scalar,
     finite_differences_truth,
