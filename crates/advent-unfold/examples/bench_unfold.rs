@@ -2,8 +2,9 @@
 //! `Σ out · R`, median over several runs after one warm-up, in ms per call.
 //!
 //! `cargo run --release -p advent-unfold --example bench_unfold -- [--layers K] [--anchors M]
-//! [--batch B] [--runs N] [--predicted]`; defaults K = 5, M = 64, B = 8, N = 5, logits
-//! (B, 23, 128, 256) f32, labels in blocks of classes with about 10% ignored. `--anchors 0`
+//! [--batch B] [--runs N] [--classes K] [--predicted]`; defaults K = 5, M = 64, B = 8, N = 5,
+//! logits (B, 23, 128, 256) f32, labels in blocks of `--classes` classes (default all 23;
+//! a weather-world frame has about 16) with about 10% ignored. `--anchors 0`
 //! turns the InfoNCE term off (no anchors), which separates its cost from the Bhattacharyya
 //! term's. Runs on CUDA device 0 when built with `--features cuda` and one is present.
 //! A benchmark, not a test: the numbers depend on the machine and its load.
@@ -30,15 +31,15 @@ fn lcg_values(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// Labels (B, H, W): 32×32 blocks cycling through the 23 classes (shifted per image), the
-/// bottom 8 rows and a diagonal stripe ignored.
-fn labels(b: usize, dev: &Device) -> Result<Tensor> {
+/// Labels (B, H, W): 32×32 blocks cycling through `classes` of the 23 classes (shifted per
+/// image), the bottom 8 rows and a diagonal stripe ignored.
+fn labels(b: usize, classes: usize, dev: &Device) -> Result<Tensor> {
     let mut data = Vec::with_capacity(b * H * W);
     for img in 0..b {
         for y in 0..H {
             for x in 0..W {
                 let ignored = y >= H - 8 || (x + 2 * y) % 97 < 6;
-                data.push(if ignored { IGN } else { (((y / 32) * 8 + x / 32 + img) % C) as u32 });
+                data.push(if ignored { IGN } else { (((y / 32) * 8 + x / 32 + img) % classes) as u32 });
             }
         }
     }
@@ -70,6 +71,7 @@ fn main() -> Result<()> {
     };
     let (layers, m, b, runs) =
         (flag("--layers", 5), flag("--anchors", 64), flag("--batch", 8), flag("--runs", 5).max(1));
+    let classes = flag("--classes", C).clamp(1, C);
     let predicted = args.iter().any(|a| a == "--predicted");
     let dev = Device::cuda_if_available(0)?;
     let sync = |t: &Tensor| -> Result<()> { t.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>().map(|_| ()) };
@@ -85,7 +87,7 @@ fn main() -> Result<()> {
     let n = b * C * H * W;
     let x = Var::from_tensor(&(Tensor::from_vec(lcg_values(n, 1), shape, &dev)? * 3.0)?)?;
     let r = Tensor::from_vec(lcg_values(n, 2), shape, &dev)?;
-    let y = labels(b, &dev)?;
+    let y = labels(b, classes, &dev)?;
     let lab = || if predicted { RegLabels::Predicted } else { RegLabels::Truth(&y) };
 
     let mut step = 0u64;
@@ -106,7 +108,7 @@ fn main() -> Result<()> {
         runs,
     )?;
     println!(
-        "URs({layers}) on logits {:?} f32, M = {m}, {} labels, {dev:?}, median of {runs}: \
+        "URs({layers}) on logits {:?} f32, M = {m}, {} labels of {classes} classes, {dev:?}, median of {runs}: \
          forward {fwd:.1} ms, forward+backward {fwd_bwd:.1} ms",
         [b, C, H, W],
         if predicted { "predicted" } else { "ground-truth" },
