@@ -149,6 +149,8 @@ impl UnfoldOp {
         let mut dsteps = vec![T::zero(); steps.len()];
         for (k, layer) in self.layers.iter().enumerate().rev() {
             let kp = &kept[k];
+            // `bd_backward` reads its first argument only to recompute a missing softmax; the
+            // kept one is always there, so the layer's input is not needed (nor kept).
             let (mut dx, dbd) = bd_backward(&d, &d, &self.labels, Some(steps[2 * k]), Some(&kp.bd))?;
             dsteps[2 * k] = T::from_f64(dbd);
             if let Some(a) = layer {
