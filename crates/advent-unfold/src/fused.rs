@@ -467,10 +467,8 @@ pub(crate) fn bd_backward<T: Real>(
                 .collect::<Vec<_>>()
         })
         .collect();
-    // Pass 2: z_pc = m_p (u_pc (g_c − r_p) − g_c w_p + k_c / N), then the softmax VJP. One
-    // spare slot: the step's kernel appends `∂/∂σ` without moving the vector.
-    let mut out = Vec::with_capacity(x.len() + 1);
-    out.resize(x.len(), T::zero());
+    // Pass 2: z_pc = m_p (u_pc (g_c − r_p) − g_c w_p + k_c / N), then the softmax VJP.
+    let mut out = vec![T::zero(); x.len()];
     tiles_mut(&mut out, lab).into_par_iter().zip(pos.par_iter().zip(&pass1)).for_each(|(mut rows, (&pos, t))| {
         let (g, kn) = (&g[pos.0 * c..(pos.0 + 1) * c], &k_over_n[pos.0 * c..(pos.0 + 1) * c]);
         vectorized(Pass2Tile { s, u, g, kn, r: &t.0, w: &t.1, rows: &mut rows, pos, lab, step });
@@ -619,28 +617,22 @@ impl CustomOp1 for BdGradOp {
     }
 }
 
-/// The backward kernels of [`BdGradOp`] and [`BdStepOp`], forward only. As a `CustomOp2` on
-/// `(x, u)`: `∂(Σ u · G_BD)/∂x`. As a `CustomOp3` on `(x, u, σ)`: the gradients of
-/// `Σ u · (x − σ G_BD)` for `x` and then `σ`, flat in one vector of `B·C·P + 1` entries.
+/// The backward kernel of [`BdGradOp`], forward only: as a `CustomOp2` on `(x, u)`,
+/// `∂(Σ u · G_BD)/∂x`.
 struct BdVjp {
     labels: Arc<BdLabels>,
     cache: Arc<Mutex<Option<BdCache>>>,
 }
 
 impl BdVjp {
-    fn run<T: Real>(
-        &self,
-        x: (&CpuStorage, &Layout),
-        u: (&CpuStorage, &Layout),
-        step: Option<T>,
-    ) -> Result<(Vec<T>, f64)> {
+    fn run<T: Real>(&self, x: (&CpuStorage, &Layout), u: (&CpuStorage, &Layout)) -> Result<Vec<T>> {
         let what = "bd_grad_fused backward";
         self.labels.check(x.1, what)?;
         if x.1.dims() != u.1.dims() {
             bail!("{what}: gradient shape {:?} differs from the logits' {:?}", u.1.dims(), x.1.dims());
         }
         let (xs, us) = (slice::<T>(x.0, x.1, what)?, slice::<T>(u.0, u.1, what)?);
-        bd_backward(xs, us, &self.labels, step, take_cache(&self.cache, T::DTYPE).as_ref())
+        Ok(bd_backward(xs, us, &self.labels, None, take_cache(&self.cache, T::DTYPE).as_ref())?.0)
     }
 }
 
@@ -659,12 +651,8 @@ impl CustomOp2 for BdVjp {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         same_dtype(s1, s2, "bd_grad_fused backward")?;
         match s1.dtype() {
-            DType::F32 => {
-                Ok((f32::to_cpu_storage_owned(self.run::<f32>((s1, l1), (s2, l2), None)?.0), l1.shape().clone()))
-            }
-            DType::F64 => {
-                Ok((f64::to_cpu_storage_owned(self.run::<f64>((s1, l1), (s2, l2), None)?.0), l1.shape().clone()))
-            }
+            DType::F32 => Ok((f32::to_cpu_storage_owned(self.run::<f32>((s1, l1), (s2, l2))?), l1.shape().clone())),
+            DType::F64 => Ok((f64::to_cpu_storage_owned(self.run::<f64>((s1, l1), (s2, l2))?), l1.shape().clone())),
             d => bail!("bd_grad_fused backward CPU kernel: unsupported dtype {d:?}"),
         }
     }

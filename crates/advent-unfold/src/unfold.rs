@@ -355,11 +355,11 @@ fn layer(
     }
 }
 
-/// The host-side index arrays of one layer's anchors across the batch. Anchor `i` (global,
-/// images in order, classes ascending within an image) sits in two padded layouts: slot
-/// `slot_img[i]` of its image's row of `n_max` slots (for the `U_a ∪ V_a` softmax), and slot
-/// `slot_grp[i]` of its class group's row of `g_max` slots (for the `U_a` softmax, which is
-/// block diagonal because `U_a` lies within the class).
+/// The host-side index arrays of one layer's anchors across the batch: anchor `i` is global,
+/// images in order, classes ascending within an image. The candle-op path lays them out in
+/// two [`Padded`] layouts derived from `runs`: each image's row (for the `U_a ∪ V_a`
+/// softmax) and each class group's row (for the `U_a` softmax, which is block diagonal
+/// because `U_a` lies within the class).
 struct AnchorPlan {
     /// Number of anchors N.
     n: usize,
@@ -367,11 +367,7 @@ struct AnchorPlan {
     idx: Arc<Vec<u32>>,
     /// `[U_a ≠ ∅ and V_a ≠ ∅]` per anchor.
     valid: Vec<f64>,
-    /// The image layout: (B, n_max) slots.
-    img: Padded,
-    /// The class-group layout: (G, g_max) slots.
-    grp: Padded,
-    /// The images' anchor rows and class groups, for the CPU kernel.
+    /// The images' anchor rows and class groups.
     runs: Vec<ImageRuns>,
 }
 
@@ -439,8 +435,6 @@ impl AnchorPlan {
         let n: usize = anchors.iter().map(|a| a.pixels.len()).sum();
         let mut idx = Vec::with_capacity(n * c);
         let mut valid = Vec::with_capacity(n);
-        let mut images = Vec::with_capacity(b);
-        let mut groups = Vec::new();
         let mut start = 0;
         let mut runs = Vec::with_capacity(b);
         for (img, a) in anchors.iter().enumerate() {
@@ -455,26 +449,17 @@ impl AnchorPlan {
                 let len = a.classes[i..].iter().take_while(|&&k| k == a.classes[i]).count();
                 let ok = if len > 1 && len < n_img { 1.0 } else { 0.0 };
                 valid.extend(std::iter::repeat_n(ok, len));
-                groups.push((start + i, len));
                 local.push((i, len));
                 i += len;
             }
             let valid_img = valid[start..].iter().map(|&v| v > 0.0).collect();
             runs.push(ImageRuns { start, n: n_img, groups: local, valid: valid_img });
-            images.push((start, n_img));
             start += n_img;
         }
         if !valid.iter().any(|&v| v > 0.0) {
             return Ok(None);
         }
-        Ok(Some(Self {
-            n,
-            idx: Arc::new(idx),
-            valid,
-            img: Padded::new(&images, n),
-            grp: Padded::new(&groups, n),
-            runs,
-        }))
+        Ok(Some(Self { n, idx: Arc::new(idx), valid, runs }))
     }
 
     /// `G_con` at the anchors, (N, C) in the anchor-major order of `idx`, from the logits `x`
@@ -485,8 +470,11 @@ impl AnchorPlan {
         let c = x.dim(1)?;
         let logits = x.flatten_all()?.index_select(&Tensor::from_slice(&self.idx, self.idx.len(), dev)?, 0)?;
         let e = softmax_rows(&logits.reshape((self.n, c))?)?; // e_a, (N, C)
-        let hb = self.img.attend(&e, tau)?; // Σ_k w^B_k e_k
-        let ha = self.grp.attend(&e, tau)?; // Σ_u w^A_u e_u
+        let images: Vec<(usize, usize)> = self.runs.iter().map(|r| (r.start, r.n)).collect();
+        let groups: Vec<(usize, usize)> =
+            self.runs.iter().flat_map(|r| r.groups.iter().map(move |&(g0, len)| (r.start + g0, len))).collect();
+        let hb = Padded::new(&images, self.n).attend(&e, tau)?; // Σ_k w^B_k e_k
+        let ha = Padded::new(&groups, self.n).attend(&e, tau)?; // Σ_u w^A_u e_u
         let diff = (hb - ha)?;
         let h = (diff / tau)?; // h_a, (N, C)
         let eh = (&e * &h)?.sum_keepdim(1)?; // (N, 1)

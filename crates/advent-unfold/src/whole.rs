@@ -98,7 +98,7 @@ fn steps<T: Real>(s: &CpuStorage, l: &Layout, k: usize) -> Result<Vec<T>> {
 
 impl UnfoldOp {
     fn forward<T: Real>(&self, x0: &[T], steps: &[T], dev: &candle_core::Device) -> Result<Vec<T>> {
-        let c = self.labels_c();
+        let c = self.labels.c();
         let mut x = x0.to_vec();
         let mut kept = Vec::with_capacity(self.layers.len());
         for (k, layer) in self.layers.iter().enumerate() {
@@ -134,13 +134,9 @@ impl UnfoldOp {
         Ok(x)
     }
 
-    fn labels_c(&self) -> usize {
-        self.labels.c()
-    }
-
     /// The gradients for `x⁽⁰⁾` and the steps, from the upstream gradient `u`.
     fn backward<T: Real>(&self, u: &[T], steps: &[T], dev: &candle_core::Device) -> Result<(Vec<T>, Vec<T>)> {
-        let c = self.labels_c();
+        let c = self.labels.c();
         let kept = self.kept.lock().map_err(|_| candle_core::Error::Msg("Unfolding op: poisoned lock".into()))?;
         if kept.len() != self.layers.len() {
             bail!("Unfolding op: backward before forward");
@@ -159,16 +155,20 @@ impl UnfoldOp {
                 let mut dstep = T::zero();
                 let mut de = vec![T::zero(); a.n * c];
                 let mut dh = vec![T::zero(); a.n * c];
+                let mut dg = vec![T::zero(); c];
                 for j in 0..a.n {
                     if !a.valid[j] {
                         continue;
                     }
                     let (er, hr) = (&e[j * c..(j + 1) * c], &h[j * c..(j + 1) * c]);
                     let m = dot(er, hr);
-                    // dg = −step · d at the anchor; the step's own gradient is −Σ d ⊙ g.
-                    let dg: Vec<T> = (0..c).map(|ch| d[a.idx[j * c + ch] as usize]).collect();
+                    // With d the gradient at the anchor: the step's own gradient is −Σ d ⊙ g,
+                    // and dg = −step · d.
+                    for (ch, v) in dg.iter_mut().enumerate() {
+                        *v = d[a.idx[j * c + ch] as usize];
+                    }
                     dstep -= (0..c).fold(T::zero(), |s, ch| s + dg[ch] * er[ch] * (hr[ch] - m));
-                    let dg: Vec<T> = dg.iter().map(|&v| T::zero() - step * v).collect();
+                    dg.iter_mut().for_each(|v| *v = T::zero() - step * *v);
                     let q = dot(&dg, er);
                     for ch in 0..c {
                         de[j * c + ch] = dg[ch] * (hr[ch] - m) - q * hr[ch];
@@ -181,12 +181,12 @@ impl UnfoldOp {
                 let et = Tensor::from_slice(e, (a.n, c), dev)?;
                 let de_att =
                     host::<T>(&backward_all::<T>(&et, &Tensor::from_slice(&dy, (a.n, c), dev)?, &a.runs, self.tau)?)?;
-                for j in 0..a.n {
-                    let er = &e[j * c..(j + 1) * c];
-                    let dej: Vec<T> = (0..c).map(|ch| de[j * c + ch] + de_att[j * c + ch]).collect();
-                    let s = dot(er, &dej);
-                    for ch in 0..c {
-                        dx[a.idx[j * c + ch] as usize] += er[ch] * (dej[ch] - s);
+                // Through the anchors' softmax, ∂e = de + the attention's part, into the logits.
+                for (j, (er, (dej, daj))) in e.chunks(c).zip(de.chunks_mut(c).zip(de_att.chunks(c))).enumerate() {
+                    dej.iter_mut().zip(daj).for_each(|(v, &w)| *v += w);
+                    let s = dot(er, dej);
+                    for (ch, (&ev, &dv)) in er.iter().zip(dej.iter()).enumerate() {
+                        dx[a.idx[j * c + ch] as usize] += ev * (dv - s);
                     }
                 }
             }
