@@ -319,7 +319,10 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     println!("inference         {:.1} ms ({:.1} frames/s, batch 1)", 1e3 * r.inference_s, r.inference_fps);
     println!(
         "training step     {:.3} s ({:.1} images/s; {} labels, {:.1} classes an image)",
-        r.train_step_s, r.train_images_per_s, r.labels, r.classes_per_image
+        r.train_step_s,
+        r.train_images_per_s,
+        r.labels.as_str(),
+        r.classes_per_image
     );
     println!("(medians of {} runs after a warm-up)", r.iterations);
     if let Some(p) = &args.json {

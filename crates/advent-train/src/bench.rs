@@ -34,23 +34,23 @@ pub enum BenchLabels {
     Random,
 }
 
-impl std::fmt::Display for BenchLabels {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
+impl BenchLabels {
+    /// `"world"` or `"random"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
             Self::World => "world",
             Self::Random => "random",
-        })
+        }
     }
 }
 
 impl std::str::FromStr for BenchLabels {
     type Err = String;
-
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
             "world" => Ok(Self::World),
             "random" => Ok(Self::Random),
-            other => Err(format!("bench labels must be \"world\" or \"random\", got {other:?}")),
+            _ => Err(format!("`{s}` is neither `world` nor `random`")),
         }
     }
 }
