@@ -146,13 +146,13 @@ struct Image<'a> {
 impl Image<'_> {
     /// The two softmaxes of anchor `a`'s similarity row `s` (n): `w^B` over the other anchors
     /// of the image into `pb` (n, 0 at `a`), `w^A` over the other anchors of its class into
-    /// `pa` (the group's length, 0 at `a`); returns the group's first anchor.
+    /// `pa` (the group's length, 0 at `a`); returns the group `(first anchor, length)`.
     #[inline(always)]
-    fn weights<T: Real>(&self, s: &[T], a: usize, pb: &mut [T], pa: &mut [T]) -> usize {
+    fn weights<T: Real>(&self, s: &[T], a: usize, pb: &mut [T], pa: &mut [T]) -> (usize, usize) {
         softmax_skip(s, 0, s.len(), a, pb);
         let (g0, len) = self.runs.groups[self.group_of[a]];
         softmax_skip(s, g0, g0 + len, a, &mut pa[..len]);
-        g0
+        (g0, len)
     }
 }
 
@@ -195,8 +195,8 @@ impl<T: Real> pulp::WithSimd for ForwardRows<'_, T> {
             if !im.runs.valid[a] {
                 continue;
             }
-            let g0 = im.weights(&self.s[i * n..(i + 1) * n], a, row, &mut pa);
-            for (o, &w) in row[g0..].iter_mut().zip(&pa[..im.runs.groups[im.group_of[a]].1]) {
+            let (g0, len) = im.weights(&self.s[i * n..(i + 1) * n], a, row, &mut pa);
+            for (o, &w) in row[g0..].iter_mut().zip(&pa[..len]) {
                 *o -= w;
             }
         }
@@ -228,8 +228,8 @@ impl<T: Real> pulp::WithSimd for BackwardRows<'_, T> {
                 continue;
             }
             let (s, m) = (&self.sm[i * n..(i + 1) * n], &self.sm[(r + i) * n..(r + i + 1) * n]);
-            let g0 = im.weights(s, a, prow, &mut pa);
-            let pa = &pa[..im.runs.groups[im.group_of[a]].1];
+            let (g0, len) = im.weights(s, a, prow, &mut pa);
+            let pa = &pa[..len];
             let (rho_b, rho_a) = (dot8(prow, m), dot8(pa, &m[g0..g0 + pa.len()]));
             for ((o, &w), &m) in srow.iter_mut().zip(prow.iter()).zip(m) {
                 *o = w * (m - rho_b);
