@@ -1,23 +1,36 @@
 //! The fused CPU kernel of the Bhattacharyya gradient `G_BD` (SPEC §3.1) and its analytic
 //! vector-Jacobian product, as candle custom ops: [`bd_grad_fused`] computes `G_BD` in two
-//! passes over each image (softmax and the class sums `P_X`, then the per-pixel update),
-//! where the composition of candle ops of [`crate::bd::bd_grad_portable`] makes a dozen
-//! full-size passes, and its backward is one more kernel of three passes. The unfolding's
-//! one op (`crate::whole`) calls the same kernels for the step `x − σ G_BD(x)` of each
-//! layer and its vector-Jacobian product (`bd_forward`, `bd_backward`). Every per-tile loop
-//! runs under pulp's run-time dispatch (`vectorized`), so that it is compiled for AVX-512
-//! or AVX2 where the machine has them: `G_BD`'s forward and backward took 28% less CPU time
-//! for it on this AVX-512 machine.
+//! passes over each image (the class sums `P_X` of the softmax, `class_sums`, then the
+//! per-pixel update, `bd_forward`), where the composition of candle ops of
+//! [`crate::bd::bd_grad_portable`] makes a dozen full-size passes, and its backward
+//! (`bd_backward`) is two more, in place on the upstream gradient. The unfolding's one op
+//! (`crate::whole`) calls the same kernels for the step `x − σ G_BD(x)` of each layer and its
+//! vector-Jacobian product; the forward kernel also adds the anchors' InfoNCE step at a few
+//! pixels (`PixelAdds`) and sums the softmax of its own output for the next layer, so a
+//! layer is one pass over the logits. The softmax is never stored: each pass recomputes it
+//! for its tile, which costs less than writing 24 MB and reading it back.
+//!
+//! Every per-tile loop runs under pulp's run-time dispatch (`vectorized`), so that it is
+//! compiled for AVX-512 or AVX2 where the machine has them. The elementwise loops vectorise
+//! as plain Rust; the reductions (sums over a tile's pixels against a 0/1 float mask) are
+//! written with pulp's SIMD types (`Real::vdot`), because LLVM left the plain versions
+//! scalar (an in-order float sum; a select on `bool`s or on a float compare became a branch
+//! per element: measured in `perf annotate`). The kernels use plain `for` loops: a closure
+//! handed to an iterator adapter (`.map(..).collect()`) is compiled as a function of its
+//! own, without the vector extension (measured: SSE2 code in the middle of the AVX-512
+//! kernel).
 //!
 //! The kernels run only for CPU tensors in f32 or f64; [`crate::bd_grad`] sends every other
 //! device to the portable composition (the "portability rule"), and the tests check both
-//! against each other, against finite differences and against candle's autograd.
+//! against each other, against finite differences and against candle's autograd, on images
+//! of one tile and of several.
 //!
-//! Layout: every image is split into tiles of [`TILE`] consecutive pixels, each holding its
-//! slice of all C channel rows; rayon runs over the tiles of all images at once. Class sums
-//! are reduced per tile in f64 and then over the tiles of an image in a fixed order, so
-//! results do not depend on the thread count. The per-image scalars (`P_X`, `BC`, `g`, and
-//! in the backward `h` and `k`) are computed in f64, the per-pixel work in the logits' dtype.
+//! Layout: every image is split into tiles of `TILE` consecutive pixels, each holding its
+//! slice of all C channel rows; rayon runs over the tiles of all images at once, each worker
+//! with its own scratch. Class sums are reduced per tile (in the logits' dtype) and then
+//! over the tiles of an image in f64 in a fixed order, so results do not
+//! depend on the thread count. The per-image scalars (`P_X`, `BC`, `g`, and in the backward
+//! `h` and `k`) are computed in f64, the per-pixel work in the logits' dtype.
 //!
 //! The VJP (upstream gradient `u`, per image, `m_p` the valid mask, `N = Σ m_p`,
 //! `r_p = Σ_c s_pc g_c`, `G_pc = m_p s_pc (g_c − r_p)`):
@@ -38,6 +51,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
+use crate::mm::Strided;
 use crate::{check_inputs, BC_FLOOR, PX_FLOOR};
 
 /// Pixels per tile: 23 channel rows of 1024 f32 are 94 KiB, which stay in L2 between the
@@ -53,6 +67,22 @@ pub(crate) fn fast(t: &Tensor) -> bool {
 pub(crate) trait Real: WithDType {
     const NEG_INFINITY: Self;
     fn exp_(self) -> Self;
+    /// The valid-pixel mask of `lab` as 1 or 0 in this type, (B·P).
+    fn mask(lab: &BdLabels) -> &[Self];
+    /// `Σ a_i b_i`, `Σ a_i` and `max a_i` (−∞ when empty) with the vector registers of `simd`.
+    fn vdot<S: pulp::Simd>(simd: S, a: &[Self], b: &[Self]) -> Self;
+    fn vsum<S: pulp::Simd>(simd: S, a: &[Self]) -> Self;
+    fn vmax<S: pulp::Simd>(simd: S, a: &[Self]) -> Self;
+    /// The product `out = lhs · rhs` of [`crate::mm`] with the vector registers of `simd`.
+    fn lin_comb<S: pulp::Simd>(
+        simd: S,
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, Self>,
+        rhs: &[Self],
+        out: &mut [Self],
+        scale: Self,
+        accumulate: bool,
+    );
 }
 
 impl Real for f32 {
@@ -60,6 +90,33 @@ impl Real for f32 {
     #[inline(always)]
     fn exp_(self) -> Self {
         exp_f32(self)
+    }
+    fn mask(lab: &BdLabels) -> &[Self] {
+        &lab.mask32
+    }
+    #[inline(always)]
+    fn vdot<S: pulp::Simd>(simd: S, a: &[Self], b: &[Self]) -> Self {
+        crate::mm::dot_f32(simd, a, b)
+    }
+    #[inline(always)]
+    fn vsum<S: pulp::Simd>(simd: S, a: &[Self]) -> Self {
+        crate::mm::sum_f32(simd, a)
+    }
+    #[inline(always)]
+    fn vmax<S: pulp::Simd>(simd: S, a: &[Self]) -> Self {
+        crate::mm::max_f32(simd, a)
+    }
+    #[inline(always)]
+    fn lin_comb<S: pulp::Simd>(
+        simd: S,
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, Self>,
+        rhs: &[Self],
+        out: &mut [Self],
+        scale: Self,
+        accumulate: bool,
+    ) {
+        crate::mm::lin_comb_f32(simd, shape, lhs, rhs, out, scale, accumulate);
     }
 }
 
@@ -107,6 +164,30 @@ impl Real for f64 {
     fn exp_(self) -> Self {
         self.exp()
     }
+    fn mask(lab: &BdLabels) -> &[Self] {
+        &lab.mask64
+    }
+    fn vdot<S: pulp::Simd>(_: S, a: &[Self], b: &[Self]) -> Self {
+        a.iter().zip(b).fold(0.0, |s, (x, y)| s + x * y)
+    }
+    fn vsum<S: pulp::Simd>(_: S, a: &[Self]) -> Self {
+        a.iter().sum()
+    }
+    fn vmax<S: pulp::Simd>(_: S, a: &[Self]) -> Self {
+        a.iter().fold(f64::NEG_INFINITY, |m, &x| if x > m { x } else { m })
+    }
+    #[inline(always)]
+    fn lin_comb<S: pulp::Simd>(
+        _: S,
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, Self>,
+        rhs: &[Self],
+        out: &mut [Self],
+        scale: Self,
+        accumulate: bool,
+    ) {
+        crate::mm::lin_comb_plain(shape, lhs, rhs, out, scale, accumulate);
+    }
 }
 
 /// The labels the Bhattacharyya gradient sees, held on the host, with what the kernels
@@ -117,8 +198,9 @@ pub(crate) struct BdLabels {
     b: usize,
     c: usize,
     p: usize,
-    /// `m_p` per pixel, (B·P).
-    valid: Vec<bool>,
+    /// `m_p` per pixel as 1 or 0, in f32 and in f64 for the kernels of each dtype, (B·P).
+    mask32: Vec<f32>,
+    mask64: Vec<f64>,
     /// `N_b`, (B).
     n: Vec<usize>,
     /// `sqrt(P_Y^b(c))`, (B·C).
@@ -150,7 +232,9 @@ impl BdLabels {
                 *q = (k as f64 / nn).sqrt();
             }
         }
-        Ok(Self { b, c, p, valid, n, sqrt_q })
+        let mask32 = valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+        let mask64 = valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+        Ok(Self { b, c, p, mask32, mask64, n, sqrt_q })
     }
 
     /// From a (B, H, W) u32 target tensor and the ignore index, for logits (B, C, H, W).
@@ -163,6 +247,11 @@ impl BdLabels {
     /// The number of classes C.
     pub(crate) fn c(&self) -> usize {
         self.c
+    }
+
+    /// The number of pixels P of an image.
+    pub(crate) fn p(&self) -> usize {
+        self.p
     }
 
     pub(crate) fn check(&self, l: &Layout, what: &str) -> Result<()> {
@@ -224,9 +313,9 @@ fn rows_of<T>(d: &[T], (img, start, len): Pos, c: usize, p: usize) -> Vec<&[T]> 
     (0..c).map(|ch| &d[base + ch * p..base + ch * p + len]).collect()
 }
 
-/// The valid-pixel flags of a tile.
-fn valid_of(lab: &BdLabels, (img, start, len): Pos) -> &[bool] {
-    &lab.valid[img * lab.p + start..img * lab.p + start + len]
+/// The valid-pixel mask of a tile as 1 or 0 in the data's dtype.
+fn mask_of<T: Real>(lab: &BdLabels, (img, start, len): Pos) -> &[T] {
+    &T::mask(lab)[img * lab.p + start..img * lab.p + start + len]
 }
 
 /// Runs a tile's work, a [`pulp::WithSimd`], compiled for the best vector extension of the
@@ -240,75 +329,139 @@ pub(crate) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
     pulp::Arch::new().dispatch(kernel)
 }
 
-/// Writes the softmax over channels of the tile's logits `x` into its rows `out`, and returns
-/// `Σ_p m_p s_pc` over the tile per channel (f64).
-struct SoftmaxTile<'a, 'b, T> {
-    x: &'a [T],
-    out: &'a mut [&'b mut [T]],
-    pos: Pos,
-    lab: &'a BdLabels,
+/// `Σ_i m_i a_i` for the 0/1 mask `m`, in the data's dtype with the vector registers of
+/// `simd`, returned in f64. No closures or iterator adapters in the kernels' loops: those are
+/// compiled as functions of their own, outside the vectorised kernel (measured: SSE2 code).
+#[inline(always)]
+fn masked_sum<T: Real, S: pulp::Simd>(simd: S, a: &[T], m: &[T]) -> f64 {
+    T::vdot(simd, a, m).to_f64()
 }
 
-impl<T: Real> pulp::WithSimd for SoftmaxTile<'_, '_, T> {
-    type Output = Vec<f64>;
+/// [`masked_sum`] of every channel row of a tile's softmax `s` (C·len, channel-major).
+#[inline(always)]
+fn masked_row_sums<T: Real, S: pulp::Simd>(simd: S, s: &[T], m: &[T]) -> Vec<f64> {
+    let mut out = Vec::with_capacity(s.len() / m.len().max(1));
+    for row in s.chunks_exact(m.len()) {
+        out.push(masked_sum(simd, row, m));
+    }
+    out
+}
 
-    #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) -> Vec<f64> {
-        let Self { x, out, pos, lab } = self;
-        softmax_tile(x, out, pos, lab)
+/// Per-tile scratch: the tile's softmax (C·[`TILE`], channel-major) and four per-pixel rows.
+struct Scratch<T> {
+    s: Vec<T>,
+    px: [Vec<T>; 4],
+}
+
+impl<T: Real> Scratch<T> {
+    fn new(c: usize) -> Self {
+        Self { s: vec![T::zero(); c * TILE], px: std::array::from_fn(|_| vec![T::zero(); TILE]) }
     }
 }
 
-/// The body of [`SoftmaxTile`].
+/// The softmax over channels of a tile's rows `x` (C rows of `len` pixels) into `s` (C·len,
+/// channel-major), max subtracted; `mx` and `z` (≥ len) are scratch.
 #[inline(always)]
-fn softmax_tile<T: Real>(x: &[T], out: &mut [&mut [T]], pos: Pos, lab: &BdLabels) -> Vec<f64> {
-    let (c, p, len) = (lab.c, lab.p, pos.2);
-    let xrows = rows_of(x, pos, c, p);
-    let mut mx = vec![T::NEG_INFINITY; len];
-    for row in &xrows {
+fn softmax_tile<T: Real>(x: &[&[T]], s: &mut [T], mx: &mut [T], z: &mut [T]) {
+    let len = x.first().map_or(0, |r| r.len());
+    let (mx, z) = (&mut mx[..len], &mut z[..len]);
+    mx.fill(T::NEG_INFINITY);
+    for row in x {
         for (m, &v) in mx.iter_mut().zip(row.iter()) {
             if v > *m {
                 *m = v;
             }
         }
     }
-    let mut z = vec![T::zero(); len];
-    for (o, xr) in out.iter_mut().zip(&xrows) {
-        for (((o, &v), &m), z) in o.iter_mut().zip(xr.iter()).zip(&mx).zip(z.iter_mut()) {
+    z.fill(T::zero());
+    for (srow, xr) in s.chunks_exact_mut(len).zip(x) {
+        for (((o, &v), &m), z) in srow.iter_mut().zip(xr.iter()).zip(mx.iter()).zip(z.iter_mut()) {
             *o = (v - m).exp_();
             *z += *o;
         }
     }
-    for z in &mut z {
+    for z in z.iter_mut() {
         *z = T::one() / *z;
     }
-    let valid = valid_of(lab, pos);
-    let mut sums = vec![0f64; c];
-    for (o, sum) in out.iter_mut().zip(&mut sums) {
-        let mut acc = 0f64;
-        for ((o, &iz), &ok) in o.iter_mut().zip(&z).zip(valid) {
+    for srow in s.chunks_exact_mut(len).take(x.len()) {
+        for (o, &iz) in srow.iter_mut().zip(z.iter()) {
             *o *= iz;
-            if ok {
-                acc += o.to_f64();
-            }
         }
-        *sum = acc;
     }
-    sums
 }
 
-/// The softmax `s` (B·C·P) of contiguous logits `x` and the per-image class sums
-/// `Σ_p m_p s_pc` (B·C), tiles added in pixel order.
-fn softmax_pass<T: Real>(x: &[T], lab: &BdLabels) -> (Vec<T>, Vec<f64>) {
-    let (b, c, p) = (lab.b, lab.c, lab.p);
+/// `out_p = Σ_c s_pc v_c` over a tile's softmax `s` (C·len, channel-major), `v` per channel.
+#[inline(always)]
+fn weighted_channels<T: Real>(s: &[T], v: &[T], out: &mut [T]) {
+    out.fill(T::zero());
+    for (srow, &vc) in s.chunks_exact(out.len()).zip(v) {
+        for (o, &sv) in out.iter_mut().zip(srow) {
+            *o += sv * vc;
+        }
+    }
+}
+
+/// Sparse additions at pixels, grouped by tile of [`positions`]: `by_tile[t]` lists
+/// `(pixel within tile t, row j)`, and row j of `values` (C values, row-major) is added at
+/// that pixel's C channels. The unfolding adds `−η γ G_con` at the anchors this way in the
+/// forward, and the anchors' part of the gradient in the backward.
+#[derive(Clone, Copy)]
+pub(crate) struct PixelAdds<'a, T> {
+    pub by_tile: &'a [Vec<(u32, u32)>],
+    pub values: &'a [T],
+}
+
+/// The lists of [`PixelAdds::by_tile`] for pixels `(image, pixel)`, row j the j-th pixel.
+pub(crate) fn tile_lists(lab: &BdLabels, pixels: impl Iterator<Item = (usize, usize)>) -> Vec<Vec<(u32, u32)>> {
+    let per_image = lab.p.div_ceil(TILE);
+    let mut out = vec![Vec::new(); lab.b * per_image];
+    for (j, (img, px)) in pixels.enumerate() {
+        out[img * per_image + px / TILE].push(((px % TILE) as u32, j as u32));
+    }
+    out
+}
+
+/// Adds tile `t`'s part of `adds` into its rows.
+#[inline(always)]
+fn add_at<T: Real>(rows: &mut [&mut [T]], adds: Option<PixelAdds<'_, T>>, t: usize) {
+    let Some(adds) = adds else { return };
+    let c = rows.len();
+    for &(px, j) in &adds.by_tile[t] {
+        for (row, &v) in rows.iter_mut().zip(&adds.values[j as usize * c..(j as usize + 1) * c]) {
+            row[px as usize] += v;
+        }
+    }
+}
+
+/// The per-image class sums `Σ_p m_p s_pc` (B·C) of the softmax of contiguous logits `x`
+/// (B, C, P), tiles added in pixel order.
+pub(crate) fn class_sums<T: Real>(x: &[T], lab: &BdLabels) -> Vec<f64> {
     let pos = positions(lab);
-    let mut s = vec![T::zero(); b * c * p];
-    let partial: Vec<Vec<f64>> = tiles_mut(&mut s, lab)
-        .into_par_iter()
-        .zip(pos.par_iter())
-        .map(|(mut rows, &pos)| vectorized(SoftmaxTile { x, out: &mut rows, pos, lab }))
-        .collect();
-    (s, per_image(&pos, &partial, b, c))
+    let partial: Vec<Vec<f64>> =
+        pos.par_iter().map_init(|| Scratch::new(lab.c), |sc, &pos| vectorized(SumsTile { x, pos, lab, sc })).collect();
+    per_image(&pos, &partial, lab.b, lab.c)
+}
+
+/// One tile of [`class_sums`].
+struct SumsTile<'a, T> {
+    x: &'a [T],
+    pos: Pos,
+    lab: &'a BdLabels,
+    sc: &'a mut Scratch<T>,
+}
+
+impl<T: Real> pulp::WithSimd for SumsTile<'_, T> {
+    type Output = Vec<f64>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> Vec<f64> {
+        let Self { x, pos, lab, sc } = self;
+        let (c, len) = (lab.c, pos.2);
+        let [mx, z, ..] = &mut sc.px;
+        let s = &mut sc.s[..c * len];
+        softmax_tile(&rows_of(x, pos, c, lab.p), s, mx, z);
+        masked_row_sums(simd, s, mask_of(lab, pos))
+    }
 }
 
 /// The per-image sums of per-tile class vectors (B·C), tiles added in pixel order.
@@ -354,103 +507,138 @@ impl ImageBd {
     }
 }
 
-/// What the forward kernel leaves for the backward: the softmax (B·C·P, in the logits'
-/// dtype) and the per-image class sums (B·C).
-pub(crate) struct BdCache {
-    s: CpuStorage,
-    sums: Vec<f64>,
+/// What [`bd_forward`] does besides `G_BD`.
+#[derive(Clone, Copy)]
+pub(crate) struct ForwardOpts<'a, T> {
+    /// `Some(σ)`: the output is the step `x − σ G_BD` instead of `G_BD`.
+    pub step: Option<T>,
+    /// Added into the output at a few pixels after the step (the anchors' `−η γ G_con`).
+    pub adds: Option<PixelAdds<'a, T>>,
+    /// Added into the output last, everywhere (the unfolding's `x⁽⁰⁾ +`).
+    pub plus: Option<&'a [T]>,
+    /// Whether to return the class sums of the output's softmax (the next layer's).
+    pub next_sums: bool,
 }
 
-/// The forward kernel on contiguous logits `x` (B, C, P): `G_BD`, or `x − σ · G_BD` when
-/// `step` is `Some(σ)`; with the softmax and the class sums for the backward.
-pub(crate) fn bd_forward<T: Real>(x: &[T], lab: &BdLabels, step: Option<T>) -> (Vec<T>, BdCache) {
+impl<T> Default for ForwardOpts<'_, T> {
+    fn default() -> Self {
+        Self { step: None, adds: None, plus: None, next_sums: false }
+    }
+}
+
+/// The forward kernel on contiguous logits `x` (B, C, P) with their class sums `sums` (from
+/// [`class_sums`], or the previous layer's `next_sums`): `G_BD`, or what `opts` asks for, in
+/// one pass over each tile; returns it with the class sums of its softmax when
+/// `opts.next_sums` (else empty).
+pub(crate) fn bd_forward<T: Real>(
+    x: &[T],
+    lab: &BdLabels,
+    sums: &[f64],
+    opts: ForwardOpts<'_, T>,
+) -> (Vec<T>, Vec<f64>) {
     let c = lab.c;
-    let (s, sums) = softmax_pass(x, lab);
-    let g: Vec<T> = ImageBd::all(&sums, lab).into_iter().flat_map(|i| i.g).map(T::from_f64).collect();
+    let g: Vec<T> = ImageBd::all(sums, lab).into_iter().flat_map(|i| i.g).map(T::from_f64).collect();
     let pos = positions(lab);
     let mut out = vec![T::zero(); x.len()];
-    tiles_mut(&mut out, lab).into_par_iter().zip(pos.par_iter()).for_each(|(mut rows, &pos)| {
-        vectorized(ForwardTile { x, s: &s, g: &g[pos.0 * c..(pos.0 + 1) * c], rows: &mut rows, pos, lab, step });
-    });
-    (out, BdCache { s: T::to_cpu_storage_owned(s), sums })
+    let partial: Vec<Vec<f64>> = tiles_mut(&mut out, lab)
+        .into_par_iter()
+        .zip(pos.par_iter().enumerate())
+        .map_init(
+            || Scratch::new(c),
+            |sc, (mut rows, (t, &pos))| {
+                let g = &g[pos.0 * c..(pos.0 + 1) * c];
+                vectorized(ForwardTile { x, g, rows: &mut rows, pos, t, lab, opts, sc })
+            },
+        )
+        .collect();
+    let next = if opts.next_sums { per_image(&pos, &partial, lab.b, c) } else { Vec::new() };
+    (out, next)
 }
 
-/// The second pass of [`bd_forward`] over a tile: `G_BD` (or `x − σ G_BD`) into its rows.
+/// One tile of [`bd_forward`].
 struct ForwardTile<'a, 'b, T> {
     x: &'a [T],
-    s: &'a [T],
     /// `g_c` of the tile's image.
     g: &'a [T],
     rows: &'a mut [&'b mut [T]],
     pos: Pos,
+    /// The tile's index in [`positions`].
+    t: usize,
     lab: &'a BdLabels,
-    step: Option<T>,
+    opts: ForwardOpts<'a, T>,
+    sc: &'a mut Scratch<T>,
 }
 
 impl<T: Real> pulp::WithSimd for ForwardTile<'_, '_, T> {
-    type Output = ();
+    type Output = Vec<f64>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { x, s, g, rows, pos, lab, step } = self;
-        let (c, p) = (lab.c, lab.p);
-        let valid = valid_of(lab, pos);
-        let srows = rows_of(s, pos, c, p);
-        let mut r = vec![T::zero(); pos.2];
-        for (sr, &gc) in srows.iter().zip(g) {
-            for (r, &s) in r.iter_mut().zip(sr.iter()) {
-                *r += s * gc;
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> Vec<f64> {
+        let Self { x, g, rows, pos, t, lab, opts, sc } = self;
+        let (c, p, len) = (lab.c, lab.p, pos.2);
+        let mask = mask_of::<T>(lab, pos);
+        let xrows = rows_of(x, pos, c, p);
+        let [mx, z, r, _] = &mut sc.px;
+        let s = &mut sc.s[..c * len];
+        softmax_tile(&xrows, s, mx, z);
+        let r = &mut r[..len];
+        weighted_channels(s, g, r);
+        for (((o, srow), &gc), xr) in rows.iter_mut().zip(s.chunks_exact(len)).zip(g).zip(&xrows) {
+            for ((((o, &s), &r), &m), &xv) in o.iter_mut().zip(srow).zip(r.iter()).zip(mask).zip(xr.iter()) {
+                let gbd = if m != T::zero() { s * (gc - r) } else { T::zero() };
+                *o = match opts.step {
+                    Some(step) => xv - step * gbd,
+                    None => gbd,
+                };
             }
         }
-        for ((o, sr), &gc) in rows.iter_mut().zip(&srows).zip(g) {
-            for (((o, &s), &r), &ok) in o.iter_mut().zip(sr.iter()).zip(&r).zip(valid) {
-                *o = if ok { s * (gc - r) } else { T::zero() };
-            }
+        add_at(rows, opts.adds, t);
+        let mut sums = Vec::new();
+        if opts.next_sums {
+            let orows: Vec<&[T]> = rows.iter().map(|r| &r[..]).collect();
+            softmax_tile(&orows, s, mx, z);
+            sums = masked_row_sums(simd, s, mask);
         }
-        if let Some(step) = step {
-            for (o, xr) in rows.iter_mut().zip(rows_of(x, pos, c, p)) {
-                for (o, &xv) in o.iter_mut().zip(xr) {
-                    *o = xv - step * *o;
+        if let Some(plus) = opts.plus {
+            for (o, pr) in rows.iter_mut().zip(rows_of(plus, pos, c, p)) {
+                for (o, &v) in o.iter_mut().zip(pr) {
+                    *o += v;
                 }
             }
         }
+        sums
     }
 }
 
-/// What the first backward pass leaves per tile: `r_p`, `w_p`, the tile's part of `h_c`
-/// and of `Σ u · G`.
-type Pass1<T> = (Vec<T>, Vec<T>, Vec<f64>, f64);
-
-/// The backward kernel at contiguous logits `x` (B, C, P) for the upstream gradient `u`
-/// (B, C, P): the VJP of `G_BD` and `−Σ u · G_BD`; with `step = Some(σ)` the first is
-/// `u − σ · VJP` (the gradient of `x − σ · G_BD`). See the module documentation.
+/// The backward kernel at contiguous logits `x` (B, C, P) with their class sums `sums`: turns
+/// the upstream gradient `d` (B, C, P) in place into the VJP of `G_BD`, or with
+/// `step = Some(σ)` into `d − σ · VJP` (the gradient of `x − σ · G_BD`), then adds `adds`;
+/// returns `−Σ d · G_BD` (with the incoming `d`). Two passes over each tile, the softmax
+/// recomputed in both. See the module documentation.
 pub(crate) fn bd_backward<T: Real>(
     x: &[T],
-    u: &[T],
+    d: &mut [T],
     lab: &BdLabels,
+    sums: &[f64],
     step: Option<T>,
-    cache: Option<&BdCache>,
-) -> Result<(Vec<T>, f64)> {
+    adds: Option<PixelAdds<'_, T>>,
+) -> f64 {
     let c = lab.c;
-    let recomputed;
-    let (s, sums): (&[T], &[f64]) = match cache {
-        Some(BdCache { s, sums }) => (s.as_slice::<T>()?, sums),
-        None => {
-            recomputed = softmax_pass(x, lab);
-            (&recomputed.0, &recomputed.1)
-        }
-    };
     let imgs = ImageBd::all(sums, lab);
     let g: Vec<T> = imgs.iter().flat_map(|i| i.g.iter().map(|&v| T::from_f64(v))).collect();
     let pos = positions(lab);
-    // Pass 1: r_p, w_p per pixel; per tile h_c = Σ_p m_p s_pc (u_pc − w_p) and Σ u · G.
-    let pass1: Vec<Pass1<T>> = pos
+    // Pass 1: per tile h_c = Σ_p m_p s_pc (u_pc − w_p) and Σ u · G.
+    let u: &[T] = d;
+    let pass1: Vec<(Vec<f64>, f64)> = pos
         .par_iter()
-        .map(|&pos| vectorized(Pass1Tile { s, u, g: &g[pos.0 * c..(pos.0 + 1) * c], pos, lab }))
+        .map_init(
+            || Scratch::new(c),
+            |sc, &pos| vectorized(Pass1Tile { x, u, g: &g[pos.0 * c..(pos.0 + 1) * c], pos, lab, sc }),
+        )
         .collect();
-    let hs: Vec<Vec<f64>> = pass1.iter().map(|t| t.2.clone()).collect();
+    let hs: Vec<Vec<f64>> = pass1.iter().map(|t| t.0.clone()).collect();
     let hs = per_image(&pos, &hs, lab.b, c);
-    let ug: f64 = pass1.iter().map(|t| t.3).sum();
+    let ug: f64 = pass1.iter().map(|t| t.1).sum();
     // k_d / N per image.
     let k_over_n: Vec<T> = imgs
         .iter()
@@ -468,81 +656,80 @@ pub(crate) fn bd_backward<T: Real>(
         })
         .collect();
     // Pass 2: z_pc = m_p (u_pc (g_c − r_p) − g_c w_p + k_c / N), then the softmax VJP.
-    let mut out = vec![T::zero(); x.len()];
-    tiles_mut(&mut out, lab).into_par_iter().zip(pos.par_iter().zip(&pass1)).for_each(|(mut rows, (&pos, t))| {
-        let (g, kn) = (&g[pos.0 * c..(pos.0 + 1) * c], &k_over_n[pos.0 * c..(pos.0 + 1) * c]);
-        vectorized(Pass2Tile { s, u, g, kn, r: &t.0, w: &t.1, rows: &mut rows, pos, lab, step });
-    });
-    Ok((out, -ug))
+    tiles_mut(d, lab).into_par_iter().zip(pos.par_iter().enumerate()).for_each_init(
+        || Scratch::new(c),
+        |sc, (mut rows, (t, &pos))| {
+            let (g, kn) = (&g[pos.0 * c..(pos.0 + 1) * c], &k_over_n[pos.0 * c..(pos.0 + 1) * c]);
+            vectorized(Pass2Tile { x, g, kn, rows: &mut rows, pos, t, lab, step, adds, sc });
+        },
+    );
+    -ug
 }
 
-/// The first pass of [`bd_backward`] over a tile: `r_p`, `w_p`, the tile's part of `h_c` and
-/// of `Σ u · G`.
+/// The first pass of [`bd_backward`] over a tile: its part of `h_c` and of `Σ u · G`.
 struct Pass1Tile<'a, T> {
-    s: &'a [T],
+    x: &'a [T],
     u: &'a [T],
     /// `g_c` of the tile's image.
     g: &'a [T],
     pos: Pos,
     lab: &'a BdLabels,
+    sc: &'a mut Scratch<T>,
 }
 
 impl<T: Real> pulp::WithSimd for Pass1Tile<'_, T> {
-    type Output = Pass1<T>;
+    type Output = (Vec<f64>, f64);
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) -> Pass1<T> {
-        let Self { s, u, g, pos, lab } = self;
-        let (c, p) = (lab.c, lab.p);
-        let valid = valid_of(lab, pos);
-        let (srows, urows) = (rows_of(s, pos, c, p), rows_of(u, pos, c, p));
-        let mut r = vec![T::zero(); pos.2];
-        let mut w = vec![T::zero(); pos.2];
-        let mut q = vec![T::zero(); pos.2];
-        for ((sr, ur), &gc) in srows.iter().zip(&urows).zip(g) {
-            for ((((r, w), q), &s), &uu) in
-                r.iter_mut().zip(w.iter_mut()).zip(q.iter_mut()).zip(sr.iter()).zip(ur.iter())
-            {
-                *r += s * gc;
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> (Vec<f64>, f64) {
+        let Self { x, u, g, pos, lab, sc } = self;
+        let (c, p, len) = (lab.c, lab.p, pos.2);
+        let mask = mask_of::<T>(lab, pos);
+        let urows = rows_of(u, pos, c, p);
+        let [mx, z, r, w] = &mut sc.px;
+        let s = &mut sc.s[..c * len];
+        softmax_tile(&rows_of(x, pos, c, p), s, mx, z);
+        let (r, w, q) = (&mut r[..len], &mut w[..len], &mut mx[..len]);
+        weighted_channels(s, g, r);
+        w.fill(T::zero());
+        q.fill(T::zero());
+        for ((srow, ur), &gc) in s.chunks_exact(len).zip(&urows).zip(g) {
+            for (((w, q), &s), &uu) in w.iter_mut().zip(q.iter_mut()).zip(srow).zip(ur.iter()) {
                 *w += s * uu;
                 *q += s * uu * gc;
             }
         }
-        let mut h = vec![0f64; c];
-        for ((sr, ur), h) in srows.iter().zip(&urows).zip(&mut h) {
-            let mut acc = T::zero();
-            for (((&s, &uu), &w), &ok) in sr.iter().zip(ur.iter()).zip(&w).zip(valid) {
-                if ok {
-                    acc += s * (uu - w);
-                }
+        // h_c = Σ_p m_p s_pc (u_pc − w_p), the products into z first.
+        let zt = &mut z[..len];
+        let mut h = Vec::with_capacity(c);
+        for (srow, ur) in s.chunks_exact(len).zip(&urows) {
+            for (((o, &s), &uu), &w) in zt.iter_mut().zip(srow).zip(ur.iter()).zip(w.iter()) {
+                *o = s * (uu - w);
             }
-            *h = acc.to_f64();
+            h.push(masked_sum(simd, zt, mask));
         }
         // Σ_c u_pc G_pc = m_p (Σ_c u_pc s_pc g_c − r_p w_p).
-        let mut ug = T::zero();
-        for (((&q, &r), &w), &ok) in q.iter().zip(&r).zip(&w).zip(valid) {
-            if ok {
-                ug += q - r * w;
-            }
+        for (((o, &q), &r), &w) in zt.iter_mut().zip(q.iter()).zip(r.iter()).zip(w.iter()) {
+            *o = q - r * w;
         }
-        (r, w, h, ug.to_f64())
+        (h, masked_sum(simd, zt, mask))
     }
 }
 
-/// The second pass of [`bd_backward`] over a tile: the VJP (or `u − σ · VJP`) into its rows.
+/// The second pass of [`bd_backward`] over a tile: the VJP (or `u − σ · VJP`) into its rows,
+/// in place, then the tile's part of `adds`.
 struct Pass2Tile<'a, 'b, T> {
-    s: &'a [T],
-    u: &'a [T],
+    x: &'a [T],
     /// `g_c` and `k_c / N` of the tile's image.
     g: &'a [T],
     kn: &'a [T],
-    /// `r_p` and `w_p` of the tile from [`Pass1Tile`].
-    r: &'a [T],
-    w: &'a [T],
     rows: &'a mut [&'b mut [T]],
     pos: Pos,
+    t: usize,
     lab: &'a BdLabels,
     step: Option<T>,
+    adds: Option<PixelAdds<'a, T>>,
+    sc: &'a mut Scratch<T>,
 }
 
 impl<T: Real> pulp::WithSimd for Pass2Tile<'_, '_, T> {
@@ -550,49 +737,64 @@ impl<T: Real> pulp::WithSimd for Pass2Tile<'_, '_, T> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { s, u, g, kn, r, w, rows, pos, lab, step } = self;
-        let (c, p) = (lab.c, lab.p);
-        let valid = valid_of(lab, pos);
-        let (srows, urows) = (rows_of(s, pos, c, p), rows_of(u, pos, c, p));
-        let z = |uu: T, r: T, w: T, gc: T, kc: T| uu * (gc - r) - gc * w + kc;
-        let mut sz = vec![T::zero(); pos.2];
-        for (((sr, ur), &gc), &kc) in srows.iter().zip(&urows).zip(g).zip(kn) {
-            for (i, (&s, &uu)) in sr.iter().zip(ur.iter()).enumerate() {
-                sz[i] += s * z(uu, r[i], w[i], gc, kc);
+        let Self { x, g, kn, rows, pos, t, lab, step, adds, sc } = self;
+        let (c, p, len) = (lab.c, lab.p, pos.2);
+        let mask = mask_of::<T>(lab, pos);
+        let [mx, z, r, w] = &mut sc.px;
+        let s = &mut sc.s[..c * len];
+        softmax_tile(&rows_of(x, pos, c, p), s, mx, z);
+        let (r, w, sz) = (&mut r[..len], &mut w[..len], &mut mx[..len]);
+        weighted_channels(s, g, r);
+        w.fill(T::zero());
+        for (srow, ur) in s.chunks_exact(len).zip(rows.iter()) {
+            for ((w, &s), &uu) in w.iter_mut().zip(srow).zip(ur.iter()) {
+                *w += s * uu;
             }
         }
-        for ((((o, sr), ur), &gc), &kc) in rows.iter_mut().zip(&srows).zip(&urows).zip(g).zip(kn) {
-            for (i, ((o, &s), &uu)) in o.iter_mut().zip(sr.iter()).zip(ur.iter()).enumerate() {
-                let v = if valid[i] { s * (z(uu, r[i], w[i], gc, kc) - sz[i]) } else { T::zero() };
+        let zf = |uu: T, r: T, w: T, gc: T, kc: T| uu * (gc - r) - gc * w + kc;
+        sz.fill(T::zero());
+        for (((srow, ur), &gc), &kc) in s.chunks_exact(len).zip(rows.iter()).zip(g).zip(kn) {
+            for ((((o, &s), &uu), &r), &w) in sz.iter_mut().zip(srow).zip(ur.iter()).zip(r.iter()).zip(w.iter()) {
+                *o += s * zf(uu, r, w, gc, kc);
+            }
+        }
+        for (((o, srow), &gc), &kc) in rows.iter_mut().zip(s.chunks_exact(len)).zip(g).zip(kn) {
+            for (((((o, &s), &r), &w), &sz), &m) in
+                o.iter_mut().zip(srow).zip(r.iter()).zip(w.iter()).zip(sz.iter()).zip(mask)
+            {
+                let uu = *o;
+                let v = if m != T::zero() { s * (zf(uu, r, w, gc, kc) - sz) } else { T::zero() };
                 *o = match step {
                     Some(step) => uu - step * v,
                     None => v,
                 };
             }
         }
+        add_at(rows, adds, t);
     }
 }
 
-/// The cache left by a forward kernel, if it is still there and of this dtype.
-fn take_cache(cache: &Mutex<Option<BdCache>>, dtype: DType) -> Option<BdCache> {
-    let c = cache.lock().ok()?.take()?;
-    (c.s.dtype() == dtype).then_some(c)
+/// The class sums left by a forward kernel, if they are still there.
+fn take_sums(cache: &Mutex<Option<Vec<f64>>>) -> Option<Vec<f64>> {
+    cache.lock().ok()?.take()
 }
 
 /// `G_BD` on logits (B, C, …) as a custom op with the labels on the host; backward through
 /// [`BdVjp`].
 pub(crate) struct BdGradOp {
     labels: Arc<BdLabels>,
-    cache: Arc<Mutex<Option<BdCache>>>,
+    /// The class sums of the forward's softmax, for the backward.
+    cache: Arc<Mutex<Option<Vec<f64>>>>,
 }
 
 impl BdGradOp {
     fn run<T: Real>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         self.labels.check(l, "bd_grad_fused")?;
         let x = slice::<T>(s, l, "bd_grad_fused")?;
-        let (out, cache) = bd_forward(x, &self.labels, None);
+        let sums = class_sums(x, &self.labels);
+        let (out, _) = bd_forward(x, &self.labels, &sums, ForwardOpts::default());
         if let Ok(mut c) = self.cache.lock() {
-            *c = Some(cache);
+            *c = Some(sums);
         }
         Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
     }
@@ -621,7 +823,7 @@ impl CustomOp1 for BdGradOp {
 /// `∂(Σ u · G_BD)/∂x`.
 struct BdVjp {
     labels: Arc<BdLabels>,
-    cache: Arc<Mutex<Option<BdCache>>>,
+    cache: Arc<Mutex<Option<Vec<f64>>>>,
 }
 
 impl BdVjp {
@@ -632,7 +834,10 @@ impl BdVjp {
             bail!("{what}: gradient shape {:?} differs from the logits' {:?}", u.1.dims(), x.1.dims());
         }
         let (xs, us) = (slice::<T>(x.0, x.1, what)?, slice::<T>(u.0, u.1, what)?);
-        Ok(bd_backward(xs, us, &self.labels, None, take_cache(&self.cache, T::DTYPE).as_ref())?.0)
+        let sums = take_sums(&self.cache).unwrap_or_else(|| class_sums(xs, &self.labels));
+        let mut d = us.to_vec();
+        bd_backward(xs, &mut d, &self.labels, &sums, None, None);
+        Ok(d)
     }
 }
 

@@ -19,6 +19,7 @@
 pub mod bd;
 pub mod contrast;
 pub mod fused;
+mod mm;
 mod nce;
 pub mod unfold;
 mod whole;

@@ -5,48 +5,29 @@
 //!
 //! The work runs in blocks of [`ROWS`] anchors of one image, all blocks of all images in
 //! parallel, the way flash attention tiles its rows: per block the similarities
-//! `S = E_blk Eᵀ/τ` and the products with `E` are gemms (candle's matmul), and both masked
-//! softmaxes are one host pass over the block's rows, which writes `w^B − w^A` into one
-//! (rows, n) matrix (anchors are grouped by class, so `U_a` is a contiguous run of columns).
-//! Nothing of size (n, n) is built or kept: the backward recomputes its block's
-//! similarities, which costs one small gemm where keeping them would cost 70 MB a layer.
-//! Anchors without a loss (empty `U_a` or `V_a`) get zero rows: their output is multiplied
-//! by 0 downstream anyway.
+//! `S = E_blk Eᵀ/τ` and the products with `E` are small matrix products ([`crate::mm`],
+//! on host slices: candle's matmul cost more in set-up and zero-filling than in arithmetic
+//! on these shapes), and both masked softmaxes are one host pass over the block's rows,
+//! which writes `w^B − w^A` into one (rows, n) matrix (anchors are grouped by class, so `U_a`
+//! is a contiguous run of columns). Each block is one [`pulp::WithSimd`] kernel, compiled for
+//! the machine's best vector extension. Nothing of size (n, n) is built or kept: the backward
+//! recomputes its block's similarities, which costs one small product where keeping them
+//! would cost 70 MB a layer. Anchors without a loss (empty `U_a` or `V_a`) get zero rows:
+//! their output is multiplied by 0 downstream anyway.
 //!
 //! Backward, with `Ȳ` the upstream gradient, `M = Ȳ Eᵀ`, `ρ^X_a = Σ_k w^X_ak M_ak`,
 //! `S̄_ak = w^B_ak (M_ak − ρ^B_a) − w^A_ak (M_ak − ρ^A_a)`:
 //! `Ē = (w^B − w^A)ᵀ Ȳ + (S̄ + S̄ᵀ) E / τ` (keys directly, then through the similarities of
-//! both the anchor and the key). Per block that is one gemm for `[S; M]`, one for the
+//! both the anchor and the key). Per block that is one product for `[S; M]`, one for the
 //! block's own rows `S̄ E / τ`, and one for its contribution to every key,
-//! `[w^B − w^A; S̄]ᵀ [Ȳ_blk; E_blk / τ]`; the contributions are added in block order, so the
-//! result does not depend on the thread count. Used only for CPU tensors in f32 or f64.
+//! `[Ȳ_blk; E_blk / τ]ᵀ [w^B − w^A; S̄]` (computed transposed, (C, n)); the contributions are
+//! added in block order, so the result does not depend on the thread count. Used only for
+//! CPU data in f32 or f64.
 
-use candle_core::{bail, Result, Storage, StorageRef, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::fused::Real;
-
-/// The host data of a contiguous CPU tensor, held under its storage's read lock.
-struct Host<'a> {
-    guard: StorageRef<'a>,
-    lo: usize,
-    hi: usize,
-}
-
-impl<'a> Host<'a> {
-    fn new(t: &'a Tensor) -> Result<Self> {
-        let (guard, l) = t.storage_and_layout();
-        let Some((lo, hi)) = l.contiguous_offsets() else { bail!("InfoNCE kernel: tensor is not contiguous") };
-        Ok(Self { guard, lo, hi })
-    }
-
-    fn slice<T: WithDType>(&self) -> Result<&[T]> {
-        match &*self.guard {
-            Storage::Cpu(cpu) => Ok(&cpu.as_slice::<T>()?[self.lo..self.hi]),
-            _ => bail!("InfoNCE kernel: needs a CPU tensor"),
-        }
-    }
-}
+use crate::fused::{vectorized, Real};
+use crate::mm::Strided;
 
 /// One image's anchors: global rows `start..start + n`, class groups `(first, len)` local to
 /// the image, and which anchors have a loss.
@@ -69,43 +50,22 @@ impl ImageRuns {
     }
 }
 
-/// The maximum of `v` (−∞ when empty), with eight running maxima so that it vectorises.
-#[inline(always)]
-fn max8<T: Real>(v: &[T]) -> T {
-    let mut acc = [T::NEG_INFINITY; 8];
-    let mut chunks = v.chunks_exact(8);
-    for ch in &mut chunks {
-        for (a, &x) in acc.iter_mut().zip(ch) {
-            *a = if x > *a { x } else { *a };
-        }
-    }
-    acc.iter().chain(chunks.remainder()).fold(T::NEG_INFINITY, |m, &x| if x > m { x } else { m })
-}
-
 /// The softmax of `row` over `lo..hi` without `skip`, written to `out[0..hi − lo]` (0 at
-/// `skip`); log-sum-exp with the max subtracted.
+/// `skip`); log-sum-exp with the max subtracted. The reductions use the vector registers of
+/// `simd` ([`Real::vmax`], [`Real::vsum`]).
 #[inline(always)]
-fn softmax_skip<T: Real>(row: &[T], lo: usize, hi: usize, skip: usize, out: &mut [T]) {
+fn softmax_skip<T: Real, S: pulp::Simd>(simd: S, row: &[T], lo: usize, hi: usize, skip: usize, out: &mut [T]) {
     let part = &row[lo..hi];
     let me = skip - lo;
-    let m = max8(&part[..me]);
-    let m2 = max8(&part[me + 1..]);
+    let m = T::vmax(simd, &part[..me]);
+    let m2 = T::vmax(simd, &part[me + 1..]);
     let m = if m2 > m { m2 } else { m };
     for (o, &v) in out.iter_mut().zip(part) {
         *o = (v - m).exp_();
     }
     out[me] = T::zero();
-    // Eight running sums, so that the reduction vectorises.
-    let mut acc = [T::zero(); 8];
-    let mut chunks = out.chunks_exact(8);
-    for ch in &mut chunks {
-        for (a, &v) in acc.iter_mut().zip(ch) {
-            *a += v;
-        }
-    }
-    let z = acc.iter().chain(chunks.remainder()).fold(T::zero(), |z, &v| z + v);
-    let iz = T::one() / z;
-    for o in out.iter_mut() {
+    let iz = T::one() / T::vsum(simd, &out[..part.len()]);
+    for o in out[..part.len()].iter_mut() {
         *o *= iz;
     }
 }
@@ -125,7 +85,7 @@ struct Block {
 }
 
 /// The blocks of every image, image-major, rows in order.
-fn blocks_of(ims: &[Image<'_>]) -> Vec<Block> {
+fn blocks_of<T>(ims: &[Image<'_, T>]) -> Vec<Block> {
     let mut out = Vec::new();
     for (img, im) in ims.iter().enumerate() {
         let n = im.runs.n;
@@ -135,200 +95,248 @@ fn blocks_of(ims: &[Image<'_>]) -> Vec<Block> {
 }
 
 /// One image's anchors with what the kernels look up per anchor.
-struct Image<'a> {
+struct Image<'a, T> {
     runs: &'a ImageRuns,
     /// The class group of every local anchor.
     group_of: Vec<usize>,
-    /// The image's embeddings (n, C), contiguous.
-    e: Tensor,
+    /// The image's embeddings (n, C), and the same transposed, (C, n).
+    e: &'a [T],
+    et: Vec<T>,
 }
 
-impl Image<'_> {
+impl<T: Real> Image<'_, T> {
     /// The two softmaxes of anchor `a`'s similarity row `s` (n): `w^B` over the other anchors
     /// of the image into `pb` (n, 0 at `a`), `w^A` over the other anchors of its class into
     /// `pa` (the group's length, 0 at `a`); returns the group `(first anchor, length)`.
     #[inline(always)]
-    fn weights<T: Real>(&self, s: &[T], a: usize, pb: &mut [T], pa: &mut [T]) -> (usize, usize) {
-        softmax_skip(s, 0, s.len(), a, pb);
+    fn weights<S: pulp::Simd>(&self, simd: S, s: &[T], a: usize, pb: &mut [T], pa: &mut [T]) -> (usize, usize) {
+        softmax_skip(simd, s, 0, s.len(), a, pb);
         let (g0, len) = self.runs.groups[self.group_of[a]];
-        softmax_skip(s, g0, g0 + len, a, &mut pa[..len]);
+        softmax_skip(simd, s, g0, g0 + len, a, &mut pa[..len]);
         (g0, len)
     }
 }
 
-/// `Σ_i a_i b_i` over slices of one length, with eight running sums, so that it vectorises.
+/// The host pass of [`ForwardBlock`]: `w^B − w^A` per row of similarities `s` (rows, n) into
+/// `p` (every row written; 0 for anchors without a loss), for the anchors from local row `lo`.
 #[inline(always)]
-fn dot8<T: Real>(a: &[T], b: &[T]) -> T {
-    debug_assert_eq!(a.len(), b.len());
-    let mut acc = [T::zero(); 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for ((s, &x), &y) in acc.iter_mut().zip(x).zip(y) {
-            *s += x * y;
+fn forward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, s: &[T], p: &mut [T], lo: usize) {
+    let n = im.runs.n;
+    let mut pa = vec![T::zero(); n];
+    for (i, row) in p.chunks_mut(n).enumerate() {
+        let a = lo + i;
+        if !im.runs.valid[a] {
+            row.fill(T::zero());
+            continue;
         }
-    }
-    let tail = ra.iter().zip(rb).fold(T::zero(), |s, (&x, &y)| s + x * y);
-    acc.iter().fold(tail, |s, &v| s + v)
-}
-
-/// The host pass of [`forward_block`]: `w^B − w^A` per row of similarities `s` (rows, n)
-/// into `p`, for the anchors from local row `lo`. A [`pulp::WithSimd`] so that it is compiled
-/// for, and run with, the best vector extension of the machine (its body and everything it
-/// calls is inlined into pulp's dispatch).
-struct ForwardRows<'a, T> {
-    im: &'a Image<'a>,
-    s: &'a [T],
-    p: &'a mut [T],
-    lo: usize,
-}
-
-impl<T: Real> pulp::WithSimd for ForwardRows<'_, T> {
-    type Output = ();
-
-    #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) {
-        let (im, n) = (self.im, self.im.runs.n);
-        let mut pa = vec![T::zero(); n];
-        for (i, row) in self.p.chunks_mut(n).enumerate() {
-            let a = self.lo + i;
-            if !im.runs.valid[a] {
-                continue;
-            }
-            let (g0, len) = im.weights(&self.s[i * n..(i + 1) * n], a, row, &mut pa);
-            for (o, &w) in row[g0..].iter_mut().zip(&pa[..len]) {
-                *o -= w;
-            }
+        let (g0, len) = im.weights(simd, &s[i * n..(i + 1) * n], a, row, &mut pa);
+        for (o, &w) in row[g0..].iter_mut().zip(&pa[..len]) {
+            *o -= w;
         }
     }
 }
 
-/// The host pass of [`backward_block`]: from `sm` (2·rows, n), the similarities `S` then
+/// The host pass of [`BackwardBlock`]: from `sm` (2·rows, n), the similarities `S` then
 /// `M = Ȳ Eᵀ`, writes `w^B − w^A` into rows `0..rows` of `ps` and `S̄` into rows
-/// `rows..2·rows`. Dispatched like [`ForwardRows`].
-struct BackwardRows<'a, T> {
-    im: &'a Image<'a>,
-    sm: &'a [T],
-    ps: &'a mut [T],
-    lo: usize,
-}
-
-impl<T: Real> pulp::WithSimd for BackwardRows<'_, T> {
-    type Output = ();
-
-    #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) {
-        let (im, n) = (self.im, self.im.runs.n);
-        let r = self.sm.len() / (2 * n);
-        let (pw, sbar) = self.ps.split_at_mut(r * n);
-        let mut pa = vec![T::zero(); n];
-        for (i, (prow, srow)) in pw.chunks_mut(n).zip(sbar.chunks_mut(n)).enumerate() {
-            let a = self.lo + i;
-            if !im.runs.valid[a] {
-                continue;
-            }
-            let (s, m) = (&self.sm[i * n..(i + 1) * n], &self.sm[(r + i) * n..(r + i + 1) * n]);
-            let (g0, len) = im.weights(s, a, prow, &mut pa);
-            let pa = &pa[..len];
-            let (rho_b, rho_a) = (dot8(prow, m), dot8(pa, &m[g0..g0 + pa.len()]));
-            for ((o, &w), &m) in srow.iter_mut().zip(prow.iter()).zip(m) {
-                *o = w * (m - rho_b);
-            }
-            for (((o, p), &w), &m) in srow[g0..].iter_mut().zip(prow[g0..].iter_mut()).zip(pa).zip(&m[g0..]) {
-                *o -= w * (m - rho_a);
-                *p -= w;
-            }
+/// `rows..2·rows` (every row; 0 for anchors without a loss).
+#[inline(always)]
+fn backward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, sm: &[T], ps: &mut [T], lo: usize) {
+    let n = im.runs.n;
+    let r = sm.len() / (2 * n);
+    let (pw, sbar) = ps.split_at_mut(r * n);
+    let mut pa = vec![T::zero(); n];
+    for (i, (prow, srow)) in pw.chunks_mut(n).zip(sbar.chunks_mut(n)).enumerate() {
+        let a = lo + i;
+        if !im.runs.valid[a] {
+            prow.fill(T::zero());
+            srow.fill(T::zero());
+            continue;
+        }
+        let (s, m) = (&sm[i * n..(i + 1) * n], &sm[(r + i) * n..(r + i + 1) * n]);
+        let (g0, len) = im.weights(simd, s, a, prow, &mut pa);
+        let pa = &pa[..len];
+        let (rho_b, rho_a) = (T::vdot(simd, prow, m), T::vdot(simd, pa, &m[g0..g0 + pa.len()]));
+        for ((o, &w), &m) in srow.iter_mut().zip(prow.iter()).zip(m) {
+            *o = w * (m - rho_b);
+        }
+        for (((o, p), &w), &m) in srow[g0..].iter_mut().zip(prow[g0..].iter_mut()).zip(pa).zip(&m[g0..]) {
+            *o -= w * (m - rho_a);
+            *p -= w;
         }
     }
 }
 
 /// The forward of one block: its rows of `Y = (w^B − w^A) E`, (rows, C). The similarities
-/// `S = E_blk Eᵀ / τ` and the product with `E` are gemms; both softmaxes are one host pass
-/// that writes `w^B − w^A` into one (rows, n) matrix.
-fn forward_block<T: Real>(im: &Image<'_>, blk: Block, tau: f64) -> Result<Tensor> {
-    let (n, r) = (im.runs.n, blk.hi - blk.lo);
-    let s = (im.e.narrow(0, blk.lo, r)? / tau)?.matmul(&im.e.t()?)?; // (r, n)
-    let sh = Host::new(&s)?;
-    let sv = sh.slice::<T>()?;
-    let mut p = vec![T::zero(); r * n];
-    crate::fused::vectorized(ForwardRows { im, s: sv, p: &mut p, lo: blk.lo });
-    drop(sh);
-    Tensor::from_vec(p, (r, n), s.device())?.matmul(&im.e)
+/// `S = E_blk Eᵀ / τ` and the product with `E` are [`Real::lin_comb`]s; both softmaxes are one
+/// host pass that writes `w^B − w^A` into one (rows, n) matrix. A [`pulp::WithSimd`], so
+/// that all of it is compiled for, and run with, the best vector extension of the machine.
+struct ForwardBlock<'a, T> {
+    im: &'a Image<'a, T>,
+    blk: Block,
+    c: usize,
+    tau: f64,
+    sc: &'a mut BlockScratch<T>,
+}
+
+/// A worker's buffers for the block kernels, reused from block to block (every product
+/// overwrites its output and the host passes write every row, so nothing is zero-filled).
+struct BlockScratch<T> {
+    a: Vec<T>,
+    b: Vec<T>,
+}
+
+impl<T: Real> BlockScratch<T> {
+    fn new() -> Self {
+        Self { a: Vec::new(), b: Vec::new() }
+    }
+
+    /// The two buffers, each at least `len` long.
+    fn get(&mut self, len: usize) -> (&mut [T], &mut [T]) {
+        for v in [&mut self.a, &mut self.b] {
+            if v.len() < len {
+                v.resize(len, T::zero());
+            }
+        }
+        (&mut self.a[..len], &mut self.b[..len])
+    }
+}
+
+impl<T: Real> pulp::WithSimd for ForwardBlock<'_, T> {
+    type Output = Vec<T>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> Vec<T> {
+        let Self { im, blk, c, tau, sc } = self;
+        let (n, r, lo) = (im.runs.n, blk.hi - blk.lo, blk.lo);
+        let (e, inv_tau) = (im.e, T::from_f64(1.0 / tau));
+        let (s, p) = sc.get(r * n);
+        T::lin_comb(simd, (r, c, n), Strided::rows(&e[lo * c..], c), &im.et, s, inv_tau, false);
+        forward_rows(simd, im, s, p, lo);
+        let mut y = vec![T::zero(); r * c];
+        T::lin_comb(simd, (r, n, c), Strided::rows(p, n), e, &mut y, T::one(), false);
+        y
+    }
 }
 
 /// The backward of one block for the image's upstream gradient `ybar` (n, C): the block's
 /// rows of the gradient through its own similarities, (rows, C), and its contribution to
-/// every key's gradient, (n, C) (see the module documentation). The similarities are
-/// recomputed with `M = Ȳ_blk Eᵀ` in one gemm; one host pass writes `w^B − w^A` and `S̄`.
-fn backward_block<T: Real>(im: &Image<'_>, ybar: &Tensor, blk: Block, tau: f64) -> Result<(Tensor, Tensor)> {
-    let (n, r) = (im.runs.n, blk.hi - blk.lo);
-    let q = (im.e.narrow(0, blk.lo, r)? / tau)?; // (r, C)
-    let yb = ybar.narrow(0, blk.lo, r)?;
-    let sm = Tensor::cat(&[&q, &yb], 0)?.matmul(&im.e.t()?)?; // (2r, n): S, then M
-    let sh = Host::new(&sm)?;
-    let smv = sh.slice::<T>()?;
-    // Rows 0..r: w^B − w^A; rows r..2r: S̄.
-    let mut ps = vec![T::zero(); 2 * r * n];
-    crate::fused::vectorized(BackwardRows { im, sm: smv, ps: &mut ps, lo: blk.lo });
-    drop(sh);
-    let ps = Tensor::from_vec(ps, (2 * r, n), sm.device())?;
-    let own = (ps.narrow(0, r, r)?.matmul(&im.e)? / tau)?; // S̄ E / τ, (r, C)
-    let keys = ps.t()?.matmul(&Tensor::cat(&[&yb, &q], 0)?)?; // (w^B − w^A)ᵀ Ȳ + S̄ᵀ E / τ, (n, C)
-    Ok((own, keys))
+/// every key's gradient, transposed, (C, n) (see the module documentation). The
+/// similarities are recomputed with `M = Ȳ_blk Eᵀ` in one product; one host pass writes
+/// `w^B − w^A` and `S̄`. Dispatched like [`ForwardBlock`].
+struct BackwardBlock<'a, T> {
+    im: &'a Image<'a, T>,
+    ybar: &'a [T],
+    blk: Block,
+    c: usize,
+    tau: f64,
+    sc: &'a mut BlockScratch<T>,
 }
 
-/// Every image's anchors, ready for the block kernels; images without anchors are left out.
-fn images_of<'a>(e: &Tensor, images: &'a [ImageRuns]) -> Result<Vec<Image<'a>>> {
+impl<T: Real> pulp::WithSimd for BackwardBlock<'_, T> {
+    type Output = (Vec<T>, Vec<T>);
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> (Vec<T>, Vec<T>) {
+        let Self { im, ybar, blk, c, tau, sc } = self;
+        let (n, r, lo) = (im.runs.n, blk.hi - blk.lo, blk.lo);
+        let (e, inv_tau) = (im.e, T::from_f64(1.0 / tau));
+        // Rows 0..r: S = E_blk Eᵀ / τ; rows r..2r: M = Ȳ_blk Eᵀ.
+        let (sm, ps) = sc.get(2 * r * n);
+        let (s_part, m_part) = sm.split_at_mut(r * n);
+        T::lin_comb(simd, (r, c, n), Strided::rows(&e[lo * c..], c), &im.et, s_part, inv_tau, false);
+        T::lin_comb(simd, (r, c, n), Strided::rows(&ybar[lo * c..], c), &im.et, m_part, T::one(), false);
+        // Rows 0..r: w^B − w^A; rows r..2r: S̄.
+        backward_rows(simd, im, sm, ps, lo);
+        let (pw, sbar) = ps.split_at(r * n);
+        let mut own = vec![T::zero(); r * c];
+        T::lin_comb(simd, (r, n, c), Strided::rows(sbar, n), e, &mut own, inv_tau, false); // S̄ E / τ
+                                                                                           // (w^B − w^A)ᵀ Ȳ_blk + S̄ᵀ E_blk / τ, transposed: (C, n).
+        let mut keys = vec![T::zero(); c * n];
+        T::lin_comb(simd, (c, r, n), Strided::cols(&ybar[lo * c..], c), pw, &mut keys, T::one(), false);
+        T::lin_comb(simd, (c, r, n), Strided::cols(&e[lo * c..], c), sbar, &mut keys, inv_tau, true);
+        (own, keys)
+    }
+}
+
+/// Every image's anchors of `e` (N·C, anchor-major), ready for the block kernels; images
+/// without anchors are left out.
+fn images_of<'a, T: Real>(e: &'a [T], c: usize, images: &'a [ImageRuns]) -> Vec<Image<'a, T>> {
     images
         .iter()
         .filter(|r| r.n > 0)
-        .map(|runs| Ok(Image { runs, group_of: runs.group_of(), e: e.narrow(0, runs.start, runs.n)?.contiguous()? }))
+        .map(|runs| {
+            let e = &e[runs.start * c..(runs.start + runs.n) * c];
+            let mut et = vec![T::zero(); c * runs.n];
+            for (k, row) in e.chunks_exact(c).enumerate() {
+                for (ch, &v) in row.iter().enumerate() {
+                    et[ch * runs.n + k] = v;
+                }
+            }
+            Image { runs, group_of: runs.group_of(), e, et }
+        })
         .collect()
 }
 
-/// Adds the rows of `t` (rows, C), a contiguous CPU tensor, into `out` from row `row`.
-fn add_rows<T: Real>(out: &mut [T], t: &Tensor, row: usize) -> Result<()> {
-    let c = t.dim(1)?;
-    let h = Host::new(t)?;
-    let v = h.slice::<T>()?;
-    for (o, &x) in out[row * c..row * c + v.len()].iter_mut().zip(v) {
-        *o += x;
-    }
-    Ok(())
-}
-
-/// The forward over all images, `e` (N, C) detached and contiguous: `Y` (N, C), blocks in
+/// The forward over all images, `e` (N·C, anchor-major, C classes): `Y` (N·C), blocks in
 /// parallel; rows outside every image are 0.
-pub(crate) fn forward_all<T: Real>(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
-    let (n_all, c) = e.dims2()?;
-    let ims = images_of(e, images)?;
+pub(crate) fn forward_all<T: Real>(e: &[T], c: usize, images: &[ImageRuns], tau: f64) -> Vec<T> {
+    let ims = images_of(e, c, images);
     let blks = blocks_of(&ims);
-    let ys: Vec<Tensor> = blks.par_iter().map(|&b| forward_block::<T>(&ims[b.img], b, tau)).collect::<Result<_>>()?;
-    let mut out = vec![T::zero(); n_all * c];
+    let ys: Vec<Vec<T>> = blks
+        .par_iter()
+        .map_init(BlockScratch::new, |sc, &blk| vectorized(ForwardBlock { im: &ims[blk.img], blk, c, tau, sc }))
+        .collect();
+    let mut out = vec![T::zero(); e.len()];
     for (b, y) in blks.iter().zip(&ys) {
-        add_rows(&mut out, y, ims[b.img].runs.start + b.lo)?;
+        let row = ims[b.img].runs.start + b.lo;
+        out[row * c..row * c + y.len()].copy_from_slice(y);
     }
-    Tensor::from_vec(out, (n_all, c), e.device())
+    out
 }
 
-/// The backward over all images: `Ē` (N, C) for the upstream gradient `grad` (N, C), blocks
-/// in parallel, their contributions added in a fixed order (so the result does not depend on
-/// the thread count).
-pub(crate) fn backward_all<T: Real>(e: &Tensor, grad: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
-    let (n_all, c) = e.dims2()?;
-    let ims = images_of(e, images)?;
-    let ybars: Vec<Tensor> =
-        ims.iter().map(|im| grad.narrow(0, im.runs.start, im.runs.n)?.contiguous()).collect::<Result<_>>()?;
+/// The backward over all images: `Ē` (N·C) for the upstream gradient `grad` (N·C), blocks in
+/// parallel, their contributions added in a fixed order (so the result does not depend on the
+/// thread count).
+pub(crate) fn backward_all<T: Real>(e: &[T], grad: &[T], c: usize, images: &[ImageRuns], tau: f64) -> Vec<T> {
+    let ims = images_of(e, c, images);
     let blks = blocks_of(&ims);
-    let parts: Vec<(Tensor, Tensor)> =
-        blks.par_iter().map(|&b| backward_block::<T>(&ims[b.img], &ybars[b.img], b, tau)).collect::<Result<_>>()?;
-    let mut out = vec![T::zero(); n_all * c];
-    for (b, (own, keys)) in blks.iter().zip(&parts) {
-        let start = ims[b.img].runs.start;
-        add_rows(&mut out, own, start + b.lo)?;
-        add_rows(&mut out, keys, start)?;
+    let parts: Vec<(Vec<T>, Vec<T>)> = blks
+        .par_iter()
+        .map_init(BlockScratch::new, |sc, &blk| {
+            let runs = ims[blk.img].runs;
+            let ybar = &grad[runs.start * c..(runs.start + runs.n) * c];
+            vectorized(BackwardBlock { im: &ims[blk.img], ybar, blk, c, tau, sc })
+        })
+        .collect();
+    // Per image, in parallel: its blocks' own rows and key contributions added in block
+    // order, the keys' (C, n) sum transposed once.
+    let per_image: Vec<Vec<T>> = ims
+        .par_iter()
+        .enumerate()
+        .map(|(img, im)| {
+            let n = im.runs.n;
+            let (mut g, mut kt) = (vec![T::zero(); n * c], vec![T::zero(); c * n]);
+            for (b, (own, keys)) in blks.iter().zip(&parts).filter(|(b, _)| b.img == img) {
+                for (o, &v) in g[b.lo * c..b.lo * c + own.len()].iter_mut().zip(own) {
+                    *o += v;
+                }
+                for (o, &v) in kt.iter_mut().zip(keys) {
+                    *o += v;
+                }
+            }
+            for (ch, krow) in kt.chunks_exact(n).enumerate() {
+                for (k, &v) in krow.iter().enumerate() {
+                    g[k * c + ch] += v;
+                }
+            }
+            g
+        })
+        .collect();
+    let mut out = vec![T::zero(); e.len()];
+    for (im, g) in ims.iter().zip(per_image) {
+        out[im.runs.start * c..(im.runs.start + im.runs.n) * c].copy_from_slice(&g);
     }
-    Tensor::from_vec(out, (n_all, c), e.device())
+    out
 }
 
 #[cfg(test)]
@@ -336,6 +344,7 @@ mod tests {
     use std::sync::{Arc, Mutex};
 
     use super::{backward_all, forward_all, ImageRuns};
+    use crate::fused::Real;
     use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, WithDType};
     /// The kernels as one differentiable op, for the tests: hands the precomputed forward
     /// result to the graph of `e`, with [`backward_all`] as its backward.
@@ -366,10 +375,14 @@ mod tests {
         }
 
         fn bwd(&self, e: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-            let e = e.detach().contiguous()?;
+            fn go<T: Real>(e: &Tensor, grad: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
+                let c = e.dim(1)?;
+                let (ev, gv) = (e.flatten_all()?.to_vec1::<T>()?, grad.flatten_all()?.to_vec1::<T>()?);
+                Tensor::from_vec(backward_all(&ev, &gv, c, images, tau), e.shape(), e.device())
+            }
             Ok(Some(match e.dtype() {
-                DType::F32 => backward_all::<f32>(&e, grad, &self.images, self.tau)?,
-                DType::F64 => backward_all::<f64>(&e, grad, &self.images, self.tau)?,
+                DType::F32 => go::<f32>(e, grad, &self.images, self.tau)?,
+                DType::F64 => go::<f64>(e, grad, &self.images, self.tau)?,
                 d => bail!("InfoNCE attend backward: unsupported dtype {d:?}"),
             }))
         }
@@ -379,10 +392,13 @@ mod tests {
     /// f64, images and class groups given by `images` (covering the rows of `e` in order);
     /// rows of anchors without a loss are 0. Differentiable with respect to `e` (keys included).
     fn attend_diff(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
-        let ed = e.detach().contiguous()?;
+        fn go<T: Real>(e: &Tensor, images: &[ImageRuns], tau: f64) -> Result<Tensor> {
+            let ev = e.flatten_all()?.to_vec1::<T>()?;
+            Tensor::from_vec(forward_all(&ev, e.dim(1)?, images, tau), e.shape(), e.device())
+        }
         let y = match e.dtype() {
-            DType::F32 => forward_all::<f32>(&ed, images, tau)?,
-            DType::F64 => forward_all::<f64>(&ed, images, tau)?,
+            DType::F32 => go::<f32>(e, images, tau)?,
+            DType::F64 => go::<f64>(e, images, tau)?,
             d => bail!("InfoNCE attend: unsupported dtype {d:?}"),
         };
         e.apply_op1(NceAttach { out: Mutex::new(Some(y)), images: Arc::new(images.to_vec()), tau })

@@ -8,27 +8,32 @@
 //! layer at training size. Here the upstream gradient runs back through the K layers in one
 //! buffer.
 //!
-//! Per layer k, forward: `G_BD` and the step through the kernels of [`crate::fused`] (which
-//! keep the softmax for the backward), then at the anchors: their logits `z` gathered, the
+//! Per layer k, forward: at the anchors of the layer's input, their logits `z` gathered, the
 //! embeddings `e = softmax(z)`, the attention `y = Σ w^B e − Σ w^A e` of [`crate::nce`],
-//! `h = y / τ`, `g = e ⊙ (h − e·h)` (0 for anchors without a loss), and `−η_k γ_k g` added
-//! at the anchors. Backward with `d` the gradient of the layer's output: through the step
-//! ([`crate::fused`]'s VJP), and at the anchors, with `q = Σ_c dg_c e_c`,
-//! `∂e = dg ⊙ (h − e·h) − q h`, `∂h = e ⊙ (dg − q)`, the attention's own backward for
-//! `∂h / τ`, and the softmax's `e ⊙ (∂e − e·∂e)` added into the logits' gradient. The
-//! scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
+//! `h = y / τ`, `g = e ⊙ (h − e·h)` (0 for anchors without a loss); then one pass of
+//! [`crate::fused`]'s forward kernel over the logits writes the step `x − η_k α_k G_BD`, adds
+//! `−η_k γ_k g` at the anchors, and sums the softmax of the result for the next layer's `G_BD`
+//! (the last layer adds `x⁽⁰⁾` instead). Backward with `d` the gradient of the layer's output:
+//! at the anchors, with `q = Σ_c dg_c e_c`, `∂e = dg ⊙ (h − e·h) − q h`, `∂h = e ⊙ (dg − q)`,
+//! the attention's own backward for `∂h / τ`, and the softmax's `e ⊙ (∂e − e·∂e)`; then
+//! [`crate::fused`]'s VJP turns `d` in place into the gradient of the layer's input and adds
+//! the anchors' part. The scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
 //!
-//! The op keeps what the backward needs (each layer's softmax and its anchors' `e` and `h`)
-//! until it is dropped, so the backward can run more than once. CPU tensors in f32 or f64
-//! only; [`crate::Unfolding::forward_portable`] is the same computation in candle ops, and
-//! the tests hold the two together and both to finite differences.
+//! The op keeps what the backward needs until it is dropped, so the backward can run more than
+//! once: every layer's input `x⁽ᵏ⁾` for k ≥ 1 (`x⁽⁰⁾` is the op's argument), its class sums
+//! and its anchors' `e` and `h`. The softmax is recomputed wherever it is needed, which costs
+//! less than writing and reading it back. CPU tensors in f32 or f64 only;
+//! [`crate::Unfolding::forward_portable`] is the same computation in candle ops, and the tests
+//! hold the two together and both to finite differences.
 
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
 
-use crate::fused::{bd_backward, bd_forward, same_dtype, slice, BdCache, BdLabels, Real};
+use crate::fused::{
+    bd_backward, bd_forward, class_sums, same_dtype, slice, tile_lists, BdLabels, ForwardOpts, PixelAdds, Real,
+};
 use crate::nce::{backward_all, forward_all, ImageRuns};
 
 /// One layer's anchors: flat indices into the logits, anchor-major (N·C), their images and
@@ -41,26 +46,50 @@ pub(crate) struct LayerAnchors {
     pub valid: Vec<bool>,
 }
 
+/// A layer's anchors with their pixels listed per tile of the kernels ([`PixelAdds`]).
+struct Layer {
+    a: LayerAnchors,
+    tiles: Vec<Vec<(u32, u32)>>,
+}
+
 /// What the forward keeps of one layer.
 struct Kept {
-    bd: BdCache,
+    /// The class sums of the softmax of the layer's input.
+    sums: Vec<f64>,
     /// `e` and `h` at the anchors, (N·C) each, in the logits' dtype; empty without anchors.
     e: CpuStorage,
     h: CpuStorage,
 }
 
+/// What the forward keeps: each layer's [`Kept`] and the inputs of layers 1..K.
+struct State {
+    layers: Vec<Kept>,
+    inputs: Vec<CpuStorage>,
+}
+
 /// The op: the labels' Bhattacharyya inputs, each layer's anchors (`None`: no anchor has a
 /// loss) and τ; what the forward kept.
 pub(crate) struct UnfoldOp {
-    pub labels: Arc<BdLabels>,
-    pub layers: Vec<Option<LayerAnchors>>,
-    pub tau: f64,
-    kept: Mutex<Vec<Kept>>,
+    labels: Arc<BdLabels>,
+    layers: Vec<Option<Layer>>,
+    tau: f64,
+    kept: Mutex<Option<State>>,
 }
 
 impl UnfoldOp {
     pub(crate) fn new(labels: Arc<BdLabels>, layers: Vec<Option<LayerAnchors>>, tau: f64) -> Self {
-        Self { labels, layers, tau, kept: Mutex::new(Vec::new()) }
+        let (c, p) = (labels.c(), labels.p());
+        let layers = layers
+            .into_iter()
+            .map(|a| {
+                a.map(|a| {
+                    // Anchor j's pixel from its channel-0 index b·C·P + p.
+                    let pixels = a.idx.iter().step_by(c.max(1)).map(|&i| (i as usize / (c * p), i as usize % (c * p)));
+                    Layer { tiles: tile_lists(&labels, pixels), a }
+                })
+            })
+            .collect();
+        Self { labels, layers, tau, kept: Mutex::new(None) }
     }
 }
 
@@ -96,60 +125,73 @@ fn steps<T: Real>(s: &CpuStorage, l: &Layout, k: usize) -> Result<Vec<T>> {
     Ok(slice::<T>(s, l, "Unfolding op")?.to_vec())
 }
 
+fn poisoned<E>(_: E) -> candle_core::Error {
+    candle_core::Error::Msg("Unfolding op: poisoned lock".into())
+}
+
 impl UnfoldOp {
-    fn forward<T: Real>(&self, x0: &[T], steps: &[T], dev: &candle_core::Device) -> Result<Vec<T>> {
-        let c = self.labels.c();
-        let mut x = x0.to_vec();
-        let mut kept = Vec::with_capacity(self.layers.len());
+    fn forward<T: Real>(&self, x0: &[T], steps: &[T]) -> Result<Vec<T>> {
+        let (lab, c) = (&*self.labels, self.labels.c());
+        let mut state = State { layers: Vec::with_capacity(self.layers.len()), inputs: Vec::new() };
+        if self.layers.is_empty() {
+            *self.kept.lock().map_err(poisoned)? = Some(state);
+            return Ok(x0.iter().map(|&v| v + v).collect());
+        }
+        let mut out = Vec::new();
+        let mut sums = class_sums(x0, lab);
+        let inv_tau = T::from_f64(1.0 / self.tau);
         for (k, layer) in self.layers.iter().enumerate() {
-            let (mut out, bd) = bd_forward(&x, &self.labels, Some(steps[2 * k]));
-            let (e, h) = match layer {
-                None => (Vec::new(), Vec::new()),
-                Some(a) => {
-                    let z: Vec<T> = a.idx.iter().map(|&i| x[i as usize]).collect();
+            let last = k + 1 == self.layers.len();
+            let prev: &[T] = if k == 0 { x0 } else { state.inputs[k - 1].as_slice::<T>()? };
+            // −η_k γ_k g at the anchors, from the layer's input.
+            let (e, h, corr) = match layer {
+                None => (Vec::new(), Vec::new(), Vec::new()),
+                Some(Layer { a, .. }) => {
+                    let z: Vec<T> = a.idx.iter().map(|&i| prev[i as usize]).collect();
                     let e = softmax_rows(&z, c);
-                    let y = host::<T>(&forward_all::<T>(&Tensor::from_slice(&e, (a.n, c), dev)?, &a.runs, self.tau)?)?;
-                    let inv_tau = T::from_f64(1.0 / self.tau);
-                    let h: Vec<T> = y.iter().map(|&v| v * inv_tau).collect();
+                    let h: Vec<T> = forward_all(&e, c, &a.runs, self.tau).into_iter().map(|v| v * inv_tau).collect();
                     let step = steps[2 * k + 1];
-                    for (j, (er, hr)) in e.chunks(c).zip(h.chunks(c)).enumerate() {
-                        if !a.valid[j] {
-                            continue;
-                        }
-                        let m = dot(er, hr);
-                        for (ch, (&ev, &hv)) in er.iter().zip(hr).enumerate() {
-                            out[a.idx[j * c + ch] as usize] -= step * (ev * (hv - m));
+                    let mut corr = vec![T::zero(); a.n * c];
+                    for (j, ((er, hr), cr)) in e.chunks(c).zip(h.chunks(c)).zip(corr.chunks_mut(c)).enumerate() {
+                        if a.valid[j] {
+                            let m = dot(er, hr);
+                            for ((o, &ev), &hv) in cr.iter_mut().zip(er).zip(hr) {
+                                *o = T::zero() - step * (ev * (hv - m));
+                            }
                         }
                     }
-                    (e, h)
+                    (e, h, corr)
                 }
             };
-            kept.push(Kept { bd, e: T::to_cpu_storage_owned(e), h: T::to_cpu_storage_owned(h) });
-            x = out;
+            let adds = layer.as_ref().map(|l| PixelAdds { by_tile: &l.tiles, values: &corr });
+            let opts = ForwardOpts { step: Some(steps[2 * k]), adds, plus: last.then_some(x0), next_sums: !last };
+            let (o, next) = bd_forward(prev, lab, &sums, opts);
+            let sums_k = std::mem::replace(&mut sums, next);
+            state.layers.push(Kept { sums: sums_k, e: T::to_cpu_storage_owned(e), h: T::to_cpu_storage_owned(h) });
+            if last {
+                out = o;
+            } else {
+                state.inputs.push(T::to_cpu_storage_owned(o));
+            }
         }
-        for (o, &v) in x.iter_mut().zip(x0) {
-            *o += v;
-        }
-        *self.kept.lock().map_err(|_| candle_core::Error::Msg("Unfolding op: poisoned lock".into()))? = kept;
-        Ok(x)
+        *self.kept.lock().map_err(poisoned)? = Some(state);
+        Ok(out)
     }
 
     /// The gradients for `x⁽⁰⁾` and the steps, from the upstream gradient `u`.
-    fn backward<T: Real>(&self, u: &[T], steps: &[T], dev: &candle_core::Device) -> Result<(Vec<T>, Vec<T>)> {
-        let c = self.labels.c();
-        let kept = self.kept.lock().map_err(|_| candle_core::Error::Msg("Unfolding op: poisoned lock".into()))?;
-        if kept.len() != self.layers.len() {
-            bail!("Unfolding op: backward before forward");
-        }
+    fn backward<T: Real>(&self, x0: &[T], u: &[T], steps: &[T]) -> Result<(Vec<T>, Vec<T>)> {
+        let (lab, c) = (&*self.labels, self.labels.c());
+        let kept = self.kept.lock().map_err(poisoned)?;
+        let Some(state) = kept.as_ref() else { bail!("Unfolding op: backward before forward") };
         let mut d = u.to_vec();
         let mut dsteps = vec![T::zero(); steps.len()];
+        let inv_tau = T::from_f64(1.0 / self.tau);
         for (k, layer) in self.layers.iter().enumerate().rev() {
-            let kp = &kept[k];
-            // `bd_backward` reads its first argument only to recompute a missing softmax; the
-            // kept one is always there, so the layer's input is not needed (nor kept).
-            let (mut dx, dbd) = bd_backward(&d, &d, &self.labels, Some(steps[2 * k]), Some(&kp.bd))?;
-            dsteps[2 * k] = T::from_f64(dbd);
-            if let Some(a) = layer {
+            let kp = &state.layers[k];
+            let prev: &[T] = if k == 0 { x0 } else { state.inputs[k - 1].as_slice::<T>()? };
+            // The anchors' part of the input's gradient, from d at the anchors.
+            let mut vals = Vec::new();
+            if let Some(Layer { a, .. }) = layer {
                 let (e, h) = (kp.e.as_slice::<T>()?, kp.h.as_slice::<T>()?);
                 let step = steps[2 * k + 1];
                 let mut dstep = T::zero();
@@ -176,26 +218,35 @@ impl UnfoldOp {
                     }
                 }
                 dsteps[2 * k + 1] = dstep;
-                let inv_tau = T::from_f64(1.0 / self.tau);
                 let dy: Vec<T> = dh.iter().map(|&v| v * inv_tau).collect();
-                let et = Tensor::from_slice(e, (a.n, c), dev)?;
-                let de_att =
-                    host::<T>(&backward_all::<T>(&et, &Tensor::from_slice(&dy, (a.n, c), dev)?, &a.runs, self.tau)?)?;
-                // Through the anchors' softmax, ∂e = de + the attention's part, into the logits.
-                for (j, (er, (dej, daj))) in e.chunks(c).zip(de.chunks_mut(c).zip(de_att.chunks(c))).enumerate() {
+                let de_att = backward_all(e, &dy, c, &a.runs, self.tau);
+                // Through the anchors' softmax, ∂e = de + the attention's part.
+                vals = vec![T::zero(); a.n * c];
+                for ((vr, er), (dej, daj)) in
+                    vals.chunks_mut(c).zip(e.chunks(c)).zip(de.chunks_mut(c).zip(de_att.chunks(c)))
+                {
                     dej.iter_mut().zip(daj).for_each(|(v, &w)| *v += w);
                     let s = dot(er, dej);
-                    for (ch, (&ev, &dv)) in er.iter().zip(dej.iter()).enumerate() {
-                        dx[a.idx[j * c + ch] as usize] += ev * (dv - s);
+                    for ((o, &ev), &dv) in vr.iter_mut().zip(er).zip(dej.iter()) {
+                        *o = ev * (dv - s);
                     }
                 }
             }
-            d = dx;
+            let adds = layer.as_ref().map(|l| PixelAdds { by_tile: &l.tiles, values: &vals });
+            dsteps[2 * k] = T::from_f64(bd_backward(prev, &mut d, lab, &kp.sums, Some(steps[2 * k]), adds));
         }
         for (o, &v) in d.iter_mut().zip(u) {
             *o += v;
         }
         Ok((d, dsteps))
+    }
+}
+
+/// The contiguous data of a CPU tensor.
+fn cpu_slice<'a, T: WithDType>(storage: &'a Storage, l: &Layout) -> Result<&'a [T]> {
+    match storage {
+        Storage::Cpu(s) => slice::<T>(s, l, "Unfolding op backward"),
+        _ => bail!("Unfolding op backward: needs a CPU tensor"),
     }
 }
 
@@ -212,7 +263,7 @@ impl CustomOp2 for UnfoldOp {
         ) -> Result<(CpuStorage, Shape)> {
             op.labels.check(x.1, "Unfolding op")?;
             let steps = steps::<T>(s.0, s.1, op.layers.len())?;
-            let out = op.forward::<T>(slice::<T>(x.0, x.1, "Unfolding op")?, &steps, &candle_core::Device::Cpu)?;
+            let out = op.forward::<T>(slice::<T>(x.0, x.1, "Unfolding op")?, &steps)?;
             Ok((T::to_cpu_storage_owned(out), x.1.shape().clone()))
         }
         same_dtype(s1, s2, "Unfolding op")?;
@@ -237,7 +288,9 @@ impl CustomOp2 for UnfoldOp {
             grad: &Tensor,
         ) -> Result<(Option<Tensor>, Option<Tensor>)> {
             let (u, s) = (host::<T>(grad)?, host::<T>(steps)?);
-            let (dx, ds) = op.backward::<T>(&u, &s, x.device())?;
+            let (storage, layout) = x.storage_and_layout();
+            let (dx, ds) = op.backward::<T>(cpu_slice::<T>(&storage, layout)?, &u, &s)?;
+            drop(storage);
             Ok((
                 Some(Tensor::from_vec(dx, x.shape(), x.device())?),
                 Some(Tensor::from_vec(ds, steps.shape(), x.device())?),

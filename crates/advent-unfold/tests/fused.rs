@@ -112,6 +112,26 @@ fn backward_matches_portable_autograd() -> Result<()> {
     Ok(())
 }
 
+/// Images of several kernel tiles (1024 pixels each; 40 × 61 = 2440 pixels, the last tile
+/// of 392, not a whole number of vectors): forward and backward against the portable path.
+#[test]
+fn many_tiles_match_portable() -> Result<()> {
+    let dev = Device::Cpu;
+    let (b, c, h, w) = (2, 3, 40, 61);
+    let x = (rand_tensor(&[b, c, h, w], 17, &dev)? * 2.5)?;
+    let t = Tensor::from_vec(labels(b, h, w, 3, 5, false), (b, h, w), &dev)?;
+    let r = rand_tensor(x.dims(), 18, &dev)?;
+    for (dt, tol) in [(DType::F64, 1e-10), (DType::F32, 1e-4)] {
+        let (x, r) = (x.to_dtype(dt)?, r.to_dtype(dt)?);
+        let want = to_vec(&bd_grad_portable(&x, &t, IGN)?)?;
+        assert_close(&to_vec(&bd_grad_fused(&x, &t, IGN)?)?, &want, tol, &format!("{dt:?} forward"));
+        let want = vjp(|x| bd_grad_portable(x, &t, IGN), &x, &r)?;
+        let got = vjp(|x| bd_grad_fused(x, &t, IGN), &x, &r)?;
+        assert_close(&got, &want, tol, &format!("{dt:?} backward"));
+    }
+    Ok(())
+}
+
 /// The floors: every pixel labelled 0 while the logits favour class 1 by `gap`. At gap 60,
 /// `P_X(0) ≈ e^-60` and `BC ≈ e^-30 < 1e-12` (BC floored); at gap 80, `P_X(0) ≈ e^-80 <
 /// 1e-30` (both floored); ×1000 logits (exp underflows to 0). Forward and backward agree with

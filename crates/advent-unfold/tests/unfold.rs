@@ -288,6 +288,48 @@ fn portable_matches_forward(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// Images of several kernel tiles (1024 pixels each; 36 × 71 = 2556 pixels, the last tile of
+/// 508), with anchors spread over all of them: `forward` (the one CPU op) against
+/// `forward_portable`, outputs and the gradients of `Σ out · R` for the logits and every
+/// scalar, both label modes, f64 and f32.
+fn many_tiles_match_portable(dev: &Device) -> Result<()> {
+    let (h, w) = (36, 71);
+    let mut data = Vec::with_capacity(B * h * w);
+    for img in 0..B {
+        for y in 0..h {
+            for x in 0..w {
+                let ignored = img == 0 && (x * 3 + y) % 17 == 0;
+                data.push(if ignored { IGN } else { ((y / 9 + x / 18 + img) % C) as u32 });
+            }
+        }
+    }
+    let t = Tensor::from_vec(data, (B, h, w), dev)?;
+    let (vm, u) = build(&ucfg(3, 12, 0), dev)?;
+    for (dt, tol) in [(DType::F64, 1e-10), (DType::F32, 2e-4)] {
+        let x = Var::from_tensor(&(rand_tensor(&[B, C, h, w], 94, dev)? * 2.0)?.to_dtype(dt)?)?;
+        let r = rand_tensor(&[B, C, h, w], 95, dev)?.to_dtype(dt)?;
+        for labels in [RegLabels::Truth(&t), RegLabels::Predicted] {
+            let a = u.forward(x.as_tensor(), labels, 4)?;
+            let b = u.forward_portable(x.as_tensor(), labels, 4)?;
+            assert_close(&to_vec(&a)?, &to_vec(&b)?, tol, &format!("{dt:?} {labels:?} output"));
+            let ga = (a * &r)?.sum_all()?.backward()?;
+            let gb = (b * &r)?.sum_all()?.backward()?;
+            let mut vars = vec![("logits".to_string(), x.as_tensor().clone())];
+            for k in 0..3 {
+                for n in ["alpha", "gamma", "eta"] {
+                    let name = format!("unfold.{k}.{n}");
+                    vars.push((name.clone(), var(&vm, &name).as_tensor().clone()));
+                }
+            }
+            for (name, v) in &vars {
+                let want = to_vec(gb.get(v).expect("portable gradient"))?;
+                assert_close(&to_vec(ga.get(v).expect("gradient"))?, &want, tol, &format!("{dt:?} {labels:?} {name}"));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Scalars: rank 0, named "{prefix}.{k}.{alpha,gamma,eta}", initialised from the config,
 /// reported by `scalars()` and `vars()`.
 fn parameters(dev: &Device) -> Result<()> {
@@ -368,6 +410,7 @@ device_tests!(
     vrs,
     large_logits_finite,
     portable_matches_forward,
+    many_tiles_match_portable,
     parameters,
     errors,
 );

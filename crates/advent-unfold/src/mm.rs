@@ -1,0 +1,308 @@
+//! The one small matrix product of the InfoNCE attention blocks ([`crate::nce`]): `out = L·R`
+//! for a left operand read through a function (so that a transposed or scaled operand, or two
+//! stacked ones, need no copy of their own) and a row-major right operand, single-threaded
+//! (the blocks themselves run in parallel).
+//!
+//! The shapes are those of the attention: similarities `(128, n) = (128, C)·(C, n)` with
+//! `C ≈ 23` and `n` the image's anchors (several hundred), products `(128, C) = (128, n)·(n, C)`
+//! and key gradients `(C, n) = (C, 256)·(256, n)`. A general gemm spends much of such calls
+//! on set-up (candle's matmul also zero-fills its output and dispatches per call); this
+//! kernel packs both operands into register-sized panels, zero-padded to whole panels, and
+//! computes [`NR`] rows by two vectors of columns at a time in registers with fused
+//! multiply-adds, written with pulp's SIMD types: the same loops in plain Rust were unrolled
+//! by LLVM into scalar code with the accumulators on the stack (measured: four times slower
+//! than candle's matmul). It is `#[inline(always)]` so that it is compiled into the caller's
+//! [`pulp::WithSimd`] kernel (AVX-512 or AVX2 where there is one).
+
+use pulp::Simd;
+
+use crate::fused::Real;
+
+/// Rows of a register block.
+const NR: usize = 4;
+
+/// A matrix read in place: element `(i, k)` at `data[i·row + k·col]`, so that a transposed
+/// operand is the same data with the strides swapped.
+#[derive(Clone, Copy)]
+pub(crate) struct Strided<'a, T> {
+    pub data: &'a [T],
+    pub row: usize,
+    pub col: usize,
+}
+
+impl<'a, T> Strided<'a, T> {
+    /// A row-major (·, `width`) matrix.
+    pub(crate) fn rows(data: &'a [T], width: usize) -> Self {
+        Self { data, row: width, col: 1 }
+    }
+
+    /// The transpose of a row-major (·, `width`) matrix.
+    pub(crate) fn cols(data: &'a [T], width: usize) -> Self {
+        Self { data, row: 1, col: width }
+    }
+
+    /// Whether every element `(i, k)`, `i < rows`, `k < inner`, lies in `data`.
+    fn covers(&self, rows: usize, inner: usize) -> bool {
+        rows == 0 || inner == 0 || (rows - 1) * self.row + (inner - 1) * self.col < self.data.len()
+    }
+}
+
+/// `out[i·n + j] (+)= scale · Σ_k lhs(i, k) · rhs[k·n + j]` for `i < rows`, `j < n`,
+/// `k < inner`: `rhs` is (inner, n) row-major, `out` (rows, n) row-major, overwritten, or
+/// added to when `accumulate`. In f32 with the vector registers of `simd`: blocks of [`NR`]
+/// rows by two vectors of columns (32 columns with AVX-512) in eight accumulators, fused
+/// multiply-adds, the left operand's elements broadcast from where they are.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn lin_comb_f32<S: Simd>(
+    simd: S,
+    (rows, inner, n): (usize, usize, usize),
+    lhs: Strided<'_, f32>,
+    rhs: &[f32],
+    out: &mut [f32],
+    scale: f32,
+    accumulate: bool,
+) {
+    assert!(lhs.covers(rows, inner) && rhs.len() >= inner * n && out.len() >= rows * n, "lin_comb: operands too short");
+    if rows == 0 || n == 0 {
+        return;
+    }
+    let lanes = S::F32_LANES;
+    let zero = simd.splat_f32s(0.0);
+    let vscale = simd.splat_f32s(scale);
+    let Strided { data: l, row: lr, col: lc } = lhs;
+    // The right operand's panel of two vectors of columns, zero past the last column.
+    let mut panel = vec![[zero; 2]; inner];
+    for j0 in (0..n).step_by(2 * lanes) {
+        let w = (2 * lanes).min(n - j0);
+        let w0 = w.min(lanes);
+        for (k, p) in panel.iter_mut().enumerate() {
+            let src = &rhs[k * n + j0..k * n + j0 + w];
+            *p = [simd.partial_load_f32s(&src[..w0]), simd.partial_load_f32s(&src[w0..])];
+        }
+        for i0 in (0..rows).step_by(NR) {
+            let nr = NR.min(rows - i0);
+            let mut acc = [[zero; 2]; NR];
+            if nr == NR {
+                // Row starts of the block in the left operand (k advances by `lc`).
+                let base = [i0 * lr, (i0 + 1) * lr, (i0 + 2) * lr, (i0 + 3) * lr];
+                for (k, p) in panel.iter().enumerate() {
+                    for (a, &b) in acc.iter_mut().zip(&base) {
+                        let lv = simd.splat_f32s(l[b + k * lc]);
+                        a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
+                        a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+                    }
+                }
+            } else {
+                for (k, p) in panel.iter().enumerate() {
+                    for (ii, a) in acc.iter_mut().enumerate().take(nr) {
+                        let lv = simd.splat_f32s(l[(i0 + ii) * lr + k * lc]);
+                        a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
+                        a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+                    }
+                }
+            }
+            for (ii, a) in acc.iter().enumerate().take(nr) {
+                let i = i0 + ii;
+                let dst = &mut out[i * n + j0..i * n + j0 + w];
+                let (d0, d1) = dst.split_at_mut(w0);
+                for (d, &v) in [d0, d1].into_iter().zip(a) {
+                    if d.is_empty() {
+                        continue;
+                    }
+                    let v = if accumulate {
+                        simd.mul_add_f32s(v, vscale, simd.partial_load_f32s(d))
+                    } else {
+                        simd.mul_f32s(v, vscale)
+                    };
+                    simd.partial_store_f32s(d, v);
+                }
+            }
+        }
+    }
+}
+
+/// `Σ_i a_i b_i` over the common length, in f32 with the vector registers of `simd` (two
+/// accumulators). The same reduction written with running-sum arrays was left scalar by
+/// LLVM, with a compare and a branch per element when it selected.
+#[inline(always)]
+pub(crate) fn dot_f32<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let ((ah, at), (bh, bt)) = (S::as_simd_f32s(&a[..n]), S::as_simd_f32s(&b[..n]));
+    let (mut s0, mut s1) = (simd.splat_f32s(0.0), simd.splat_f32s(0.0));
+    for (x, y) in ah.chunks_exact(2).zip(bh.chunks_exact(2)) {
+        s0 = simd.mul_add_f32s(x[0], y[0], s0);
+        s1 = simd.mul_add_f32s(x[1], y[1], s1);
+    }
+    if ah.len() % 2 == 1 {
+        s0 = simd.mul_add_f32s(ah[ah.len() - 1], bh[bh.len() - 1], s0);
+    }
+    let mut s = simd.reduce_sum_f32s(simd.add_f32s(s0, s1));
+    for (&x, &y) in at.iter().zip(bt) {
+        s += x * y;
+    }
+    s
+}
+
+/// `Σ_i a_i`, in f32 with the vector registers of `simd`.
+#[inline(always)]
+pub(crate) fn sum_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
+    let (ah, at) = S::as_simd_f32s(a);
+    let (mut s0, mut s1) = (simd.splat_f32s(0.0), simd.splat_f32s(0.0));
+    for x in ah.chunks_exact(2) {
+        s0 = simd.add_f32s(x[0], s0);
+        s1 = simd.add_f32s(x[1], s1);
+    }
+    if ah.len() % 2 == 1 {
+        s0 = simd.add_f32s(ah[ah.len() - 1], s0);
+    }
+    let mut s = simd.reduce_sum_f32s(simd.add_f32s(s0, s1));
+    for &x in at {
+        s += x;
+    }
+    s
+}
+
+/// `max_i a_i` (−∞ for an empty slice), in f32 with the vector registers of `simd`.
+#[inline(always)]
+pub(crate) fn max_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
+    let (ah, at) = S::as_simd_f32s(a);
+    let mut m = simd.splat_f32s(f32::NEG_INFINITY);
+    for &x in ah {
+        m = simd.max_f32s(m, x);
+    }
+    let mut out = simd.reduce_max_f32s(m);
+    for &x in at {
+        if x > out {
+            out = x;
+        }
+    }
+    out
+}
+
+/// [`lin_comb_f32`] for any float type, in plain loops (f64 is used by the tests only).
+pub(crate) fn lin_comb_plain<T: Real>(
+    (rows, inner, n): (usize, usize, usize),
+    lhs: Strided<'_, T>,
+    rhs: &[T],
+    out: &mut [T],
+    scale: T,
+    accumulate: bool,
+) {
+    assert!(lhs.covers(rows, inner) && rhs.len() >= inner * n && out.len() >= rows * n, "lin_comb: operands too short");
+    let mut acc = vec![T::zero(); n];
+    for (i, o) in out.chunks_exact_mut(n.max(1)).take(rows).enumerate() {
+        acc.fill(T::zero());
+        for (k, r) in rhs.chunks_exact(n.max(1)).take(inner).enumerate() {
+            let lv = lhs.data[i * lhs.row + k * lhs.col];
+            for (a, &rv) in acc.iter_mut().zip(r) {
+                *a += lv * rv;
+            }
+        }
+        for (o, &a) in o.iter_mut().zip(&acc) {
+            *o = if accumulate { *o + scale * a } else { scale * a };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Strided, NR};
+    use crate::fused::Real;
+
+    const NC: usize = 32;
+
+    /// `T::lin_comb` under the machine's best vector extension, as the kernels call it.
+    fn lin_comb<T: Real>(
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, T>,
+        rhs: &[T],
+        out: &mut [T],
+        scale: T,
+        acc: bool,
+    ) {
+        struct Run<'a, T> {
+            shape: (usize, usize, usize),
+            lhs: Strided<'a, T>,
+            rhs: &'a [T],
+            out: &'a mut [T],
+            scale: T,
+            acc: bool,
+        }
+        impl<T: Real> pulp::WithSimd for Run<'_, T> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, simd: S) {
+                T::lin_comb(simd, self.shape, self.lhs, self.rhs, self.out, self.scale, self.acc);
+            }
+        }
+        crate::fused::vectorized(Run { shape, lhs, rhs, out, scale, acc });
+    }
+
+    /// Against a plain triple loop in f64, on shapes with and without partial blocks, with an
+    /// operand read transposed, a scale, and accumulation into the output; f32 (the SIMD
+    /// kernel) and f64 (the plain loops).
+    #[test]
+    fn matches_the_definition() {
+        for (rows, inner, n) in
+            [(1, 1, 1), (NR, 3, NC), (NR + 1, 23, NC + 7), (9, 40, 3), (130, 23, 70), (3, 0, 5), (23, 17, 16)]
+        {
+            let lhs: Vec<f64> = (0..rows * inner).map(|i| ((i * 37 % 101) as f64 - 50.0) / 17.0).collect();
+            let rhs: Vec<f64> = (0..inner * n).map(|i| ((i * 53 % 97) as f64 - 48.0) / 13.0).collect();
+            let prior: Vec<f64> = (0..rows * n).map(|i| ((i * 29 % 89) as f64 - 44.0) / 11.0).collect();
+            // lhs stored transposed, (inner, rows).
+            let lt: Vec<f64> = (0..inner * rows).map(|t| lhs[(t % rows) * inner + t / rows]).collect();
+            let want = |i: usize, j: usize, acc: bool| {
+                let v: f64 = (0..inner).map(|k| lhs[i * inner + k] * rhs[k * n + j]).sum();
+                2.0 * v + if acc { prior[i * n + j] } else { 0.0 }
+            };
+            for acc in [false, true] {
+                let mut got = prior.clone();
+                lin_comb((rows, inner, n), Strided::cols(&lt, rows), &rhs, &mut got, 2.0, acc);
+                let mut got32: Vec<f32> = prior.iter().map(|&v| v as f32).collect();
+                let (l32, r32): (Vec<f32>, Vec<f32>) =
+                    (lhs.iter().map(|&v| v as f32).collect(), rhs.iter().map(|&v| v as f32).collect());
+                lin_comb((rows, inner, n), Strided::rows(&l32, inner), &r32, &mut got32, 2.0, acc);
+                for i in 0..rows {
+                    for j in 0..n {
+                        let w = want(i, j, acc);
+                        let (g, g32) = (got[i * n + j], got32[i * n + j] as f64);
+                        assert!(
+                            (g - w).abs() <= 1e-12 * (1.0 + w.abs()),
+                            "f64 ({rows},{inner},{n}) {acc} at ({i},{j})"
+                        );
+                        assert!(
+                            (g32 - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                            "f32 ({rows},{inner},{n}) {acc} at ({i},{j})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The f32 reductions against f64 loops, for lengths with and without a partial vector,
+    /// and on empty input.
+    #[test]
+    fn reductions() {
+        struct Run<'a>(&'a [f32], &'a [f32]);
+        impl pulp::WithSimd for Run<'_> {
+            type Output = (f32, f32, f32);
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, simd: S) -> (f32, f32, f32) {
+                (super::dot_f32(simd, self.0, self.1), super::sum_f32(simd, self.0), super::max_f32(simd, self.0))
+            }
+        }
+        for n in [0, 1, 7, 16, 17, 32, 33, 50, 129] {
+            let a: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0).collect();
+            let b: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0).collect();
+            let (dot, sum, max) = crate::fused::vectorized(Run(&a, &b));
+            let want_dot: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let want_sum: f64 = a.iter().map(|&x| x as f64).sum();
+            let want_max = a.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            assert!((dot as f64 - want_dot).abs() <= 1e-4 * (1.0 + want_dot.abs()), "dot, n = {n}");
+            assert!((sum as f64 - want_sum).abs() <= 1e-4 * (1.0 + want_sum.abs()), "sum, n = {n}");
+            assert_eq!(max, want_max, "max, n = {n}");
+        }
+    }
+}
