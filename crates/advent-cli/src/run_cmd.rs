@@ -118,6 +118,11 @@ pub struct BenchArgs {
     /// a frame) or `random` (every class in every image: the unfolding's worst case).
     #[arg(long, default_value = "world")]
     labels: advent_train::bench::BenchLabels,
+    /// Also time the config with this key overridden, e.g. `--against reg.kind=urs`
+    /// (repeatable): both run in one process, their runs alternated, and the report adds the
+    /// median ratio of their times (steadier than two separate runs on a shared machine).
+    #[arg(long, value_name = "KEY=VALUE")]
+    against: Vec<String>,
     /// Also write the report as JSON here.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -311,6 +316,37 @@ pub fn predict(args: &PredictArgs) -> Result<()> {
 /// Runs `advent-cli bench`.
 pub fn bench(args: &BenchArgs) -> Result<()> {
     let cfg = args.config.load()?;
+    if !args.against.is_empty() {
+        let mut sets = args.config.sets.clone();
+        sets.extend(args.against.iter().cloned());
+        let other = Config::load(args.config.preset()?, args.config.config.as_deref(), &sets)?;
+        let c = advent_train::bench::compare(&cfg, &other, args.iterations, args.labels)?;
+        let (a, b) = (&c.base, &c.other);
+        println!("device            {}", a.device);
+        println!("input             {}×{}, batch {}", a.size[0], a.size[1], a.batch_size);
+        println!("                  {:>12}  {:>12}  {:>8}", "base", args.against.join(" "), "ratio");
+        println!("parameters        {:>10.3} M  {:>10.3} M", a.parameters as f64 / 1e6, b.parameters as f64 / 1e6);
+        println!(
+            "inference         {:>9.1} ms  {:>9.1} ms  {:>8.3}",
+            1e3 * a.inference_s,
+            1e3 * b.inference_s,
+            c.inference_ratio
+        );
+        println!(
+            "training step     {:>10.3} s  {:>10.3} s  {:>8.3}",
+            a.train_step_s, b.train_step_s, c.train_step_ratio
+        );
+        println!(
+            "(medians of {} alternated pairs after a warm-up; ratio: median over the pairs; {} labels, {:.1} classes an image)",
+            a.iterations,
+            a.labels.as_str(),
+            a.classes_per_image
+        );
+        if let Some(p) = &args.json {
+            write_json(p, &c)?;
+        }
+        return Ok(());
+    }
     let r = advent_train::bench::bench(&cfg, args.iterations, args.labels)?;
     println!("device            {}", r.device);
     println!("input             {}×{}, batch {}", r.size[0], r.size[1], r.batch_size);

@@ -150,6 +150,20 @@ fn bench_reports_the_cost_of_a_config() {
         assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
     }
     assert_eq!(v["labels"], "world", "{v}");
+    // Two configs side by side: both reports and the ratios of their times.
+    let mut pair = vec!["bench", "--iterations", "2", "--against", "reg.kind=urs", "--json", json.to_str().unwrap()];
+    pair.extend_from_slice(TINY);
+    let o = cli(dir.path(), &pair);
+    assert!(o.status.success() && text(&o).contains("ratio") && text(&o).contains("reg.kind=urs"), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in ["inference_ratio", "train_step_ratio"] {
+        assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
+    }
+    assert_eq!((v["base"]["iterations"].as_u64(), v["other"]["iterations"].as_u64()), (Some(2), Some(2)), "{v}");
+    let mut bad = vec!["bench", "--iterations", "1", "--against", "reg.kind=most"];
+    bad.extend_from_slice(TINY);
+    let o = cli(dir.path(), &bad);
+    assert!(!o.status.success() && text(&o).contains("reg.kind"), "{}", text(&o));
     let mut bad = vec!["bench", "--iterations", "1", "--labels", "pixels"];
     bad.extend_from_slice(TINY);
     let o = cli(dir.path(), &bad);

@@ -5,7 +5,8 @@
 //! data set is read: the training step's labels are the built-in weather world's, rendered
 //! on the fly, or uniformly random ([`BenchLabels`]). They matter only with the unfolding,
 //! whose InfoNCE cost grows with the square of the anchors an image has (at most M for each
-//! class present).
+//! class present). [`compare`] times two configs in one process, alternating their runs, for
+//! the cost of one change on a machine whose load drifts.
 
 use std::time::Instant;
 
@@ -124,63 +125,151 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// One config's network, optimiser and inputs, set up for timing.
+struct Timed {
+    net: Network,
+    optim: Adam,
+    /// A batch-1 window for inference and a training batch, (N, 3, H, W) per frame.
+    one: Vec<Tensor>,
+    frames: Vec<Tensor>,
+    labels: Tensor,
+    classes_per_image: f64,
+    label_kind: BenchLabels,
+    device: String,
+    size: [usize; 2],
+    batch_size: usize,
+    parameters: u64,
+    gflops: f64,
+    step: u64,
+}
+
+impl Timed {
+    fn new(cfg: &Config, label_kind: BenchLabels) -> Result<Self> {
+        let dev = device(cfg.train.device)?;
+        let classes = class_set(cfg).len();
+        let net = Network::new(cfg, classes, &dev)?;
+        let [h, w] = cfg.data.size;
+        let counts = net.model.counts((h, w));
+        let depth = net.depth();
+        let b = cfg.train.batch_size;
+        let window = |n: usize| -> Result<Vec<Tensor>> {
+            (0..=depth).map(|_| Ok(Tensor::randn(0f32, 1.0, (n, 3, h, w), &dev)?)).collect()
+        };
+        let (labels, classes_per_image) = bench_labels(label_kind, b, classes, [h, w], &dev)?;
+        let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
+        let optim = Adam::new(groups.to_vec(), AdamConfig::adam(cfg.train.lr))?;
+        Ok(Self {
+            optim,
+            one: window(1)?,
+            frames: window(b)?,
+            labels,
+            classes_per_image,
+            label_kind,
+            device: format!("{:?}", dev.location()),
+            size: [h, w],
+            batch_size: b,
+            parameters: counts.params,
+            gflops: counts.flops as f64 / 1e9,
+            net,
+            step: 0,
+        })
+    }
+
+    /// Seconds of one batch-1 inference, to the predicted classes on the host.
+    fn infer(&self) -> Result<f64> {
+        let t = Instant::now();
+        let y = self.net.eval_logits(&self.one, EvalLabels::LabelFree, None, &[0])?;
+        let _ = y.argmax(1)?.to_device(&candle_core::Device::Cpu)?;
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// Seconds of one training step: forward, backward, Adam, the loss read back.
+    fn train(&mut self) -> Result<f64> {
+        let t = Instant::now();
+        let loss = self.net.train_loss(&self.frames, &self.labels, self.step)?;
+        let grads = loss.backward()?;
+        self.optim.step(&grads)?;
+        let _ = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        self.step += 1;
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// The report from the timed runs (warm-ups already left out).
+    fn report(&self, inference: Vec<f64>, train: Vec<f64>) -> BenchReport {
+        let iterations = train.len();
+        let (inference_s, train_step_s) = (median(inference), median(train));
+        BenchReport {
+            device: self.device.clone(),
+            size: self.size,
+            batch_size: self.batch_size,
+            parameters: self.parameters,
+            gflops: self.gflops,
+            inference_s,
+            inference_fps: 1.0 / inference_s,
+            labels: self.label_kind,
+            classes_per_image: self.classes_per_image,
+            train_step_s,
+            train_images_per_s: self.batch_size as f64 / train_step_s,
+            iterations,
+        }
+    }
+}
+
 /// Measures `cfg`'s network with `iterations` timed runs (after one warm-up) of each, the
 /// training step on `labels`.
 pub fn bench(cfg: &Config, iterations: usize, labels: BenchLabels) -> Result<BenchReport> {
-    let label_kind = labels;
     let iterations = iterations.max(1);
-    let dev = device(cfg.train.device)?;
-    let classes = class_set(cfg).len();
-    let net = Network::new(cfg, classes, &dev)?;
-    let [h, w] = cfg.data.size;
-    let counts = net.model.counts((h, w));
-    let depth = net.depth();
-    let b = cfg.train.batch_size;
-    let window = |n: usize| -> Result<Vec<Tensor>> {
-        (0..=depth).map(|_| Ok(Tensor::randn(0f32, 1.0, (n, 3, h, w), &dev)?)).collect()
-    };
-    let (labels, classes_per_image) = bench_labels(label_kind, b, classes, [h, w], &dev)?;
+    let mut t = Timed::new(cfg, labels)?;
+    let inference = (0..=iterations).map(|_| t.infer()).collect::<Result<Vec<_>>>()?;
+    let train = (0..=iterations).map(|_| t.train()).collect::<Result<Vec<_>>>()?;
+    Ok(t.report(inference[1..].to_vec(), train[1..].to_vec()))
+}
 
-    let one = window(1)?;
-    let mut times = Vec::new();
+/// Two configs measured side by side ([`compare`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    /// The first config's report.
+    pub base: BenchReport,
+    /// The second config's report.
+    pub other: BenchReport,
+    /// The median over the alternated pairs of `other / base` inference time.
+    pub inference_ratio: f64,
+    /// The median over the alternated pairs of `other / base` training-step time.
+    pub train_step_ratio: f64,
+}
+
+/// Measures two configs in one process, their runs alternated (base then other, other then
+/// base, …), each pair of runs giving a ratio: on a shared machine a change of load during the measurement
+/// then falls on both alike, and the median ratio is steadier than the ratio of two
+/// medians taken minutes apart. One warm-up run each, then `iterations` pairs of each kind.
+pub fn compare(base: &Config, other: &Config, iterations: usize, labels: BenchLabels) -> Result<Comparison> {
+    let iterations = iterations.max(1);
+    let mut a = Timed::new(base, labels)?;
+    let mut b = Timed::new(other, labels)?;
+    let (mut ia, mut ib, mut ta, mut tb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // Which of the two runs first alternates too, so that neither always follows the other.
     for i in 0..=iterations {
-        let t = Instant::now();
-        let y = net.eval_logits(&one, EvalLabels::LabelFree, None, &[0])?;
-        let _ = y.argmax(1)?.to_device(&candle_core::Device::Cpu)?;
+        let (x, y) = if i % 2 == 0 { (a.infer()?, b.infer()?) } else { (b.infer()?, a.infer()?) };
+        let (x, y) = if i % 2 == 0 { (x, y) } else { (y, x) };
         if i > 0 {
-            times.push(t.elapsed().as_secs_f64());
+            ia.push(x);
+            ib.push(y);
         }
     }
-    let inference_s = median(times);
-
-    let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
-    let mut optim = Adam::new(groups.to_vec(), AdamConfig::adam(cfg.train.lr))?;
-    let frames = window(b)?;
-    let mut times = Vec::new();
     for i in 0..=iterations {
-        let t = Instant::now();
-        let loss = net.train_loss(&frames, &labels, i as u64)?;
-        let grads = loss.backward()?;
-        optim.step(&grads)?;
-        let _ = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let (x, y) = if i % 2 == 0 { (a.train()?, b.train()?) } else { (b.train()?, a.train()?) };
+        let (x, y) = if i % 2 == 0 { (x, y) } else { (y, x) };
         if i > 0 {
-            times.push(t.elapsed().as_secs_f64());
+            ta.push(x);
+            tb.push(y);
         }
     }
-    let train_step_s = median(times);
-    Ok(BenchReport {
-        device: format!("{:?}", dev.location()),
-        size: [h, w],
-        batch_size: b,
-        parameters: counts.params,
-        gflops: counts.flops as f64 / 1e9,
-        inference_s,
-        inference_fps: 1.0 / inference_s,
-        labels: label_kind,
-        classes_per_image,
-        train_step_s,
-        train_images_per_s: b as f64 / train_step_s,
-        iterations,
+    let ratios = |x: &[f64], y: &[f64]| median(x.iter().zip(y).map(|(x, y)| y / x).collect());
+    Ok(Comparison {
+        inference_ratio: ratios(&ia, &ib),
+        train_step_ratio: ratios(&ta, &tb),
+        base: a.report(ia, ta),
+        other: b.report(ib, tb),
     })
 }
 
