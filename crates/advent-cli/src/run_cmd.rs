@@ -319,7 +319,8 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     if !args.against.is_empty() {
         let mut sets = args.config.sets.clone();
         sets.extend(args.against.iter().cloned());
-        let other = Config::load(args.config.preset()?, args.config.config.as_deref(), &sets)?;
+        let other = Config::load(args.config.preset()?, args.config.config.as_deref(), &sets)
+            .with_context(|| format!("the config of --against {}", args.against.join(" ")))?;
         let c = advent_train::bench::compare(&cfg, &other, args.iterations, args.labels)?;
         let (a, b) = (&c.base, &c.other);
         println!("device            {}", a.device);
