@@ -225,6 +225,32 @@ pub fn bench(cfg: &Config, iterations: usize, labels: BenchLabels) -> Result<Ben
     Ok(t.report(inference[1..].to_vec(), train[1..].to_vec()))
 }
 
+/// `run` on `a` and on `b`, one warm-up pair and then `iterations` timed pairs, which of the
+/// two goes first alternating so that neither always follows the other; the times of `a` and
+/// of `b`.
+fn alternate(
+    a: &mut Timed,
+    b: &mut Timed,
+    iterations: usize,
+    run: impl Fn(&mut Timed) -> Result<f64>,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (mut ta, mut tb) = (Vec::new(), Vec::new());
+    for i in 0..=iterations {
+        let (x, y) = if i % 2 == 0 {
+            let x = run(a)?;
+            (x, run(b)?)
+        } else {
+            let y = run(b)?;
+            (run(a)?, y)
+        };
+        if i > 0 {
+            ta.push(x);
+            tb.push(y);
+        }
+    }
+    Ok((ta, tb))
+}
+
 /// Two configs measured side by side ([`compare`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Comparison {
@@ -246,24 +272,8 @@ pub fn compare(base: &Config, other: &Config, iterations: usize, labels: BenchLa
     let iterations = iterations.max(1);
     let mut a = Timed::new(base, labels)?;
     let mut b = Timed::new(other, labels)?;
-    let (mut ia, mut ib, mut ta, mut tb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    // Which of the two runs first alternates too, so that neither always follows the other.
-    for i in 0..=iterations {
-        let (x, y) = if i % 2 == 0 { (a.infer()?, b.infer()?) } else { (b.infer()?, a.infer()?) };
-        let (x, y) = if i % 2 == 0 { (x, y) } else { (y, x) };
-        if i > 0 {
-            ia.push(x);
-            ib.push(y);
-        }
-    }
-    for i in 0..=iterations {
-        let (x, y) = if i % 2 == 0 { (a.train()?, b.train()?) } else { (b.train()?, a.train()?) };
-        let (x, y) = if i % 2 == 0 { (x, y) } else { (y, x) };
-        if i > 0 {
-            ta.push(x);
-            tb.push(y);
-        }
-    }
+    let (ia, ib) = alternate(&mut a, &mut b, iterations, |t| t.infer())?;
+    let (ta, tb) = alternate(&mut a, &mut b, iterations, Timed::train)?;
     let ratios = |x: &[f64], y: &[f64]| median(x.iter().zip(y).map(|(x, y)| y / x).collect());
     Ok(Comparison {
         inference_ratio: ratios(&ia, &ib),

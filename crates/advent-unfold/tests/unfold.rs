@@ -254,6 +254,40 @@ fn large_logits_finite(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// `forward` (on the CPU: the one fused op) against `forward_portable` (candle ops) for the
+/// logits `x`: outputs and the gradients of `Σ out · R` for the logits and
+/// every scalar, both label modes, within `tol`.
+fn assert_matches_portable(
+    u: &Unfolding,
+    vm: &VarMap,
+    x: &Var,
+    r: &Tensor,
+    t: &Tensor,
+    seed: u64,
+    tol: f64,
+) -> Result<()> {
+    let dt = x.dtype();
+    for labels in [RegLabels::Truth(t), RegLabels::Predicted] {
+        let a = u.forward(x.as_tensor(), labels, seed)?;
+        let b = u.forward_portable(x.as_tensor(), labels, seed)?;
+        assert_close(&to_vec(&a)?, &to_vec(&b)?, tol, &format!("{dt:?} {labels:?} output"));
+        let ga = (a * r)?.sum_all()?.backward()?;
+        let gb = (b * r)?.sum_all()?.backward()?;
+        let mut vars = vec![("logits".to_string(), x.as_tensor().clone())];
+        for k in 0..u.layers() {
+            for n in ["alpha", "gamma", "eta"] {
+                let name = format!("unfold.{k}.{n}");
+                vars.push((name.clone(), var(vm, &name).as_tensor().clone()));
+            }
+        }
+        for (name, v) in &vars {
+            let want = to_vec(gb.get(v).expect("portable gradient"))?;
+            assert_close(&to_vec(ga.get(v).expect("gradient"))?, &want, tol, &format!("{dt:?} {labels:?} {name}"));
+        }
+    }
+    Ok(())
+}
+
 /// `forward` (on the CPU: the fused `G_BD` kernel) against `forward_portable` (candle ops),
 /// outputs and the gradients of `Σ out · R` for the logits and the scalars, both label modes,
 /// f64 and f32; and finite differences through the portable path.
@@ -264,25 +298,7 @@ fn portable_matches_forward(dev: &Device) -> Result<()> {
         let tol = if dt == DType::F64 { 1e-10 } else { 1e-4 };
         let x = Var::from_tensor(&logits(91, dev)?.to_dtype(dt)?)?;
         let r = rand_tensor(&[B, C, H, W], 92, dev)?.to_dtype(dt)?;
-        for labels in [RegLabels::Truth(&t), RegLabels::Predicted] {
-            let a = u.forward(x.as_tensor(), labels, 3)?;
-            let b = u.forward_portable(x.as_tensor(), labels, 3)?;
-            assert_close(&to_vec(&a)?, &to_vec(&b)?, tol, &format!("{dt:?} {labels:?} output"));
-            let ga = (a * &r)?.sum_all()?.backward()?;
-            let gb = (b * &r)?.sum_all()?.backward()?;
-            let mut names = vec!["logits".to_string()];
-            let mut tensors = vec![x.as_tensor().clone()];
-            for k in 0..3 {
-                for n in ["alpha", "gamma", "eta"] {
-                    names.push(format!("unfold.{k}.{n}"));
-                    tensors.push(var(&vm, &format!("unfold.{k}.{n}")).as_tensor().clone());
-                }
-            }
-            for (name, v) in names.iter().zip(&tensors) {
-                let want = to_vec(gb.get(v).expect("portable gradient"))?;
-                assert_close(&to_vec(ga.get(v).expect("gradient"))?, &want, tol, &format!("{dt:?} {labels:?} {name}"));
-            }
-        }
+        assert_matches_portable(&u, &vm, &x, &r, &t, 3, tol)?;
     }
     check_grad(|x| u.forward_portable(x, RegLabels::Truth(&t), 2), &logits(93, dev)?, 1e-6)?;
     Ok(())
@@ -308,24 +324,7 @@ fn many_tiles_match_portable(dev: &Device) -> Result<()> {
     for (dt, tol) in [(DType::F64, 1e-10), (DType::F32, 2e-4)] {
         let x = Var::from_tensor(&(rand_tensor(&[B, C, h, w], 94, dev)? * 2.0)?.to_dtype(dt)?)?;
         let r = rand_tensor(&[B, C, h, w], 95, dev)?.to_dtype(dt)?;
-        for labels in [RegLabels::Truth(&t), RegLabels::Predicted] {
-            let a = u.forward(x.as_tensor(), labels, 4)?;
-            let b = u.forward_portable(x.as_tensor(), labels, 4)?;
-            assert_close(&to_vec(&a)?, &to_vec(&b)?, tol, &format!("{dt:?} {labels:?} output"));
-            let ga = (a * &r)?.sum_all()?.backward()?;
-            let gb = (b * &r)?.sum_all()?.backward()?;
-            let mut vars = vec![("logits".to_string(), x.as_tensor().clone())];
-            for k in 0..3 {
-                for n in ["alpha", "gamma", "eta"] {
-                    let name = format!("unfold.{k}.{n}");
-                    vars.push((name.clone(), var(&vm, &name).as_tensor().clone()));
-                }
-            }
-            for (name, v) in &vars {
-                let want = to_vec(gb.get(v).expect("portable gradient"))?;
-                assert_close(&to_vec(ga.get(v).expect("gradient"))?, &want, tol, &format!("{dt:?} {labels:?} {name}"));
-            }
-        }
+        assert_matches_portable(&u, &vm, &x, &r, &t, 4, tol)?;
     }
     Ok(())
 }
