@@ -73,7 +73,7 @@ fn softmax_skip<T: Real, S: pulp::Simd>(simd: S, row: &[T], lo: usize, hi: usize
 /// Anchor rows per block of the kernels. A block's similarities and weights are (2·ROWS, n)
 /// matrices, 1.5 MB in f32 for the n ≈ 1500 anchors of a training image (23 classes × 64),
 /// which mostly stay in L2 between the products and the host passes; no (n, n) matrix is
-/// ever built or kept. 128 measured a little faster than 64 and 32 (fewer, larger gemms).
+/// ever built or kept. 128 measured a little faster than 64 and 32 (fewer, larger products).
 const ROWS: usize = 128;
 
 /// A block of anchors: local rows `lo..hi` of image `img` (an index into the images).

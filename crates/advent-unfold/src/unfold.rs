@@ -9,8 +9,9 @@
 //! `G_con` added straight into the layer's output. On CPU tensors in f32 or f64 all K layers
 //! are one op (`crate::whole`) with a hand-written backward that runs the upstream gradient
 //! back through the layers in one buffer: the kernels of [`crate::fused`] for
-//! `x − ηα G_BD(x)`, the block kernel of `crate::nce` for the InfoNCE attention (gemms for
-//! the similarities, one host pass for both masked softmaxes), and host loops for the
+//! `x − ηα G_BD(x)`, the block kernel of `crate::nce` for the InfoNCE attention (the small
+//! products of `crate::mm` for the similarities, one host pass for both masked softmaxes),
+//! and host loops for the
 //! anchors' softmax and `G_con`. One op matters because candle's backward makes a zeroed
 //! tensor and an addition for every full-size node. Elsewhere
 //! ([`Unfolding::forward_portable`]) everything is candle ops, layer by layer: one softmax
