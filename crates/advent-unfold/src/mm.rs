@@ -1,25 +1,29 @@
 //! The one small matrix product of the InfoNCE attention blocks ([`crate::nce`]): `out = L·R`
-//! for a left operand read through a function (so that a transposed or scaled operand, or two
-//! stacked ones, need no copy of their own) and a row-major right operand, single-threaded
-//! (the blocks themselves run in parallel).
+//! for a left operand read through strides (so that a transposed operand needs no copy of
+//! its own) and a row-major right operand, single-threaded (the blocks themselves run in
+//! parallel).
 //!
 //! The shapes are those of the attention: similarities `(128, n) = (128, C)·(C, n)` with
 //! `C ≈ 23` and `n` the image's anchors (several hundred), products `(128, C) = (128, n)·(n, C)`
-//! and key gradients `(C, n) = (C, 256)·(256, n)`. A general gemm spends much of such calls
+//! and key gradients `(C, n) = (C, 128)·(128, n)`. A general gemm spends much of such calls
 //! on set-up (candle's matmul also zero-fills its output and dispatches per call); this
-//! kernel packs both operands into register-sized panels, zero-padded to whole panels, and
-//! computes [`NR`] rows by two vectors of columns at a time in registers with fused
-//! multiply-adds, written with pulp's SIMD types: the same loops in plain Rust were unrolled
-//! by LLVM into scalar code with the accumulators on the stack (measured: four times slower
-//! than candle's matmul). It is `#[inline(always)]` so that it is compiled into the caller's
-//! [`pulp::WithSimd`] kernel (AVX-512 or AVX2 where there is one).
+//! kernel packs the right operand into panels of two vectors of columns, zero-padded, and
+//! computes [`NR_WIDE`] rows of a panel at a time in registers with fused multiply-adds,
+//! written with pulp's SIMD types: the same loops in plain Rust were unrolled by LLVM into
+//! scalar code with the accumulators on the stack (measured: four times slower than candle's
+//! matmul). It is `#[inline(always)]` so that it is compiled into the caller's
+//! [`pulp::WithSimd`] kernel (AVX-512 or AVX2 where there is one); nothing in its loops is a
+//! closure (`array::from_fn`'s was called out of line, measured).
 
 use pulp::Simd;
 
 use crate::fused::Real;
 
-/// Rows of a register block.
-const NR: usize = 4;
+/// Rows of a register block with AVX-512 (32 vector registers: 16 accumulators, two panel
+/// vectors and a broadcast), and with narrower vectors (AVX2 has 16 registers: 8
+/// accumulators). The tests size their shapes by the larger one.
+const NR_WIDE: usize = 8;
+const NR_NARROW: usize = 4;
 
 /// A matrix read in place: element `(i, k)` at `data[i·row + k·col]`, so that a transposed
 /// operand is the same data with the strides swapped.
@@ -49,12 +53,34 @@ impl<'a, T> Strided<'a, T> {
 
 /// `out[i·n + j] (+)= scale · Σ_k lhs(i, k) · rhs[k·n + j]` for `i < rows`, `j < n`,
 /// `k < inner`: `rhs` is (inner, n) row-major, `out` (rows, n) row-major, overwritten, or
-/// added to when `accumulate`. In f32 with the vector registers of `simd`: blocks of [`NR`]
-/// rows by two vectors of columns (32 columns with AVX-512) in eight accumulators, fused
-/// multiply-adds, the left operand's elements broadcast from where they are.
+/// added to when `accumulate`. In f32 with the vector registers of `simd`: blocks of
+/// [`NR_WIDE`] rows (with 16-lane vectors; [`NR_NARROW`] otherwise) by two vectors of columns
+/// in registers, fused multiply-adds, the left operand's elements broadcast from where they
+/// are. Whole blocks of a row-major or transposed left operand run without bounds checks in
+/// the inner loop (measured: four compare-and-branch pairs to eight multiply-adds made the
+/// 4-row version of this loop issue-bound at about a third of the machine's rate).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn lin_comb_f32<S: Simd>(
+    simd: S,
+    shape: (usize, usize, usize),
+    lhs: Strided<'_, f32>,
+    rhs: &[f32],
+    out: &mut [f32],
+    scale: f32,
+    accumulate: bool,
+) {
+    if S::F32_LANES >= 16 {
+        lin_comb_nr::<S, NR_WIDE>(simd, shape, lhs, rhs, out, scale, accumulate);
+    } else {
+        lin_comb_nr::<S, NR_NARROW>(simd, shape, lhs, rhs, out, scale, accumulate);
+    }
+}
+
+/// [`lin_comb_f32`] with register blocks of `NR` rows.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lin_comb_nr<S: Simd, const NR: usize>(
     simd: S,
     (rows, inner, n): (usize, usize, usize),
     lhs: Strided<'_, f32>,
@@ -82,26 +108,18 @@ pub(crate) fn lin_comb_f32<S: Simd>(
         }
         for i0 in (0..rows).step_by(NR) {
             let nr = NR.min(rows - i0);
-            let mut acc = [[zero; 2]; NR];
-            if nr == NR {
-                // Row starts of the block in the left operand (k advances by `lc`).
-                let base = [i0 * lr, (i0 + 1) * lr, (i0 + 2) * lr, (i0 + 3) * lr];
-                for (k, p) in panel.iter().enumerate() {
-                    for (a, &b) in acc.iter_mut().zip(&base) {
-                        let lv = simd.splat_f32s(l[b + k * lc]);
-                        a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
-                        a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
-                    }
+            let acc = if nr == NR && lc == 1 {
+                // A loop, not `array::from_fn`: its closure was called out of line.
+                let mut rows_of: [&[f32]; NR] = [&[]; NR];
+                for (ii, r) in rows_of.iter_mut().enumerate() {
+                    *r = &l[(i0 + ii) * lr..(i0 + ii) * lr + inner];
                 }
+                block_rows(simd, &panel, rows_of)
+            } else if nr == NR && lr == 1 && inner > 0 {
+                block_cols::<S, NR>(simd, &panel, &l[i0..], lc)
             } else {
-                for (k, p) in panel.iter().enumerate() {
-                    for (ii, a) in acc.iter_mut().enumerate().take(nr) {
-                        let lv = simd.splat_f32s(l[(i0 + ii) * lr + k * lc]);
-                        a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
-                        a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
-                    }
-                }
-            }
+                block_any::<S, NR>(simd, &panel, lhs, i0, nr)
+            };
             for (ii, a) in acc.iter().enumerate().take(nr) {
                 let i = i0 + ii;
                 let dst = &mut out[i * n + j0..i * n + j0 + w];
@@ -120,6 +138,67 @@ pub(crate) fn lin_comb_f32<S: Simd>(
             }
         }
     }
+}
+
+/// A register block of `NR` rows of a row-major left operand, `rows[ii]` the `inner`
+/// elements of row `ii`, against the packed panel.
+#[inline(always)]
+fn block_rows<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], rows: [&[f32]; NR]) -> [[S::f32s; 2]; NR] {
+    let zero = simd.splat_f32s(0.0);
+    let mut acc = [[zero; 2]; NR];
+    let inner = panel.len();
+    // Equal lengths, so that the indexing below needs no checks.
+    let mut rows = rows;
+    for r in rows.iter_mut() {
+        *r = &r[..inner];
+    }
+    for (k, p) in panel.iter().enumerate() {
+        for (a, r) in acc.iter_mut().zip(&rows) {
+            let lv = simd.splat_f32s(r[k]);
+            a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
+            a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+        }
+    }
+    acc
+}
+
+/// A register block of `NR` rows of a transposed left operand: element `(ii, k)` at
+/// `l[ii + k·lc]`, the block's `NR` elements of each `k` contiguous.
+#[inline(always)]
+fn block_cols<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], l: &[f32], lc: usize) -> [[S::f32s; 2]; NR] {
+    let zero = simd.splat_f32s(0.0);
+    let mut acc = [[zero; 2]; NR];
+    for (k, p) in panel.iter().enumerate() {
+        let col: &[f32; NR] = l[k * lc..k * lc + NR].try_into().expect("NR elements");
+        for (a, &v) in acc.iter_mut().zip(col) {
+            let lv = simd.splat_f32s(v);
+            a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
+            a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+        }
+    }
+    acc
+}
+
+/// A register block of the first `nr ≤ NR` rows from row `i0` of any left operand (partial
+/// blocks and other strides), element by element.
+#[inline(always)]
+fn block_any<S: Simd, const NR: usize>(
+    simd: S,
+    panel: &[[S::f32s; 2]],
+    lhs: Strided<'_, f32>,
+    i0: usize,
+    nr: usize,
+) -> [[S::f32s; 2]; NR] {
+    let zero = simd.splat_f32s(0.0);
+    let mut acc = [[zero; 2]; NR];
+    for (k, p) in panel.iter().enumerate() {
+        for (ii, a) in acc.iter_mut().enumerate().take(nr) {
+            let lv = simd.splat_f32s(lhs.data[(i0 + ii) * lhs.row + k * lhs.col]);
+            a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
+            a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+        }
+    }
+    acc
 }
 
 /// `Σ_i a_i b_i` over the common length, in f32 with the vector registers of `simd` (two
@@ -207,7 +286,7 @@ pub(crate) fn lin_comb_plain<T: Real>(
 
 #[cfg(test)]
 mod tests {
-    use super::{Strided, NR};
+    use super::{Strided, NR_WIDE as NR};
     use crate::fused::Real;
 
     const NC: usize = 32;
@@ -244,9 +323,16 @@ mod tests {
     /// kernel) and f64 (the plain loops).
     #[test]
     fn matches_the_definition() {
-        for (rows, inner, n) in
-            [(1, 1, 1), (NR, 3, NC), (NR + 1, 23, NC + 7), (9, 40, 3), (130, 23, 70), (3, 0, 5), (23, 17, 16)]
-        {
+        for (rows, inner, n) in [
+            (1, 1, 1),
+            (NR, 3, NC),
+            (NR + 1, 23, NC + 7),
+            (9, 40, 3),
+            (130, 23, 70),
+            (3, 0, 5),
+            (23, 17, 16),
+            (2 * NR, 5, 3),
+        ] {
             let lhs: Vec<f64> = (0..rows * inner).map(|i| ((i * 37 % 101) as f64 - 50.0) / 17.0).collect();
             let rhs: Vec<f64> = (0..inner * n).map(|i| ((i * 53 % 97) as f64 - 48.0) / 13.0).collect();
             let prior: Vec<f64> = (0..rows * n).map(|i| ((i * 29 % 89) as f64 - 44.0) / 11.0).collect();
@@ -259,22 +345,27 @@ mod tests {
             for acc in [false, true] {
                 let mut got = prior.clone();
                 lin_comb((rows, inner, n), Strided::cols(&lt, rows), &rhs, &mut got, 2.0, acc);
-                let mut got32: Vec<f32> = prior.iter().map(|&v| v as f32).collect();
-                let (l32, r32): (Vec<f32>, Vec<f32>) =
-                    (lhs.iter().map(|&v| v as f32).collect(), rhs.iter().map(|&v| v as f32).collect());
+                // f32, the left operand read row-major and transposed.
+                let to32 = |v: &[f64]| -> Vec<f32> { v.iter().map(|&x| x as f32).collect() };
+                let (l32, lt32, r32) = (to32(&lhs), to32(&lt), to32(&rhs));
+                let mut got32 = to32(&prior);
                 lin_comb((rows, inner, n), Strided::rows(&l32, inner), &r32, &mut got32, 2.0, acc);
+                let mut got32t = to32(&prior);
+                lin_comb((rows, inner, n), Strided::cols(&lt32, rows), &r32, &mut got32t, 2.0, acc);
                 for i in 0..rows {
                     for j in 0..n {
                         let w = want(i, j, acc);
-                        let (g, g32) = (got[i * n + j], got32[i * n + j] as f64);
+                        let g = got[i * n + j];
                         assert!(
                             (g - w).abs() <= 1e-12 * (1.0 + w.abs()),
                             "f64 ({rows},{inner},{n}) {acc} at ({i},{j})"
                         );
-                        assert!(
-                            (g32 - w).abs() <= 1e-4 * (1.0 + w.abs()),
-                            "f32 ({rows},{inner},{n}) {acc} at ({i},{j})"
-                        );
+                        for (g32, how) in [(got32[i * n + j], "rows"), (got32t[i * n + j], "cols")] {
+                            assert!(
+                                (g32 as f64 - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                                "f32 {how} ({rows},{inner},{n}) {acc} at ({i},{j}): {g32} against {w}"
+                            );
+                        }
                     }
                 }
             }
