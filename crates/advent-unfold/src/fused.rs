@@ -66,6 +66,7 @@ pub(crate) fn fast(t: &Tensor) -> bool {
 /// The float element types of the kernels.
 pub(crate) trait Real: WithDType {
     const NEG_INFINITY: Self;
+    /// `exp`: [`exp_f32`] in f32, to be called from a [`vectorized`] kernel only.
     fn exp_(self) -> Self;
     /// The valid-pixel mask of `lab` as 1 or 0 in this type, (B·P).
     fn mask(lab: &BdLabels) -> &[Self];
@@ -125,7 +126,11 @@ impl Real for f32 {
 /// polynomial `p` (the Cephes `expf` coefficients, the last rounded to f32's 0.5; within
 /// about 1 ulp of `f32::exp` over the normal range). Arguments below −87.33 give about
 /// 1.2e-38 instead of a subnormal or 0 (the softmax terms it feeds are then negligible
-/// against the max term, which is 1), arguments above 88.72 give `+∞`; NaN stays NaN.
+/// against the max term, which is 1), arguments above 88.72 give `+∞`; NaN stays NaN. The
+/// steps are fused multiply-adds (`mul_add`): one instruction each inside the kernels, which
+/// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
+/// call it from a [`vectorized`] kernel only. (Written as separate multiplies and adds, which
+/// Rust does not fuse, the unfolding's forward and backward took about 10% longer.)
 #[inline(always)]
 pub(crate) fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
@@ -138,15 +143,15 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     }
     let xc = x.max(-87.33);
     // n ≤ 127 keeps 2^n finite; for x ∈ (88.37, 88.72] r then reaches ln 2 (still accurate).
-    let n = ((xc * LOG2E + MAGIC) - MAGIC).min(127.0);
-    let r = xc - n * LN2_HI - n * LN2_LO;
+    let n = (xc.mul_add(LOG2E, MAGIC) - MAGIC).min(127.0);
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, xc));
     let p = 1.987_569_1e-4_f32;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5e-1;
-    let y = p * r * r + r + 1.0;
+    let p = p.mul_add(r, 1.398_199_9e-3);
+    let p = p.mul_add(r, 8.333_452e-3);
+    let p = p.mul_add(r, 4.166_579_6e-2);
+    let p = p.mul_add(r, 1.666_666_5e-1);
+    let p = p.mul_add(r, 5e-1);
+    let y = p.mul_add(r * r, r) + 1.0;
     // 2^n as a float's exponent bits, n ∈ [−126, 127] after the clamps, read from the low
     // mantissa bits of n + MAGIC (no float-to-int conversion, which would not vectorise).
     let bits = (((n + MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;

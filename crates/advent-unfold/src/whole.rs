@@ -32,7 +32,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
 
 use crate::fused::{
-    bd_backward, bd_forward, class_sums, same_dtype, slice, tile_lists, BdLabels, ForwardOpts, PixelAdds, Real,
+    bd_backward, bd_forward, class_sums, same_dtype, slice, tile_lists, vectorized, BdLabels, ForwardOpts, PixelAdds,
+    Real,
 };
 use crate::nce::{backward_all, forward_all, ImageRuns};
 
@@ -93,20 +94,37 @@ impl UnfoldOp {
     }
 }
 
-/// `softmax` over each row of `z` (rows of `c`), max subtracted.
+/// `softmax` over each row of `z` (rows of `c`), max subtracted; in a [`vectorized`] kernel,
+/// as [`Real::exp_`] must be.
 fn softmax_rows<T: Real>(z: &[T], c: usize) -> Vec<T> {
-    let mut out = vec![T::zero(); z.len()];
-    for (o, r) in out.chunks_mut(c).zip(z.chunks(c)) {
-        let m = r.iter().fold(T::NEG_INFINITY, |m, &v| if v > m { v } else { m });
-        let mut sum = T::zero();
-        for (o, &v) in o.iter_mut().zip(r) {
-            *o = (v - m).exp_();
-            sum += *o;
+    struct Rows<'a, T>(&'a [T], usize);
+    impl<T: Real> pulp::WithSimd for Rows<'_, T> {
+        type Output = Vec<T>;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) -> Vec<T> {
+            let Self(z, c) = self;
+            let mut out = vec![T::zero(); z.len()];
+            for (o, r) in out.chunks_mut(c).zip(z.chunks(c)) {
+                let mut m = T::NEG_INFINITY;
+                for &v in r {
+                    if v > m {
+                        m = v;
+                    }
+                }
+                let mut sum = T::zero();
+                for (o, &v) in o.iter_mut().zip(r) {
+                    *o = (v - m).exp_();
+                    sum += *o;
+                }
+                let inv = T::one() / sum;
+                for o in o.iter_mut() {
+                    *o *= inv;
+                }
+            }
+            out
         }
-        let inv = T::one() / sum;
-        o.iter_mut().for_each(|o| *o *= inv);
     }
-    out
+    vectorized(Rows(z, c))
 }
 
 fn dot<T: Real>(a: &[T], b: &[T]) -> T {
