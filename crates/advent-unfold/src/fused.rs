@@ -438,6 +438,17 @@ fn add_at<T: Real>(rows: &mut [&mut [T]], adds: Option<PixelAdds<'_, T>>, t: usi
     }
 }
 
+/// Adds the tile `pos` of `plus` (B, C, P) into its rows.
+#[inline(always)]
+fn add_rows<T: Real>(rows: &mut [&mut [T]], plus: Option<&[T]>, pos: Pos, lab: &BdLabels) {
+    let Some(plus) = plus else { return };
+    for (o, pr) in rows.iter_mut().zip(rows_of(plus, pos, lab.c, lab.p)) {
+        for (o, &v) in o.iter_mut().zip(pr) {
+            *o += v;
+        }
+    }
+}
+
 /// The per-image class sums `Σ_p m_p s_pc` (B·C) of the softmax of contiguous logits `x`
 /// (B, C, P), tiles added in pixel order.
 pub(crate) fn class_sums<T: Real>(x: &[T], lab: &BdLabels) -> Vec<f64> {
@@ -604,29 +615,39 @@ impl<T: Real> pulp::WithSimd for ForwardTile<'_, '_, T> {
             softmax_tile(&orows, s, mx, z);
             sums = masked_row_sums(simd, s, mask);
         }
-        if let Some(plus) = opts.plus {
-            for (o, pr) in rows.iter_mut().zip(rows_of(plus, pos, c, p)) {
-                for (o, &v) in o.iter_mut().zip(pr) {
-                    *o += v;
-                }
-            }
-        }
+        add_rows(rows, opts.plus, pos, lab);
         sums
     }
 }
 
+/// What [`bd_backward`] does besides the VJP of `G_BD`.
+#[derive(Clone, Copy)]
+pub(crate) struct BackwardOpts<'a, T> {
+    /// `Some(σ)`: the gradient of the step `x − σ G_BD` instead of the VJP of `G_BD`.
+    pub step: Option<T>,
+    /// Added into the gradient at a few pixels (the anchors' part).
+    pub adds: Option<PixelAdds<'a, T>>,
+    /// Added into the gradient last, everywhere (the unfolding's `x⁽⁰⁾ +`).
+    pub plus: Option<&'a [T]>,
+}
+
+impl<T> Default for BackwardOpts<'_, T> {
+    fn default() -> Self {
+        Self { step: None, adds: None, plus: None }
+    }
+}
+
 /// The backward kernel at contiguous logits `x` (B, C, P) with their class sums `sums`: turns
-/// the upstream gradient `d` (B, C, P) in place into the VJP of `G_BD`, or with
-/// `step = Some(σ)` into `d − σ · VJP` (the gradient of `x − σ · G_BD`), then adds `adds`;
-/// returns `−Σ d · G_BD` (with the incoming `d`). Two passes over each tile, the softmax
-/// recomputed in both. See the module documentation.
+/// the upstream gradient `d` (B, C, P) in place into the VJP of `G_BD`, or what `opts` asks
+/// for (with `step = Some(σ)`, `d − σ · VJP`, the gradient of `x − σ · G_BD`; then `adds`,
+/// then `plus`); returns `−Σ d · G_BD` (with the incoming `d`). Two passes over each tile,
+/// the softmax recomputed in both. See the module documentation.
 pub(crate) fn bd_backward<T: Real>(
     x: &[T],
     d: &mut [T],
     lab: &BdLabels,
     sums: &[f64],
-    step: Option<T>,
-    adds: Option<PixelAdds<'_, T>>,
+    opts: BackwardOpts<'_, T>,
 ) -> f64 {
     let c = lab.c;
     let imgs = ImageBd::all(sums, lab);
@@ -665,7 +686,7 @@ pub(crate) fn bd_backward<T: Real>(
         || Scratch::new(c),
         |sc, (mut rows, (t, &pos))| {
             let (g, kn) = (&g[pos.0 * c..(pos.0 + 1) * c], &k_over_n[pos.0 * c..(pos.0 + 1) * c]);
-            vectorized(Pass2Tile { x, g, kn, rows: &mut rows, pos, t, lab, step, adds, sc });
+            vectorized(Pass2Tile { x, g, kn, rows: &mut rows, pos, t, lab, opts, sc });
         },
     );
     -ug
@@ -732,8 +753,7 @@ struct Pass2Tile<'a, 'b, T> {
     pos: Pos,
     t: usize,
     lab: &'a BdLabels,
-    step: Option<T>,
-    adds: Option<PixelAdds<'a, T>>,
+    opts: BackwardOpts<'a, T>,
     sc: &'a mut Scratch<T>,
 }
 
@@ -742,7 +762,7 @@ impl<T: Real> pulp::WithSimd for Pass2Tile<'_, '_, T> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { x, g, kn, rows, pos, t, lab, step, adds, sc } = self;
+        let Self { x, g, kn, rows, pos, t, lab, opts, sc } = self;
         let (c, p, len) = (lab.c, lab.p, pos.2);
         let mask = mask_of::<T>(lab, pos);
         let [mx, z, r, w] = &mut sc.px;
@@ -769,13 +789,14 @@ impl<T: Real> pulp::WithSimd for Pass2Tile<'_, '_, T> {
             {
                 let uu = *o;
                 let v = if m != T::zero() { s * (zf(uu, r, w, gc, kc) - sz) } else { T::zero() };
-                *o = match step {
+                *o = match opts.step {
                     Some(step) => uu - step * v,
                     None => v,
                 };
             }
         }
-        add_at(rows, adds, t);
+        add_at(rows, opts.adds, t);
+        add_rows(rows, opts.plus, pos, lab);
     }
 }
 
@@ -841,7 +862,7 @@ impl BdVjp {
         let (xs, us) = (slice::<T>(x.0, x.1, what)?, slice::<T>(u.0, u.1, what)?);
         let sums = take_sums(&self.cache).unwrap_or_else(|| class_sums(xs, &self.labels));
         let mut d = us.to_vec();
-        bd_backward(xs, &mut d, &self.labels, &sums, None, None);
+        bd_backward(xs, &mut d, &self.labels, &sums, BackwardOpts::default());
         Ok(d)
     }
 }

@@ -32,10 +32,11 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
 
 use crate::fused::{
-    bd_backward, bd_forward, class_sums, same_dtype, slice, tile_lists, vectorized, BdLabels, ForwardOpts, PixelAdds,
-    Real,
+    bd_backward, bd_forward, class_sums, same_dtype, slice, tile_lists, vectorized, BackwardOpts, BdLabels,
+    ForwardOpts, PixelAdds, Real,
 };
 use crate::nce::{backward_all, forward_all, ImageRuns};
+use rayon::prelude::*;
 
 /// One layer's anchors: flat indices into the logits, anchor-major (N·C), their images and
 /// class groups, and which anchors have a loss.
@@ -201,7 +202,8 @@ impl UnfoldOp {
         let (lab, c) = (&*self.labels, self.labels.c());
         let kept = self.kept.lock().map_err(poisoned)?;
         let Some(state) = kept.as_ref() else { bail!("Unfolding op: backward before forward") };
-        let mut d = u.to_vec();
+        // A parallel copy; rayon's collect writes into the new vector without zeroing it first.
+        let mut d: Vec<T> = u.par_iter().copied().collect();
         let mut dsteps = vec![T::zero(); steps.len()];
         let inv_tau = T::from_f64(1.0 / self.tau);
         for (k, layer) in self.layers.iter().enumerate().rev() {
@@ -251,10 +253,12 @@ impl UnfoldOp {
                 }
             }
             let adds = layer.as_ref().map(|l| PixelAdds { by_tile: &l.tiles, values: &vals });
-            dsteps[2 * k] = T::from_f64(bd_backward(prev, &mut d, lab, &kp.sums, Some(steps[2 * k]), adds));
+            // The last one (layer 0) also adds `u` itself, the gradient through `x⁽⁰⁾ +`.
+            let opts = BackwardOpts { step: Some(steps[2 * k]), adds, plus: (k == 0).then_some(u) };
+            dsteps[2 * k] = T::from_f64(bd_backward(prev, &mut d, lab, &kp.sums, opts));
         }
-        for (o, &v) in d.iter_mut().zip(u) {
-            *o += v;
+        if self.layers.is_empty() {
+            d.par_iter_mut().zip(u).for_each(|(o, &v)| *o += v);
         }
         Ok((d, dsteps))
     }
@@ -305,10 +309,13 @@ impl CustomOp2 for UnfoldOp {
             steps: &Tensor,
             grad: &Tensor,
         ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-            let (u, s) = (host::<T>(grad)?, host::<T>(steps)?);
+            let s = host::<T>(steps)?;
+            let grad = grad.contiguous()?;
             let (storage, layout) = x.storage_and_layout();
-            let (dx, ds) = op.backward::<T>(cpu_slice::<T>(&storage, layout)?, &u, &s)?;
-            drop(storage);
+            let (gstorage, glayout) = grad.storage_and_layout();
+            let (dx, ds) =
+                op.backward::<T>(cpu_slice::<T>(&storage, layout)?, cpu_slice::<T>(&gstorage, glayout)?, &s)?;
+            drop((storage, gstorage));
             Ok((
                 Some(Tensor::from_vec(dx, x.shape(), x.device())?),
                 Some(Tensor::from_vec(ds, steps.shape(), x.device())?),
