@@ -552,11 +552,25 @@ pub(crate) fn bd_forward<T: Real>(
     sums: &[f64],
     opts: ForwardOpts<'_, T>,
 ) -> (Vec<T>, Vec<f64>) {
+    let mut out = vec![T::zero(); x.len()];
+    let next = bd_forward_into(x, lab, sums, opts, &mut out);
+    (out, next)
+}
+
+/// [`bd_forward`] into `out` (B, C, P), every value of which it overwrites; returns the next
+/// class sums (empty unless `opts.next_sums`).
+pub(crate) fn bd_forward_into<T: Real>(
+    x: &[T],
+    lab: &BdLabels,
+    sums: &[f64],
+    opts: ForwardOpts<'_, T>,
+    out: &mut [T],
+) -> Vec<f64> {
+    assert_eq!(out.len(), x.len(), "bd_forward: output of another size than the logits");
     let c = lab.c;
     let g: Vec<T> = ImageBd::all(sums, lab).into_iter().flat_map(|i| i.g).map(T::from_f64).collect();
     let pos = positions(lab);
-    let mut out = vec![T::zero(); x.len()];
-    let partial: Vec<Vec<f64>> = tiles_mut(&mut out, lab)
+    let partial: Vec<Vec<f64>> = tiles_mut(out, lab)
         .into_par_iter()
         .zip(pos.par_iter().enumerate())
         .map_init(
@@ -567,8 +581,11 @@ pub(crate) fn bd_forward<T: Real>(
             },
         )
         .collect();
-    let next = if opts.next_sums { per_image(&pos, &partial, lab.b, c) } else { Vec::new() };
-    (out, next)
+    if opts.next_sums {
+        per_image(&pos, &partial, lab.b, c)
+    } else {
+        Vec::new()
+    }
 }
 
 /// One tile of [`bd_forward`].

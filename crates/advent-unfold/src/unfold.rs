@@ -34,7 +34,7 @@ use candle_nn::{Init, VarBuilder};
 use crate::contrast::{bucket_by_class, draw_anchors, splitmix64, ClassPixels, ImageAnchors};
 use crate::fused::{fast, BdLabels};
 use crate::nce::ImageRuns;
-use crate::whole::{LayerAnchors, UnfoldOp};
+use crate::whole::{Buffers, LayerAnchors, UnfoldOp};
 use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, softmax_rows, spread_c, ContrastConfig};
 use crate::{BC_FLOOR, NEG_BIG, PX_FLOOR};
 
@@ -109,6 +109,8 @@ pub struct Unfolding {
     params: Vec<[Tensor; 3]>,
     /// The full names of the scalars, `"{prefix}.{k}.alpha"` and so on, in the same order.
     names: Vec<[String; 3]>,
+    /// Buffers of the CPU op's layer outputs, from one call to the next (shared by clones).
+    buffers: Arc<Buffers>,
 }
 
 /// Names of the three scalars of a layer, in the order of [`Unfolding::scalars`].
@@ -139,7 +141,7 @@ impl Unfolding {
             };
             names.push([full(0), full(1), full(2)]);
         }
-        Ok(Self { cfg: cfg.clone(), params, names })
+        Ok(Self { cfg: cfg.clone(), params, names, buffers: Arc::default() })
     }
 
     /// The configuration the unfolding was built with.
@@ -212,7 +214,7 @@ impl Unfolding {
             }));
         }
         let steps = Tensor::stack(&steps, 0)?; // (K, 2)
-        let op = UnfoldOp::new(bd_labels.clone(), layers, self.cfg.contrast.tau);
+        let op = UnfoldOp::new(bd_labels.clone(), layers, self.cfg.contrast.tau, self.buffers.clone());
         x0.contiguous()?.apply_op2(&steps, op)
     }
 

@@ -32,7 +32,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
 
 use crate::fused::{
-    bd_backward, bd_forward, class_sums, same_dtype, slice, tile_lists, vectorized, BackwardOpts, BdLabels,
+    bd_backward, bd_forward_into, class_sums, same_dtype, slice, tile_lists, vectorized, BackwardOpts, BdLabels,
     ForwardOpts, PixelAdds, Real,
 };
 use crate::nce::{backward_all, forward_all, ImageRuns};
@@ -69,17 +69,88 @@ struct State {
     inputs: Vec<CpuStorage>,
 }
 
+/// Logits-sized buffers handed back by dropped ops for the next one's layer outputs, in f32
+/// and f64; owned by the [`crate::Unfolding`] module, shared by its ops. Why: each
+/// intermediate layer's output is a fresh 24 MB at training size, which the allocator either
+/// zero-fills or maps as fresh pages that fault on first write (measured in the training
+/// step: 5% of the op's time); the kept inputs of one step's op serve the next step's.
+#[derive(Default)]
+pub(crate) struct Buffers {
+    f32: Mutex<Vec<Vec<f32>>>,
+    f64: Mutex<Vec<Vec<f64>>>,
+}
+
+/// At most this many buffers are kept (a K-layer op returns K − 1).
+const KEEP_BUFFERS: usize = 16;
+
+impl std::fmt::Debug for Buffers {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n32 = self.f32.lock().map(|v| v.len()).unwrap_or(0);
+        let n64 = self.f64.lock().map(|v| v.len()).unwrap_or(0);
+        write!(f, "Buffers {{ f32: {n32}, f64: {n64} }}")
+    }
+}
+
+impl Buffers {
+    fn of<T: Real>(&self) -> Option<&Mutex<Vec<Vec<T>>>> {
+        let any: &dyn std::any::Any = match T::DTYPE {
+            DType::F32 => &self.f32,
+            DType::F64 => &self.f64,
+            _ => return None,
+        };
+        any.downcast_ref()
+    }
+
+    /// A buffer of exactly `len` values (contents unspecified), or a new zeroed one.
+    fn take<T: Real>(&self, len: usize) -> Vec<T> {
+        let found = self.of::<T>().and_then(|m| {
+            let mut v = m.lock().ok()?;
+            let i = v.iter().position(|b| b.len() == len)?;
+            Some(v.swap_remove(i))
+        });
+        found.unwrap_or_else(|| vec![T::zero(); len])
+    }
+
+    /// Keeps `buf` for a later [`Buffers::take`] (dropped when [`KEEP_BUFFERS`] are kept).
+    fn give<T: Real>(&self, buf: Vec<T>) {
+        if let Some(mut v) = self.of::<T>().and_then(|m| m.lock().ok()) {
+            if v.len() < KEEP_BUFFERS {
+                v.push(buf);
+            }
+        }
+    }
+}
+
 /// The op: the labels' Bhattacharyya inputs, each layer's anchors (`None`: no anchor has a
-/// loss) and τ; what the forward kept.
+/// loss) and τ; what the forward kept, and where its buffers go when it is dropped.
 pub(crate) struct UnfoldOp {
     labels: Arc<BdLabels>,
     layers: Vec<Option<Layer>>,
     tau: f64,
     kept: Mutex<Option<State>>,
+    buffers: Arc<Buffers>,
+}
+
+impl Drop for UnfoldOp {
+    fn drop(&mut self) {
+        let state = self.kept.get_mut().ok().and_then(|s| s.take());
+        for input in state.into_iter().flat_map(|s| s.inputs) {
+            match input {
+                CpuStorage::F32(v) => self.buffers.give(v),
+                CpuStorage::F64(v) => self.buffers.give(v),
+                _ => {}
+            }
+        }
+    }
 }
 
 impl UnfoldOp {
-    pub(crate) fn new(labels: Arc<BdLabels>, layers: Vec<Option<LayerAnchors>>, tau: f64) -> Self {
+    pub(crate) fn new(
+        labels: Arc<BdLabels>,
+        layers: Vec<Option<LayerAnchors>>,
+        tau: f64,
+        buffers: Arc<Buffers>,
+    ) -> Self {
         let (c, p) = (labels.c(), labels.p());
         let layers = layers
             .into_iter()
@@ -91,7 +162,7 @@ impl UnfoldOp {
                 })
             })
             .collect();
-        Self { labels, layers, tau, kept: Mutex::new(None) }
+        Self { labels, layers, tau, kept: Mutex::new(None), buffers }
     }
 }
 
@@ -166,7 +237,8 @@ impl UnfoldOp {
             let (e, h, corr) = match layer {
                 None => (Vec::new(), Vec::new(), Vec::new()),
                 Some(Layer { a, .. }) => {
-                    let z: Vec<T> = a.idx.iter().map(|&i| prev[i as usize]).collect();
+                    // Scattered reads (C rows a pixel apart), in parallel.
+                    let z: Vec<T> = a.idx.par_iter().map(|&i| prev[i as usize]).collect();
                     let e = softmax_rows(&z, c);
                     let h: Vec<T> = forward_all(&e, c, &a.runs, self.tau).into_iter().map(|v| v * inv_tau).collect();
                     let step = steps[2 * k + 1];
@@ -184,7 +256,10 @@ impl UnfoldOp {
             };
             let adds = layer.as_ref().map(|l| PixelAdds { by_tile: &l.tiles, values: &corr });
             let opts = ForwardOpts { step: Some(steps[2 * k]), adds, plus: last.then_some(x0), next_sums: !last };
-            let (o, next) = bd_forward(prev, lab, &sums, opts);
+            // Intermediate outputs in recycled buffers (every value is overwritten); the last
+            // one becomes the op's output tensor.
+            let mut o = if last { vec![T::zero(); x0.len()] } else { self.buffers.take::<T>(x0.len()) };
+            let next = bd_forward_into(prev, lab, &sums, opts, &mut o);
             let sums_k = std::mem::replace(&mut sums, next);
             state.layers.push(Kept { sums: sums_k, e: T::to_cpu_storage_owned(e), h: T::to_cpu_storage_owned(h) });
             if last {
@@ -218,6 +293,8 @@ impl UnfoldOp {
                 let mut de = vec![T::zero(); a.n * c];
                 let mut dh = vec![T::zero(); a.n * c];
                 let mut dg = vec![T::zero(); c];
+                // d at the anchors: scattered reads (C rows a pixel apart), in parallel.
+                let d_at: Vec<T> = a.idx.par_iter().map(|&i| d[i as usize]).collect();
                 for j in 0..a.n {
                     if !a.valid[j] {
                         continue;
@@ -226,9 +303,7 @@ impl UnfoldOp {
                     let m = dot(er, hr);
                     // With d the gradient at the anchor: the step's own gradient is −Σ d ⊙ g,
                     // and dg = −step · d.
-                    for (ch, v) in dg.iter_mut().enumerate() {
-                        *v = d[a.idx[j * c + ch] as usize];
-                    }
+                    dg.copy_from_slice(&d_at[j * c..(j + 1) * c]);
                     dstep -= (0..c).fold(T::zero(), |s, ch| s + dg[ch] * er[ch] * (hr[ch] - m));
                     dg.iter_mut().for_each(|v| *v = T::zero() - step * *v);
                     let q = dot(&dg, er);

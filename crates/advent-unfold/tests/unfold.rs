@@ -216,6 +216,22 @@ fn seeding(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// A module's later calls give what a fresh module gives, after calls on other logits (the
+/// CPU op's layer outputs reuse the buffers of dropped ops, which hold those logits' layers).
+fn reused_buffers(dev: &Device) -> Result<()> {
+    let t = target(dev)?;
+    let (_, fresh) = build(&ucfg(3, 2, 0), dev)?;
+    let (_, used) = build(&ucfg(3, 2, 0), dev)?;
+    let x0 = logits(63, dev)?;
+    let want = to_vec(&fresh.forward(&x0, RegLabels::Truth(&t), 5)?)?;
+    for seed in 64..67 {
+        let other = (logits(seed, dev)? * 7.0)?;
+        let _ = to_vec(&used.forward(&other, RegLabels::Truth(&t), seed)?)?;
+    }
+    assert_eq!(want, to_vec(&used.forward(&x0, RegLabels::Truth(&t), 5)?)?);
+    Ok(())
+}
+
 /// `vrs_penalty == α·bd_loss + γ·info_nce_loss` (anchors of `layer_seed(base, seed, 0)`),
 /// and its autograd against finite differences.
 fn vrs(dev: &Device) -> Result<()> {
@@ -406,6 +422,7 @@ device_tests!(
     finite_differences_scalars,
     predicted_is_truth_of_argmax,
     seeding,
+    reused_buffers,
     vrs,
     large_logits_finite,
     portable_matches_forward,
