@@ -7,8 +7,10 @@
 //! (`crate::whole`) calls the same kernels for the step `x − σ G_BD(x)` of each layer and its
 //! vector-Jacobian product; the forward kernel also adds the anchors' InfoNCE step at a few
 //! pixels (`PixelAdds`) and sums the softmax of its own output for the next layer, so a
-//! layer is one pass over the logits. The softmax is never stored: each pass recomputes it
-//! for its tile, which costs less than writing 24 MB and reading it back.
+//! layer is one pass over the logits; in the backward, a layer's second pass and the first
+//! pass of the layer before it run on each tile together (`BdBackward::finish`), so the
+//! upstream gradient is read once a layer. The softmax is never stored: each pass recomputes
+//! it for its tile, which costs less than writing 24 MB and reading it back.
 //!
 //! Every per-tile loop runs under pulp's run-time dispatch (`vectorized`), so that it is
 //! compiled for AVX-512 or AVX2 where the machine has them. The elementwise loops vectorise
@@ -658,7 +660,8 @@ impl<T> Default for BackwardOpts<'_, T> {
 /// the upstream gradient `d` (B, C, P) in place into the VJP of `G_BD`, or what `opts` asks
 /// for (with `step = Some(σ)`, `d − σ · VJP`, the gradient of `x − σ · G_BD`; then `adds`,
 /// then `plus`); returns `−Σ d · G_BD` (with the incoming `d`). Two passes over each tile,
-/// the softmax recomputed in both. See the module documentation.
+/// the softmax recomputed in both ([`BdBackward::start`], then [`BdBackward::finish`]). See
+/// the module documentation.
 pub(crate) fn bd_backward<T: Real>(
     x: &[T],
     d: &mut [T],
@@ -666,53 +669,129 @@ pub(crate) fn bd_backward<T: Real>(
     sums: &[f64],
     opts: BackwardOpts<'_, T>,
 ) -> f64 {
-    let c = lab.c;
-    let imgs = ImageBd::all(sums, lab);
-    let g: Vec<T> = imgs.iter().flat_map(|i| i.g.iter().map(|&v| T::from_f64(v))).collect();
-    let pos = positions(lab);
-    // Pass 1: per tile h_c = Σ_p m_p s_pc (u_pc − w_p) and Σ u · G.
-    let u: &[T] = d;
-    let pass1: Vec<(Vec<f64>, f64)> = pos
-        .par_iter()
-        .map_init(
-            || Scratch::new(c),
-            |sc, &pos| vectorized(Pass1Tile { x, u, g: &g[pos.0 * c..(pos.0 + 1) * c], pos, lab, sc }),
-        )
-        .collect();
-    let hs: Vec<Vec<f64>> = pass1.iter().map(|t| t.0.clone()).collect();
-    let hs = per_image(&pos, &hs, lab.b, c);
-    let ug: f64 = pass1.iter().map(|t| t.1).sum();
-    // k_d / N per image.
-    let k_over_n: Vec<T> = imgs
-        .iter()
-        .enumerate()
-        .flat_map(|(img, ib)| {
-            let h = &hs[img * c..(img + 1) * c];
-            let hg: f64 = if ib.bc_floored { 0.0 } else { h.iter().zip(&ib.g).map(|(h, g)| h * g).sum() };
-            let nn = lab.n[img].max(1) as f64;
-            (0..c)
-                .map(|d| {
-                    let k = if ib.px_floored[d] { 0.0 } else { -h[d] * ib.g[d] / (2.0 * ib.px[d]) + ib.g[d] * hg };
-                    T::from_f64(k / nn)
-                })
-                .collect::<Vec<_>>()
-        })
-        .collect();
-    // Pass 2: z_pc = m_p (u_pc (g_c − r_p) − g_c w_p + k_c / N), then the softmax VJP.
-    tiles_mut(d, lab).into_par_iter().zip(pos.par_iter().enumerate()).for_each_init(
-        || Scratch::new(c),
-        |sc, (mut rows, (t, &pos))| {
-            let (g, kn) = (&g[pos.0 * c..(pos.0 + 1) * c], &k_over_n[pos.0 * c..(pos.0 + 1) * c]);
-            vectorized(Pass2Tile { x, g, kn, rows: &mut rows, pos, t, lab, opts, sc });
-        },
-    );
-    -ug
+    let pending = BdBackward::start(x, d, lab, sums);
+    let ug = pending.ug;
+    pending.finish(d, opts, None);
+    ug
+}
+
+/// A layer's backward between its two passes: what the first pass left for the second.
+pub(crate) struct BdBackward<'a, T> {
+    x: &'a [T],
+    lab: &'a BdLabels,
+    /// `g_c` and `k_c / N` per image and class (B·C).
+    g: Vec<T>,
+    kn: Vec<T>,
+    /// `−Σ d · G_BD` with the layer's incoming `d`.
+    pub ug: f64,
+}
+
+impl<'a, T: Real> BdBackward<'a, T> {
+    /// The first pass over `d`, the gradient of the layer's output, at its input `x` with
+    /// class sums `sums`.
+    pub(crate) fn start(x: &'a [T], d: &[T], lab: &'a BdLabels, sums: &[f64]) -> Self {
+        let c = lab.c;
+        let pos = positions(lab);
+        let g = Self::g_of(sums, lab);
+        let pass1: Vec<(Vec<f64>, f64)> = pos
+            .par_iter()
+            .map_init(
+                || Scratch::new(c),
+                |sc, &pos| {
+                    let g = &g[pos.0 * c..(pos.0 + 1) * c];
+                    vectorized(Pass1Tile { x, u: Rows::Of(d), g, pos, lab, sc })
+                },
+            )
+            .collect();
+        Self::from_pass1(x, lab, sums, g, &pos, &pass1)
+    }
+
+    fn g_of(sums: &[f64], lab: &BdLabels) -> Vec<T> {
+        ImageBd::all(sums, lab).iter().flat_map(|i| i.g.iter().map(|&v| T::from_f64(v))).collect()
+    }
+
+    /// The per-image `k / N` from the first pass's tiles: `h_c = Σ_p m_p s_pc (u_pc − w_p)`
+    /// and `Σ u · G` per tile.
+    fn from_pass1(
+        x: &'a [T],
+        lab: &'a BdLabels,
+        sums: &[f64],
+        g: Vec<T>,
+        pos: &[Pos],
+        pass1: &[(Vec<f64>, f64)],
+    ) -> Self {
+        let c = lab.c;
+        let imgs = ImageBd::all(sums, lab);
+        let hs: Vec<Vec<f64>> = pass1.iter().map(|t| t.0.clone()).collect();
+        let hs = per_image(pos, &hs, lab.b, c);
+        let ug: f64 = pass1.iter().map(|t| t.1).sum();
+        let kn: Vec<T> = imgs
+            .iter()
+            .enumerate()
+            .flat_map(|(img, ib)| {
+                let h = &hs[img * c..(img + 1) * c];
+                let hg: f64 = if ib.bc_floored { 0.0 } else { h.iter().zip(&ib.g).map(|(h, g)| h * g).sum() };
+                let nn = lab.n[img].max(1) as f64;
+                (0..c)
+                    .map(|d| {
+                        let k = if ib.px_floored[d] { 0.0 } else { -h[d] * ib.g[d] / (2.0 * ib.px[d]) + ib.g[d] * hg };
+                        T::from_f64(k / nn)
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        Self { x, lab, g, kn, ug: -ug }
+    }
+
+    /// The second pass: turns `d` in place into the gradient of the layer's input (as
+    /// [`bd_backward`] describes). With `next = Some((x', sums'))`, the input and class sums
+    /// of the layer before, also runs that layer's first pass on each tile just written (one
+    /// pass over `d` instead of two) and returns its [`BdBackward`].
+    pub(crate) fn finish<'b>(
+        self,
+        d: &mut [T],
+        opts: BackwardOpts<'_, T>,
+        next: Option<(&'b [T], &[f64])>,
+    ) -> Option<BdBackward<'b, T>>
+    where
+        'a: 'b,
+    {
+        let (x, lab) = (self.x, self.lab);
+        let c = lab.c;
+        let pos = positions(lab);
+        let next_g = next.map(|(_, sums)| Self::g_of(sums, lab));
+        let pass1: Vec<Option<(Vec<f64>, f64)>> = tiles_mut(d, lab)
+            .into_par_iter()
+            .zip(pos.par_iter().enumerate())
+            .map_init(
+                || Scratch::new(c),
+                |sc, (mut rows, (t, &pos))| {
+                    let at = pos.0 * c..(pos.0 + 1) * c;
+                    let (g, kn) = (&self.g[at.clone()], &self.kn[at.clone()]);
+                    vectorized(Pass2Tile { x, g, kn, rows: &mut rows, pos, t, lab, opts, sc: &mut *sc });
+                    let (xn, gn) = (next?.0, &next_g.as_ref()?[at]);
+                    Some(vectorized(Pass1Tile { x: xn, u: Rows::Given(&rows), g: gn, pos, lab, sc }))
+                },
+            )
+            .collect();
+        let (xn, sums) = next?;
+        let pass1: Vec<(Vec<f64>, f64)> = pass1.into_iter().flatten().collect();
+        Some(BdBackward::from_pass1(xn, lab, sums, next_g?, &pos, &pass1))
+    }
+}
+
+/// The upstream gradient of a first pass: a tile's rows of the whole `d`, or the rows
+/// themselves.
+#[derive(Clone, Copy)]
+enum Rows<'a, 'b, T> {
+    Of(&'a [T]),
+    Given(&'a [&'b mut [T]]),
 }
 
 /// The first pass of [`bd_backward`] over a tile: its part of `h_c` and of `Σ u · G`.
-struct Pass1Tile<'a, T> {
+struct Pass1Tile<'a, 'b, T> {
     x: &'a [T],
-    u: &'a [T],
+    u: Rows<'a, 'b, T>,
     /// `g_c` of the tile's image.
     g: &'a [T],
     pos: Pos,
@@ -720,7 +799,7 @@ struct Pass1Tile<'a, T> {
     sc: &'a mut Scratch<T>,
 }
 
-impl<T: Real> pulp::WithSimd for Pass1Tile<'_, T> {
+impl<T: Real> pulp::WithSimd for Pass1Tile<'_, '_, T> {
     type Output = (Vec<f64>, f64);
 
     #[inline(always)]
@@ -728,7 +807,10 @@ impl<T: Real> pulp::WithSimd for Pass1Tile<'_, T> {
         let Self { x, u, g, pos, lab, sc } = self;
         let (c, p, len) = (lab.c, lab.p, pos.2);
         let mask = mask_of::<T>(lab, pos);
-        let urows = rows_of(u, pos, c, p);
+        let urows: Vec<&[T]> = match u {
+            Rows::Of(u) => rows_of(u, pos, c, p),
+            Rows::Given(rows) => rows.iter().map(|r| &r[..]).collect(),
+        };
         let [mx, z, r, w] = &mut sc.px;
         let s = &mut sc.s[..c * len];
         softmax_tile(&rows_of(x, pos, c, p), s, mx, z);

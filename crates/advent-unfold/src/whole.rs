@@ -17,7 +17,7 @@
 //! at the anchors, with `q = Σ_c dg_c e_c`, `∂e = dg ⊙ (h − e·h) − q h`, `∂h = e ⊙ (dg − q)`,
 //! the attention's own backward for `∂h / τ`, and the softmax's `e ⊙ (∂e − e·∂e)`; then
 //! [`crate::fused`]'s VJP turns `d` in place into the gradient of the layer's input and adds
-//! the anchors' part. The scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
+//! the anchors' part (its second pass on each tile runs together with the next layer's first). The scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
 //!
 //! The op keeps what the backward needs until it is dropped, so the backward can run more than
 //! once: every layer's input `x⁽ᵏ⁾` for k ≥ 1 (`x⁽⁰⁾` is the op's argument), its class sums
@@ -32,7 +32,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
 
 use crate::fused::{
-    bd_backward, bd_forward_into, class_sums, same_dtype, slice, tile_lists, vectorized, BackwardOpts, BdLabels,
+    bd_forward_into, class_sums, same_dtype, slice, tile_lists, vectorized, BackwardOpts, BdBackward, BdLabels,
     ForwardOpts, PixelAdds, Real,
 };
 use crate::nce::{backward_all, forward_all, ImageRuns};
@@ -281,9 +281,20 @@ impl UnfoldOp {
         let mut d: Vec<T> = u.par_iter().copied().collect();
         let mut dsteps = vec![T::zero(); steps.len()];
         let inv_tau = T::from_f64(1.0 / self.tau);
+        let input = |k: usize| -> Result<&[T]> {
+            if k == 0 {
+                Ok(x0)
+            } else {
+                state.inputs[k - 1].as_slice::<T>()
+            }
+        };
+        // Layer k's first pass; its second pass runs together with layer k − 1's first.
+        let mut pending = match self.layers.len() {
+            0 => None,
+            n => Some(BdBackward::start(input(n - 1)?, &d, lab, &state.layers[n - 1].sums)),
+        };
         for (k, layer) in self.layers.iter().enumerate().rev() {
             let kp = &state.layers[k];
-            let prev: &[T] = if k == 0 { x0 } else { state.inputs[k - 1].as_slice::<T>()? };
             // The anchors' part of the input's gradient, from d at the anchors.
             let mut vals = Vec::new();
             if let Some(Layer { a, .. }) = layer {
@@ -330,7 +341,13 @@ impl UnfoldOp {
             let adds = layer.as_ref().map(|l| PixelAdds { by_tile: &l.tiles, values: &vals });
             // The last one (layer 0) also adds `u` itself, the gradient through `x⁽⁰⁾ +`.
             let opts = BackwardOpts { step: Some(steps[2 * k]), adds, plus: (k == 0).then_some(u) };
-            dsteps[2 * k] = T::from_f64(bd_backward(prev, &mut d, lab, &kp.sums, opts));
+            let Some(this) = pending.take() else { bail!("Unfolding op: layer {k}'s backward has no first pass") };
+            dsteps[2 * k] = T::from_f64(this.ug);
+            let before = match k {
+                0 => None,
+                k => Some((input(k - 1)?, &state.layers[k - 1].sums[..])),
+            };
+            pending = this.finish(&mut d, opts, before);
         }
         if self.layers.is_empty() {
             d.par_iter_mut().zip(u).for_each(|(o, &v)| *o += v);
