@@ -815,13 +815,16 @@ impl<T: Real> pulp::WithSimd for Pass1Tile<'_, '_, T> {
         let s = &mut sc.s[..c * len];
         softmax_tile(&rows_of(x, pos, c, p), s, mx, z);
         let (r, w, q) = (&mut r[..len], &mut w[..len], &mut mx[..len]);
-        weighted_channels(s, g, r);
+        // r_p = Σ_c s_pc g_c, w_p = Σ_c s_pc u_pc and q_p = Σ_c s_pc u_pc g_c in one sweep.
+        r.fill(T::zero());
         w.fill(T::zero());
         q.fill(T::zero());
         for ((srow, ur), &gc) in s.chunks_exact(len).zip(&urows).zip(g) {
-            for (((w, q), &s), &uu) in w.iter_mut().zip(q.iter_mut()).zip(srow).zip(ur.iter()) {
-                *w += s * uu;
-                *q += s * uu * gc;
+            for ((((r, w), q), &s), &uu) in r.iter_mut().zip(w.iter_mut()).zip(q.iter_mut()).zip(srow).zip(ur.iter()) {
+                let su = s * uu;
+                *r += s * gc;
+                *w += su;
+                *q += su * gc;
             }
         }
         // h_c = Σ_p m_p s_pc (u_pc − w_p), the products into z first.
@@ -868,10 +871,12 @@ impl<T: Real> pulp::WithSimd for Pass2Tile<'_, '_, T> {
         let s = &mut sc.s[..c * len];
         softmax_tile(&rows_of(x, pos, c, p), s, mx, z);
         let (r, w, sz) = (&mut r[..len], &mut w[..len], &mut mx[..len]);
-        weighted_channels(s, g, r);
+        // r_p = Σ_c s_pc g_c and w_p = Σ_c s_pc u_pc in one sweep.
+        r.fill(T::zero());
         w.fill(T::zero());
-        for (srow, ur) in s.chunks_exact(len).zip(rows.iter()) {
-            for ((w, &s), &uu) in w.iter_mut().zip(srow).zip(ur.iter()) {
+        for ((srow, ur), &gc) in s.chunks_exact(len).zip(rows.iter()).zip(g) {
+            for (((r, w), &s), &uu) in r.iter_mut().zip(w.iter_mut()).zip(srow).zip(ur.iter()) {
+                *r += s * gc;
                 *w += s * uu;
             }
         }
