@@ -370,6 +370,22 @@ impl<T: Real> Scratch<T> {
 /// channel-major), max subtracted; `mx` and `z` (≥ len) are scratch.
 #[inline(always)]
 fn softmax_tile<T: Real>(x: &[&[T]], s: &mut [T], mx: &mut [T], z: &mut [T]) {
+    let len = exp_tile(x, s, mx, z);
+    let z = &mut z[..len];
+    for z in z.iter_mut() {
+        *z = T::one() / *z;
+    }
+    for srow in s.chunks_exact_mut(len).take(x.len()) {
+        for (o, &iz) in srow.iter_mut().zip(z.iter()) {
+            *o *= iz;
+        }
+    }
+}
+
+/// The unnormalised softmax of a tile's rows: `exp(x − max)` into `s` (C·len) and the
+/// per-pixel sums `Σ_c` into `z[..len]`; `mx` is scratch. Returns `len`.
+#[inline(always)]
+fn exp_tile<T: Real>(x: &[&[T]], s: &mut [T], mx: &mut [T], z: &mut [T]) -> usize {
     let len = x.first().map_or(0, |r| r.len());
     let (mx, z) = (&mut mx[..len], &mut z[..len]);
     mx.fill(T::NEG_INFINITY);
@@ -387,14 +403,27 @@ fn softmax_tile<T: Real>(x: &[&[T]], s: &mut [T], mx: &mut [T], z: &mut [T]) {
             *z += *o;
         }
     }
-    for z in z.iter_mut() {
-        *z = T::one() / *z;
+    len
+}
+
+/// The masked class sums `Σ_p m_p s_pc` of the softmax of a tile's rows `x`, without
+/// normalising the softmax itself: `Σ_p (m_p / z_p) exp(x_pc − max_p)`. `s`, `mx`, `z` are
+/// scratch.
+#[inline(always)]
+fn softmax_sums<T: Real, S: pulp::Simd>(
+    simd: S,
+    x: &[&[T]],
+    mask: &[T],
+    s: &mut [T],
+    mx: &mut [T],
+    z: &mut [T],
+) -> Vec<f64> {
+    let len = exp_tile(x, s, mx, z);
+    let wt = &mut mx[..len];
+    for ((w, &z), &m) in wt.iter_mut().zip(z.iter()).zip(mask) {
+        *w = m / z;
     }
-    for srow in s.chunks_exact_mut(len).take(x.len()) {
-        for (o, &iz) in srow.iter_mut().zip(z.iter()) {
-            *o *= iz;
-        }
-    }
+    masked_row_sums(simd, &s[..x.len() * len], wt)
 }
 
 /// `out_p = Σ_c s_pc v_c` over a tile's softmax `s` (C·len, channel-major), `v` per channel.
@@ -477,8 +506,7 @@ impl<T: Real> pulp::WithSimd for SumsTile<'_, T> {
         let (c, len) = (lab.c, pos.2);
         let [mx, z, ..] = &mut sc.px;
         let s = &mut sc.s[..c * len];
-        softmax_tile(&rows_of(x, pos, c, lab.p), s, mx, z);
-        masked_row_sums(simd, s, mask_of(lab, pos))
+        softmax_sums(simd, &rows_of(x, pos, c, lab.p), mask_of(lab, pos), s, mx, z)
     }
 }
 
@@ -631,8 +659,7 @@ impl<T: Real> pulp::WithSimd for ForwardTile<'_, '_, T> {
         let mut sums = Vec::new();
         if opts.next_sums {
             let orows: Vec<&[T]> = rows.iter().map(|r| &r[..]).collect();
-            softmax_tile(&orows, s, mx, z);
-            sums = masked_row_sums(simd, s, mask);
+            sums = softmax_sums(simd, &orows, mask, s, mx, z);
         }
         add_rows(rows, opts.plus, pos, lab);
         sums
