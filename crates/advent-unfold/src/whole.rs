@@ -17,12 +17,14 @@
 //! at the anchors, with `q = Σ_c dg_c e_c`, `∂e = dg ⊙ (h − e·h) − q h`, `∂h = e ⊙ (dg − q)`,
 //! the attention's own backward for `∂h / τ`, and the softmax's `e ⊙ (∂e − e·∂e)`; then
 //! [`crate::fused`]'s VJP turns `d` in place into the gradient of the layer's input and adds
-//! the anchors' part (its second pass on each tile runs together with the next layer's first). The scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
+//! the anchors' part (its second pass on each tile runs together with the next layer's
+//! first). The scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
 //!
 //! The op keeps what the backward needs until it is dropped, so the backward can run more than
-//! once: every layer's input `x⁽ᵏ⁾` for k ≥ 1 (`x⁽⁰⁾` is the op's argument), its class sums
-//! and its anchors' `e` and `h`. The softmax is recomputed wherever it is needed, which costs
-//! less than writing and reading it back. CPU tensors in f32 or f64 only;
+//! once: every layer's input `x⁽ᵏ⁾` for k ≥ 1 (`x⁽⁰⁾` is the op's argument), its class sums and
+//! its anchors' `e` and `h`. When it is dropped, the kept inputs go back to the module's
+//! [`Buffers`] for the next op's layer outputs. The softmax is recomputed wherever it is
+//! needed, which costs less than writing and reading it back. CPU tensors in f32 or f64 only;
 //! [`crate::Unfolding::forward_portable`] is the same computation in candle ops, and the tests
 //! hold the two together and both to finite differences.
 
