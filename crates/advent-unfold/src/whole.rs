@@ -201,6 +201,12 @@ fn softmax_rows<T: Real>(z: &[T], c: usize) -> Vec<T> {
     vectorized(Rows(z, c))
 }
 
+/// `src` at the flat indices `idx`, in parallel: the anchors' values, C rows a pixel apart,
+/// scattered reads over the logits.
+fn gather<T: Real>(src: &[T], idx: &[u32]) -> Vec<T> {
+    idx.par_iter().map(|&i| src[i as usize]).collect()
+}
+
 fn dot<T: Real>(a: &[T], b: &[T]) -> T {
     a.iter().zip(b).fold(T::zero(), |s, (&x, &y)| s + x * y)
 }
@@ -239,8 +245,7 @@ impl UnfoldOp {
             let (e, h, corr) = match layer {
                 None => (Vec::new(), Vec::new(), Vec::new()),
                 Some(Layer { a, .. }) => {
-                    // Scattered reads (C rows a pixel apart), in parallel.
-                    let z: Vec<T> = a.idx.par_iter().map(|&i| prev[i as usize]).collect();
+                    let z = gather(prev, &a.idx);
                     let e = softmax_rows(&z, c);
                     let h: Vec<T> = forward_all(&e, c, &a.runs, self.tau).into_iter().map(|v| v * inv_tau).collect();
                     let step = steps[2 * k + 1];
@@ -305,9 +310,7 @@ impl UnfoldOp {
                 let mut dstep = T::zero();
                 let mut de = vec![T::zero(); a.n * c];
                 let mut dh = vec![T::zero(); a.n * c];
-                let mut dg = vec![T::zero(); c];
-                // d at the anchors: scattered reads (C rows a pixel apart), in parallel.
-                let d_at: Vec<T> = a.idx.par_iter().map(|&i| d[i as usize]).collect();
+                let mut d_at = gather(&d, &a.idx);
                 for j in 0..a.n {
                     if !a.valid[j] {
                         continue;
@@ -316,10 +319,10 @@ impl UnfoldOp {
                     let m = dot(er, hr);
                     // With d the gradient at the anchor: the step's own gradient is −Σ d ⊙ g,
                     // and dg = −step · d.
-                    dg.copy_from_slice(&d_at[j * c..(j + 1) * c]);
+                    let dg = &mut d_at[j * c..(j + 1) * c];
                     dstep -= (0..c).fold(T::zero(), |s, ch| s + dg[ch] * er[ch] * (hr[ch] - m));
                     dg.iter_mut().for_each(|v| *v = T::zero() - step * *v);
-                    let q = dot(&dg, er);
+                    let q = dot(dg, er);
                     for ch in 0..c {
                         de[j * c + ch] = dg[ch] * (hr[ch] - m) - q * hr[ch];
                         dh[j * c + ch] = er[ch] * (dg[ch] - q);
