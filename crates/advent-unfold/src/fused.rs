@@ -719,7 +719,8 @@ impl<'a, T: Real> BdBackward<'a, T> {
     pub(crate) fn start(x: &'a [T], d: &[T], lab: &'a BdLabels, sums: &[f64]) -> Self {
         let c = lab.c;
         let pos = positions(lab);
-        let g = Self::g_of(sums, lab);
+        let imgs = ImageBd::all(sums, lab);
+        let g = Self::g_of(&imgs);
         let pass1: Vec<(Vec<f64>, f64)> = pos
             .par_iter()
             .map_init(
@@ -730,11 +731,12 @@ impl<'a, T: Real> BdBackward<'a, T> {
                 },
             )
             .collect();
-        Self::from_pass1(x, lab, sums, g, &pos, &pass1)
+        Self::from_pass1(x, lab, &imgs, g, &pos, &pass1)
     }
 
-    fn g_of(sums: &[f64], lab: &BdLabels) -> Vec<T> {
-        ImageBd::all(sums, lab).iter().flat_map(|i| i.g.iter().map(|&v| T::from_f64(v))).collect()
+    /// `g_c` of every image (B·C) in the data's dtype.
+    fn g_of(imgs: &[ImageBd]) -> Vec<T> {
+        imgs.iter().flat_map(|i| i.g.iter().map(|&v| T::from_f64(v))).collect()
     }
 
     /// The per-image `k / N` from the first pass's tiles: `h_c = Σ_p m_p s_pc (u_pc − w_p)`
@@ -742,13 +744,12 @@ impl<'a, T: Real> BdBackward<'a, T> {
     fn from_pass1(
         x: &'a [T],
         lab: &'a BdLabels,
-        sums: &[f64],
+        imgs: &[ImageBd],
         g: Vec<T>,
         pos: &[Pos],
         pass1: &[(Vec<f64>, f64)],
     ) -> Self {
         let c = lab.c;
-        let imgs = ImageBd::all(sums, lab);
         let hs: Vec<Vec<f64>> = pass1.iter().map(|t| t.0.clone()).collect();
         let hs = per_image(pos, &hs, lab.b, c);
         let ug: f64 = pass1.iter().map(|t| t.1).sum();
@@ -786,7 +787,8 @@ impl<'a, T: Real> BdBackward<'a, T> {
         let (x, lab) = (self.x, self.lab);
         let c = lab.c;
         let pos = positions(lab);
-        let next_g = next.map(|(_, sums)| Self::g_of(sums, lab));
+        let next_imgs = next.map(|(_, sums)| ImageBd::all(sums, lab));
+        let next_g = next_imgs.as_deref().map(Self::g_of);
         let pass1: Vec<Option<(Vec<f64>, f64)>> = tiles_mut(d, lab)
             .into_par_iter()
             .zip(pos.par_iter().enumerate())
@@ -801,9 +803,9 @@ impl<'a, T: Real> BdBackward<'a, T> {
                 },
             )
             .collect();
-        let (xn, sums) = next?;
+        let (xn, _) = next?;
         let pass1: Vec<(Vec<f64>, f64)> = pass1.into_iter().flatten().collect();
-        Some(BdBackward::from_pass1(xn, lab, sums, next_g?, &pos, &pass1))
+        Some(BdBackward::from_pass1(xn, lab, &next_imgs?, next_g?, &pos, &pass1))
     }
 }
 
