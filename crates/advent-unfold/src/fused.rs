@@ -69,7 +69,11 @@ pub(crate) fn fast(t: &Tensor) -> bool {
 pub(crate) trait Real: WithDType {
     const NEG_INFINITY: Self;
     /// `exp`: [`exp_f32`] in f32, to be called from a [`vectorized`] kernel only.
+    /// (Arguments up to 88: the softmaxes' `x − max`.)
     fn exp_(self) -> Self;
+    /// `exp` of an argument known to lie in [−87.33, 88] (not NaN): [`exp_f32_in_range`] in f32,
+    /// under the same rule.
+    fn exp_in_range(self) -> Self;
     /// The valid-pixel mask of `lab` as 1 or 0 in this type, (B·P).
     fn mask(lab: &BdLabels) -> &[Self];
     /// `Σ a_i b_i`, `Σ a_i` and `max a_i` (−∞ when empty) with the vector registers of `simd`.
@@ -93,6 +97,10 @@ impl Real for f32 {
     #[inline(always)]
     fn exp_(self) -> Self {
         exp_f32(self)
+    }
+    #[inline(always)]
+    fn exp_in_range(self) -> Self {
+        exp_f32_in_range(self)
     }
     fn mask(lab: &BdLabels) -> &[Self] {
         &lab.mask32
@@ -126,38 +134,17 @@ impl Real for f32 {
 /// `exp` in f32 without a libm call, so that loops over it vectorise: `2^n · p(r)` with
 /// `n = round(x · log2 e)`, `r = x − n ln 2` in two parts (Cody–Waite) and a degree-7
 /// polynomial `p` (the Cephes `expf` coefficients, the last rounded to f32's 0.5; within
-/// about 1 ulp of `f32::exp` over the normal range). Arguments below −87.33 give about
-/// 1.2e-38 instead of a subnormal or 0 (the softmax terms it feeds are then negligible
-/// against the max term, which is 1), arguments above 88.72 give `+∞`; NaN stays NaN. The
+/// about 1 ulp of `f32::exp` over the normal range). For the softmaxes' `x − max`: arguments
+/// up to 88 (above that the result is meaningless: no caller passes a positive one);
+/// arguments below −87.33 give about 1.2e-38 instead of a subnormal or 0 (the softmax terms
+/// it feeds are then negligible against the max term, which is 1); NaN stays NaN. The
 /// steps are fused multiply-adds (`mul_add`): one instruction each inside the kernels, which
 /// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
 /// call it from a [`vectorized`] kernel only. (Written as separate multiplies and adds, which
 /// Rust does not fuse, the unfolding's forward and backward took about 10% longer.)
 #[inline(always)]
 pub(crate) fn exp_f32(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    // 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
-    const MAGIC: f32 = 12_582_912.0;
-    if x > 88.72 {
-        return f32::INFINITY;
-    }
-    let xc = x.max(-87.33);
-    // n ≤ 127 keeps 2^n finite; for x ∈ (88.37, 88.72] r then reaches ln 2 (still accurate).
-    let n = (xc.mul_add(LOG2E, MAGIC) - MAGIC).min(127.0);
-    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, xc));
-    let p = 1.987_569_1e-4_f32;
-    let p = p.mul_add(r, 1.398_199_9e-3);
-    let p = p.mul_add(r, 8.333_452e-3);
-    let p = p.mul_add(r, 4.166_579_6e-2);
-    let p = p.mul_add(r, 1.666_666_5e-1);
-    let p = p.mul_add(r, 5e-1);
-    let y = p.mul_add(r * r, r) + 1.0;
-    // 2^n as a float's exponent bits, n ∈ [−126, 127] after the clamps, read from the low
-    // mantissa bits of n + MAGIC (no float-to-int conversion, which would not vectorise).
-    let bits = (((n + MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
-    let y = y * f32::from_bits(bits as u32);
+    let y = exp_f32_in_range(x.max(-87.33));
     if x.is_nan() {
         x
     } else {
@@ -165,10 +152,50 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     }
 }
 
+/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp, no check.
+/// Outside that range the result is meaningless. The same vectorisation rule applies.
+#[inline(always)]
+pub(crate) fn exp_f32_in_range(x: f32) -> f32 {
+    exp_reduced(x, exp_exponent(x))
+}
+
+/// 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
+const EXP_MAGIC: f32 = 12_582_912.0;
+
+/// `round(x / ln 2)`, as a float.
+#[inline(always)]
+fn exp_exponent(x: f32) -> f32 {
+    x.mul_add(std::f32::consts::LOG2_E, EXP_MAGIC) - EXP_MAGIC
+}
+
+/// `2^n · exp(x − n ln 2)` for an integer `n ∈ [−126, 127]` near `x / ln 2`: the two-part
+/// reduction, the polynomial and the exponent bits of [`exp_f32`].
+#[inline(always)]
+fn exp_reduced(x: f32, n: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
+    let p = 1.987_569_1e-4_f32;
+    let p = p.mul_add(r, 1.398_199_9e-3);
+    let p = p.mul_add(r, 8.333_452e-3);
+    let p = p.mul_add(r, 4.166_579_6e-2);
+    let p = p.mul_add(r, 1.666_666_5e-1);
+    let p = p.mul_add(r, 5e-1);
+    let y = p.mul_add(r * r, r) + 1.0;
+    // 2^n as a float's exponent bits, read from the low mantissa bits of n + MAGIC (no
+    // float-to-int conversion, which would not vectorise).
+    let bits = (((n + EXP_MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
+    y * f32::from_bits(bits as u32)
+}
+
 impl Real for f64 {
     const NEG_INFINITY: Self = f64::NEG_INFINITY;
     #[inline(always)]
     fn exp_(self) -> Self {
+        self.exp()
+    }
+    #[inline(always)]
+    fn exp_in_range(self) -> Self {
         self.exp()
     }
     fn mask(lab: &BdLabels) -> &[Self] {
@@ -221,26 +248,27 @@ impl BdLabels {
         if labels.len() != b * p {
             bail!("bd_grad_fused: {} labels for {b} images of {p} pixels", labels.len());
         }
-        let valid: Vec<bool> = labels.iter().map(|&y| Some(y) != ignore).collect();
-        let mut n = vec![0usize; b];
-        let mut sqrt_q = vec![0f64; b * c];
-        for img in 0..b {
-            let mut counts = vec![0usize; c];
-            for (&y, &ok) in labels[img * p..(img + 1) * p].iter().zip(&valid[img * p..(img + 1) * p]) {
-                if ok {
-                    n[img] += 1;
+        // Per image in parallel: its valid pixels' count N and `√(k_c / N)` per class.
+        let per_image: Vec<(usize, Vec<f64>)> = (0..b)
+            .into_par_iter()
+            .map(|i| {
+                let img = &labels[i * p..(i + 1) * p];
+                let mut counts = vec![0usize; c];
+                let mut n = 0;
+                for &y in img.iter().filter(|&&y| Some(y) != ignore) {
+                    n += 1;
                     if (y as usize) < c {
                         counts[y as usize] += 1;
                     }
                 }
-            }
-            let nn = n[img].max(1) as f64;
-            for (q, k) in sqrt_q[img * c..(img + 1) * c].iter_mut().zip(counts) {
-                *q = (k as f64 / nn).sqrt();
-            }
-        }
-        let mask32 = valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
-        let mask64 = valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+                let nn = n.max(1) as f64;
+                (n, counts.into_iter().map(|k| (k as f64 / nn).sqrt()).collect())
+            })
+            .collect();
+        let (n, sqrt_q): (Vec<usize>, Vec<Vec<f64>>) = per_image.into_iter().unzip();
+        let sqrt_q = sqrt_q.concat();
+        let mask32 = labels.par_iter().map(|&y| if Some(y) != ignore { 1.0 } else { 0.0 }).collect();
+        let mask64 = labels.par_iter().map(|&y| if Some(y) != ignore { 1.0 } else { 0.0 }).collect();
         Ok(Self { b, c, p, mask32, mask64, n, sqrt_q })
     }
 
@@ -1047,21 +1075,21 @@ pub fn bd_grad_fused(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Res
 
 #[cfg(test)]
 mod tests {
-    use super::exp_f32;
+    use super::{exp_f32, exp_f32_in_range};
 
     /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
     #[test]
     fn exp_f32_accuracy() {
-        let mut worst = 0f64;
+        let mut worst = [0f64; 2];
         for i in 0..=200_000 {
-            let x = -87.0 + 175.7 * i as f64 / 200_000.0;
-            let got = exp_f32(x as f32) as f64;
+            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
             let want = (x as f32 as f64).exp();
-            worst = worst.max((got - want).abs() / want);
+            for (w, got) in worst.iter_mut().zip([exp_f32(x as f32), exp_f32_in_range(x as f32)]) {
+                *w = w.max((got as f64 - want).abs() / want);
+            }
         }
-        assert!(worst < 3e-7, "relative error {worst:e}");
+        assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "relative errors {worst:?}");
         assert_eq!(exp_f32(0.0), 1.0);
-        assert_eq!(exp_f32(100.0), f32::INFINITY);
         assert!(exp_f32(-1000.0) < 2e-38 && exp_f32(-1000.0) >= 0.0);
         assert!(exp_f32(f32::NAN).is_nan());
         assert_eq!(exp_f32(f32::NEG_INFINITY), exp_f32(-87.33));

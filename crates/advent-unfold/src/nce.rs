@@ -70,6 +70,50 @@ fn softmax_skip<T: Real, S: pulp::Simd>(simd: S, row: &[T], lo: usize, hi: usize
     }
 }
 
+/// The largest spread `2 |e_a| max_k |e_k| / τ` of an anchor's similarities for which its
+/// softmaxes subtract the bound `|e_a| max_k |e_k| / τ` instead of the row's max. By
+/// Cauchy–Schwarz every similarity `e_a·e_k / τ` then lies within the spread below the
+/// shift, so each `exp` argument is in [−60, 0] (up to rounding): a normal float with full
+/// relative precision, no overflow, and no pass for the max. Softmax embeddings have
+/// `|e| ≤ 1`, so τ ≥ 1/30 always qualifies (the default τ = 0.1 gives at most 20).
+const MAX_SPREAD: f64 = 60.0;
+
+/// Per anchor of an image's embeddings `e` (n, C), its bounded shift `|e_a| max_k |e_k| / τ`
+/// where the spread allows ([`MAX_SPREAD`]), else `None` (also for every anchor when an
+/// embedding is not finite).
+fn bounded_shifts<T: Real>(e: &[T], c: usize, tau: f64) -> Vec<Option<T>> {
+    let norms: Vec<f64> =
+        e.chunks_exact(c).map(|r| r.iter().map(|v| v.to_f64() * v.to_f64()).sum::<f64>().sqrt()).collect();
+    let max = norms.iter().fold(0f64, |m, &v| if v > m { v } else { m });
+    let finite = norms.iter().all(|v| v.is_finite());
+    norms
+        .iter()
+        .map(|&na| {
+            let shift = na * max / tau;
+            (finite && 2.0 * shift <= MAX_SPREAD).then(|| T::from_f64(shift))
+        })
+        .collect()
+}
+
+/// `exp(s_k − shift)` for a similarity row `s` with a bounded shift, 0 at `a`, into `x`;
+/// returns `(Z_V, Z_A)`, the sums outside and inside the group `(g0, len)`.
+#[inline(always)]
+fn shifted_exp<T: Real, S: pulp::Simd>(
+    simd: S,
+    s: &[T],
+    shift: T,
+    a: usize,
+    (g0, len): (usize, usize),
+    x: &mut [T],
+) -> (T, T) {
+    for (o, &v) in x.iter_mut().zip(s) {
+        *o = (v - shift).exp_in_range();
+    }
+    x[a] = T::zero();
+    let zv = T::vsum(simd, &x[..g0]) + T::vsum(simd, &x[g0 + len..]);
+    (zv, T::vsum(simd, &x[g0..g0 + len]))
+}
+
 /// Anchor rows per block of the kernels. A block's similarities and weights are (2·ROWS, n)
 /// matrices, 1.5 MB in f32 for the n ≈ 1500 anchors of a training image (23 classes × 64),
 /// which mostly stay in L2 between the products and the host passes; no (n, n) matrix is
@@ -102,49 +146,73 @@ struct Image<'a, T> {
     /// The image's embeddings (n, C), and the same transposed, (C, n).
     e: &'a [T],
     et: Vec<T>,
+    /// Per anchor, the bounded shift of its softmaxes ([`bounded_shifts`]), or `None` where
+    /// they subtract the row's max.
+    shift: Vec<Option<T>>,
 }
 
 impl<T: Real> Image<'_, T> {
+    /// The class group `(first anchor, length)` of local anchor `a`.
+    #[inline(always)]
+    fn group(&self, a: usize) -> (usize, usize) {
+        self.runs.groups[self.group_of[a]]
+    }
+
     /// The two softmaxes of anchor `a`'s similarity row `s` (n): `w^B` over the other anchors
     /// of the image into `pb` (n, 0 at `a`), `w^A` over the other anchors of its class into
     /// `pa` (the group's length, 0 at `a`); returns the group `(first anchor, length)`.
     #[inline(always)]
     fn weights<S: pulp::Simd>(&self, simd: S, s: &[T], a: usize, pb: &mut [T], pa: &mut [T]) -> (usize, usize) {
         softmax_skip(simd, s, 0, s.len(), a, pb);
-        let (g0, len) = self.runs.groups[self.group_of[a]];
+        let (g0, len) = self.group(a);
         softmax_skip(simd, s, g0, g0 + len, a, &mut pa[..len]);
         (g0, len)
     }
 }
 
 /// The host pass of [`ForwardBlock`]: `w^B − w^A` per row of similarities `s` (rows, n) into
-/// `p` (every row written; 0 for anchors without a loss), for the anchors from local row `lo`.
+/// `p` (every row written; 0 for anchors without a loss), for the anchors from local row `lo`,
+/// up to the factor per row left in `scale` (rows), which the caller applies to the row's
+/// output. With a bounded shift that is `x / Z_B` outside the group and
+/// `−x Z_V / (Z_A Z_B)` inside (no cancellation), `x` the shifted exps, with the
+/// `1 / Z_B` left in `scale`; otherwise both softmaxes with their own max, and 1.
 #[inline(always)]
-fn forward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, s: &[T], p: &mut [T], lo: usize) {
+fn forward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, s: &[T], p: &mut [T], scale: &mut [T], lo: usize) {
     let n = im.runs.n;
-    let mut pa = vec![T::zero(); n];
-    for (i, row) in p.chunks_mut(n).enumerate() {
+    let mut pa = Vec::new();
+    for (i, (row, sc)) in p.chunks_mut(n).zip(scale.iter_mut()).enumerate() {
         let a = lo + i;
+        let s = &s[i * n..(i + 1) * n];
         if !im.runs.valid[a] {
             row.fill(T::zero());
-            continue;
-        }
-        let (g0, len) = im.weights(simd, &s[i * n..(i + 1) * n], a, row, &mut pa);
-        for (o, &w) in row[g0..].iter_mut().zip(&pa[..len]) {
-            *o -= w;
+            *sc = T::zero();
+        } else if let Some(shift) = im.shift[a] {
+            let (g0, len) = im.group(a);
+            let (zv, za) = shifted_exp(simd, s, shift, a, (g0, len), row);
+            let f = T::zero() - zv / za;
+            row[g0..g0 + len].iter_mut().for_each(|o| *o *= f);
+            *sc = T::one() / (zv + za);
+        } else {
+            pa.resize(n, T::zero());
+            let (g0, len) = im.weights(simd, s, a, row, &mut pa);
+            for (o, &w) in row[g0..].iter_mut().zip(&pa[..len]) {
+                *o -= w;
+            }
+            *sc = T::one();
         }
     }
 }
 
 /// The host pass of [`BackwardBlock`]: from `sm` (2·rows, n), the similarities `S` then
 /// `M = Ȳ Eᵀ`, writes `w^B − w^A` into rows `0..rows` of `ps` and `S̄` into rows
-/// `rows..2·rows` (every row; 0 for anchors without a loss).
+/// `rows..2·rows` (every row; 0 for anchors without a loss). With a bounded shift the exps
+/// are taken once for both softmaxes, as in [`forward_rows`].
 #[inline(always)]
 fn backward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, sm: &[T], ps: &mut [T], lo: usize) {
     let n = im.runs.n;
     let r = sm.len() / (2 * n);
     let (pw, sbar) = ps.split_at_mut(r * n);
-    let mut pa = vec![T::zero(); n];
+    let mut pa = Vec::new();
     for (i, (prow, srow)) in pw.chunks_mut(n).zip(sbar.chunks_mut(n)).enumerate() {
         let a = lo + i;
         if !im.runs.valid[a] {
@@ -153,15 +221,38 @@ fn backward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, sm: &[T], p
             continue;
         }
         let (s, m) = (&sm[i * n..(i + 1) * n], &sm[(r + i) * n..(r + i + 1) * n]);
-        let (g0, len) = im.weights(simd, s, a, prow, &mut pa);
-        let pa = &pa[..len];
-        let (rho_b, rho_a) = (T::vdot(simd, prow, m), T::vdot(simd, pa, &m[g0..g0 + pa.len()]));
-        for ((o, &w), &m) in srow.iter_mut().zip(prow.iter()).zip(m) {
-            *o = w * (m - rho_b);
-        }
-        for (((o, p), &w), &m) in srow[g0..].iter_mut().zip(prow[g0..].iter_mut()).zip(pa).zip(&m[g0..]) {
-            *o -= w * (m - rho_a);
-            *p -= w;
+        if let Some(shift) = im.shift[a] {
+            let (g0, len) = im.group(a);
+            let (zv, za) = shifted_exp(simd, s, shift, a, (g0, len), prow);
+            let grp = g0..g0 + len;
+            let dot_a = T::vdot(simd, &prow[grp.clone()], &m[grp.clone()]);
+            let (izb, iza) = (T::one() / (zv + za), T::one() / za);
+            let (rho_b, rho_a) = (T::vdot(simd, prow, m) * izb, dot_a * iza);
+            // Outside the group only w^B: w = x / Z_B, S̄ = w (M − ρ^B).
+            for span in [0..g0, g0 + len..n] {
+                for ((p, o), &mk) in prow[span.clone()].iter_mut().zip(&mut srow[span.clone()]).zip(&m[span]) {
+                    *p *= izb;
+                    *o = *p * (mk - rho_b);
+                }
+            }
+            let f = T::zero() - zv * izb * iza;
+            for ((p, o), &mk) in prow[grp.clone()].iter_mut().zip(&mut srow[grp.clone()]).zip(&m[grp]) {
+                let (wb, wa) = (*p * izb, *p * iza);
+                *o = wb * (mk - rho_b) - wa * (mk - rho_a);
+                *p *= f;
+            }
+        } else {
+            pa.resize(n, T::zero());
+            let (g0, len) = im.weights(simd, s, a, prow, &mut pa);
+            let pa = &pa[..len];
+            let (rho_b, rho_a) = (T::vdot(simd, prow, m), T::vdot(simd, pa, &m[g0..g0 + pa.len()]));
+            for ((o, &w), &m) in srow.iter_mut().zip(prow.iter()).zip(m) {
+                *o = w * (m - rho_b);
+            }
+            for (((o, p), &w), &m) in srow[g0..].iter_mut().zip(prow[g0..].iter_mut()).zip(pa).zip(&m[g0..]) {
+                *o -= w * (m - rho_a);
+                *p -= w;
+            }
         }
     }
 }
@@ -211,9 +302,13 @@ impl<T: Real> pulp::WithSimd for ForwardBlock<'_, T> {
         let (e, inv_tau) = (im.e, T::from_f64(1.0 / tau));
         let (s, p) = sc.get(r * n);
         T::lin_comb(simd, (r, c, n), Strided::rows(&e[lo * c..], c), &im.et, s, inv_tau, false);
-        forward_rows(simd, im, s, p, lo);
+        let mut scale = vec![T::zero(); r];
+        forward_rows(simd, im, s, p, &mut scale, lo);
         let mut y = vec![T::zero(); r * c];
         T::lin_comb(simd, (r, n, c), Strided::rows(p, n), e, &mut y, T::one(), false);
+        for (row, &f) in y.chunks_exact_mut(c).zip(&scale) {
+            row.iter_mut().for_each(|v| *v *= f);
+        }
         y
     }
 }
@@ -258,11 +353,11 @@ impl<T: Real> pulp::WithSimd for BackwardBlock<'_, T> {
     }
 }
 
-/// Every image's anchors of `e` (N·C, anchor-major), ready for the block kernels; images
-/// without anchors are left out.
-fn images_of<'a, T: Real>(e: &'a [T], c: usize, images: &'a [ImageRuns]) -> Vec<Image<'a, T>> {
+/// Every image's anchors of `e` (N·C, anchor-major), ready for the block kernels, images in
+/// parallel; images without anchors are left out.
+fn images_of<'a, T: Real>(e: &'a [T], c: usize, images: &'a [ImageRuns], tau: f64) -> Vec<Image<'a, T>> {
     images
-        .iter()
+        .par_iter()
         .filter(|r| r.n > 0)
         .map(|runs| {
             let e = &e[runs.start * c..(runs.start + runs.n) * c];
@@ -272,7 +367,7 @@ fn images_of<'a, T: Real>(e: &'a [T], c: usize, images: &'a [ImageRuns]) -> Vec<
                     et[ch * runs.n + k] = v;
                 }
             }
-            Image { runs, group_of: runs.group_of(), e, et }
+            Image { runs, group_of: runs.group_of(), e, et, shift: bounded_shifts(e, c, tau) }
         })
         .collect()
 }
@@ -280,7 +375,7 @@ fn images_of<'a, T: Real>(e: &'a [T], c: usize, images: &'a [ImageRuns]) -> Vec<
 /// The forward over all images, `e` (N·C, anchor-major, C classes): `Y` (N·C), blocks in
 /// parallel; rows outside every image are 0.
 pub(crate) fn forward_all<T: Real>(e: &[T], c: usize, images: &[ImageRuns], tau: f64) -> Vec<T> {
-    let ims = images_of(e, c, images);
+    let ims = images_of(e, c, images, tau);
     let blks = blocks_of(&ims);
     let ys: Vec<Vec<T>> = blks
         .par_iter()
@@ -298,7 +393,7 @@ pub(crate) fn forward_all<T: Real>(e: &[T], c: usize, images: &[ImageRuns], tau:
 /// parallel, their contributions added in a fixed order (so the result does not depend on the
 /// thread count).
 pub(crate) fn backward_all<T: Real>(e: &[T], grad: &[T], c: usize, images: &[ImageRuns], tau: f64) -> Vec<T> {
-    let ims = images_of(e, c, images);
+    let ims = images_of(e, c, images, tau);
     let blks = blocks_of(&ims);
     let parts: Vec<(Vec<T>, Vec<T>)> = blks
         .par_iter()
@@ -343,7 +438,7 @@ pub(crate) fn backward_all<T: Real>(e: &[T], grad: &[T], c: usize, images: &[Ima
 mod tests {
     use std::sync::{Arc, Mutex};
 
-    use super::{backward_all, forward_all, ImageRuns};
+    use super::{backward_all, bounded_shifts, forward_all, ImageRuns};
     use crate::fused::Real;
     use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, WithDType};
     /// The kernels as one differentiable op, for the tests: hands the precomputed forward
@@ -463,6 +558,42 @@ mod tests {
         out
     }
 
+    /// Embeddings whose softmaxes take both paths: every third row of [`embeddings`] times
+    /// 3, so at τ = 0.1 those rows' spread exceeds [`super::MAX_SPREAD`] (their softmaxes
+    /// subtract the row max) and the others' does not (bounded shift); checked here.
+    fn mixed(seed: u64) -> Result<Tensor> {
+        let f: Vec<f64> = (0..N).map(|k| if k % 3 == 0 { 3.0 } else { 1.0 }).collect();
+        let e = embeddings(seed)?.broadcast_mul(&Tensor::from_vec(f, (N, 1), &Device::Cpu)?)?;
+        let shifts = bounded_shifts(&to_vec(&e)?, 4, 0.1);
+        let bounded = shifts.iter().filter(|s| s.is_some()).count();
+        assert!(bounded > 0 && bounded < N, "{bounded} of {N} rows with a bounded shift");
+        for (k, s) in shifts.iter().enumerate() {
+            assert_eq!(s.is_some(), k % 3 != 0, "row {k}");
+        }
+        Ok(e)
+    }
+
+    #[test]
+    fn bounded_shift_choice() -> Result<()> {
+        // Softmax rows at the default τ: every row bounded; at a tiny τ, none.
+        let e = to_vec(&embeddings(1)?)?;
+        assert!(bounded_shifts(&e, 4, 0.1).iter().all(Option::is_some));
+        assert!(bounded_shifts(&e, 4, 0.001).iter().all(Option::is_none));
+        // The bound is never below a row's similarities.
+        for (a, s) in bounded_shifts(&e, 4, 0.1).iter().enumerate() {
+            let s = s.expect("bounded");
+            for k in 0..N {
+                let sim = (0..4).map(|j| e[a * 4 + j] * e[k * 4 + j]).sum::<f64>() / 0.1;
+                assert!(sim <= s * (1.0 + 1e-12) && sim >= s - super::MAX_SPREAD, "row {a} key {k}");
+            }
+        }
+        // A non-finite embedding turns the bound off for every row.
+        let mut bad = e.clone();
+        bad[5] = f64::NAN;
+        assert!(bounded_shifts(&bad, 4, 0.1).iter().all(Option::is_none));
+        Ok(())
+    }
+
     #[test]
     fn forward_matches_reference() -> Result<()> {
         let e = embeddings(1)?;
@@ -470,6 +601,11 @@ mod tests {
         assert_close(&got, &reference(&to_vec(&e)?, 4, &runs(), 0.1), 1e-12, "attend_diff f64");
         let got = to_vec(&attend_diff(&e.to_dtype(DType::F32)?, &runs(), 0.1)?)?;
         assert_close(&got, &reference(&to_vec(&e)?, 4, &runs(), 0.1), 1e-5, "attend_diff f32");
+        let e = mixed(2)?;
+        let got = to_vec(&attend_diff(&e, &runs(), 0.1)?)?;
+        assert_close(&got, &reference(&to_vec(&e)?, 4, &runs(), 0.1), 1e-12, "attend_diff f64, both paths");
+        let got = to_vec(&attend_diff(&e.to_dtype(DType::F32)?, &runs(), 0.1)?)?;
+        assert_close(&got, &reference(&to_vec(&e)?, 4, &runs(), 0.1), 2e-5, "attend_diff f32, both paths");
         Ok(())
     }
 
@@ -478,7 +614,7 @@ mod tests {
         for (seed, tau) in [(2, 0.1), (3, 0.5)] {
             check_grad(|e| attend_diff(e, &runs(), tau), &embeddings(seed)?, 1e-6)?;
         }
-        Ok(())
+        check_grad(|e| attend_diff(e, &runs(), 0.1), &mixed(4)?, 1e-6)
     }
 
     /// A second backward through the same graph gives the same gradient (nothing consumed).
