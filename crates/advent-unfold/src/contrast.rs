@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Result, Tensor};
+use rayon::prelude::*;
 
 use crate::{check_inputs, softmax_rows, DEN_FLOOR, NEG_BIG};
 
@@ -59,28 +60,50 @@ fn stream(seed: u64, image: usize, class: u32) -> u64 {
 pub(crate) type ClassPixels = Vec<(u32, Vec<u32>)>;
 
 /// Groups the pixels of each image by label, `labels` holding `b` images of `p` pixels;
-/// pixels labelled `ignore` (when given) are left out. One entry per image.
+/// pixels labelled `ignore` (when given) are left out. One entry per image, images in
+/// parallel.
 pub(crate) fn bucket_by_class(labels: &[u32], b: usize, p: usize, ignore: Option<u32>) -> Vec<ClassPixels> {
-    (0..b)
-        .map(|img| {
-            let mut by_class: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
-            for (i, &y) in labels[img * p..(img + 1) * p].iter().enumerate() {
-                if Some(y) != ignore {
-                    by_class.entry(y).or_default().push(i as u32);
-                }
-            }
-            by_class.into_iter().collect()
-        })
-        .collect()
+    (0..b).into_par_iter().map(|img| bucket_image(&labels[img * p..(img + 1) * p], ignore)).collect()
+}
+
+/// Labels below this are counted into a dense table; an image with a larger one takes an
+/// ordered map instead (the same result).
+const DENSE_LABELS: u32 = 1 << 12;
+
+/// One image's [`ClassPixels`].
+fn bucket_image(labels: &[u32], ignore: Option<u32>) -> ClassPixels {
+    let kept = |y: &u32| Some(*y) != ignore;
+    let Some(max) = labels.iter().copied().filter(kept).max() else { return Vec::new() };
+    if max >= DENSE_LABELS {
+        let mut by_class: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+        for (i, &y) in labels.iter().enumerate().filter(|(_, y)| kept(y)) {
+            by_class.entry(y).or_default().push(i as u32);
+        }
+        return by_class.into_iter().collect();
+    }
+    let mut counts = vec![0usize; max as usize + 1];
+    for &y in labels.iter().filter(|y| kept(y)) {
+        counts[y as usize] += 1;
+    }
+    let mut slot = vec![usize::MAX; counts.len()];
+    let mut out: ClassPixels = Vec::new();
+    for (class, &n) in counts.iter().enumerate().filter(|(_, &n)| n > 0) {
+        slot[class] = out.len();
+        out.push((class as u32, Vec::with_capacity(n)));
+    }
+    for (i, &y) in labels.iter().enumerate().filter(|(_, y)| kept(y)) {
+        out[slot[y as usize]].1.push(i as u32);
+    }
+    out
 }
 
 /// Draws the anchors of every image from its class buckets: per class at most `m` pixels
 /// without replacement (a partial Fisher–Yates shuffle driven by a SplitMix64 keyed by
 /// `(seed, image, class)`, the drawn pixels then sorted); a class with at most `m` pixels
-/// gives all of them. The buckets are not modified.
+/// gives all of them. The buckets are not modified; images in parallel.
 pub(crate) fn draw_anchors(buckets: &[ClassPixels], m: usize, seed: u64) -> Vec<ImageAnchors> {
     buckets
-        .iter()
+        .par_iter()
         .enumerate()
         .map(|(img, classes)| {
             let mut anchors = ImageAnchors::default();
@@ -240,4 +263,53 @@ pub fn info_nce_grad(logits: &Tensor, target: &Tensor, cfg: &ContrastConfig) -> 
         }
     }
     Tensor::stack(&per_image, 0)?.transpose(1, 2)?.reshape((b, c, h, w)) // (B, P, C) → (B, C, H, W)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::{bucket_by_class, splitmix64, ClassPixels};
+
+    /// The grouping by the definition: an ordered map of label to pixels, image by image.
+    fn reference(labels: &[u32], b: usize, p: usize, ignore: Option<u32>) -> Vec<ClassPixels> {
+        (0..b)
+            .map(|img| {
+                let mut m: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+                for (i, &y) in labels[img * p..(img + 1) * p].iter().enumerate() {
+                    if Some(y) != ignore {
+                        m.entry(y).or_default().push(i as u32);
+                    }
+                }
+                m.into_iter().collect()
+            })
+            .collect()
+    }
+
+    /// Dense and sparse labels, with and without an ignore label, and an image that is all
+    /// ignored, against [`reference`].
+    #[test]
+    fn buckets_match_the_definition() {
+        let (b, p) = (4, 300);
+        let mut state = 7u64;
+        for (range, big) in [(5u64, 0u32), (40, 0), (5, 100_000)] {
+            let mut labels: Vec<u32> = (0..b * p)
+                .map(|i| {
+                    let y = (splitmix64(&mut state) % range) as u32;
+                    // A few very large labels in image 2 (the sparse path there only).
+                    if big > 0 && i / p == 2 && y == 0 {
+                        big
+                    } else {
+                        y
+                    }
+                })
+                .collect();
+            labels[3 * p..].fill(3); // image 3: one label only
+            for ignore in [None, Some(3), Some(255)] {
+                let got = bucket_by_class(&labels, b, p, ignore);
+                assert_eq!(got, reference(&labels, b, p, ignore), "range {range}, big {big}, ignore {ignore:?}");
+            }
+            assert!(bucket_by_class(&labels, b, p, Some(3))[3].is_empty());
+        }
+    }
 }

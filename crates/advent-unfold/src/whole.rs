@@ -168,16 +168,20 @@ impl UnfoldOp {
     }
 }
 
-/// `softmax` over each row of `z` (rows of `c`), max subtracted; in a [`vectorized`] kernel,
-/// as [`Real::exp_`] must be.
+/// Anchors per task of the per-anchor loops ([`softmax_rows`], the anchors' parts of the
+/// forward and the backward), which run in parallel; their sums are added task by task in
+/// order, so the results do not depend on the thread count.
+const ANCHORS_PER_TASK: usize = 256;
+
+/// `softmax` over each row of `z` (rows of `c`), max subtracted, in parallel; each task a
+/// [`vectorized`] kernel, as [`Real::exp_`] must be.
 fn softmax_rows<T: Real>(z: &[T], c: usize) -> Vec<T> {
-    struct Rows<'a, T>(&'a [T], usize);
+    struct Rows<'a, T>(&'a [T], &'a mut [T], usize);
     impl<T: Real> pulp::WithSimd for Rows<'_, T> {
-        type Output = Vec<T>;
+        type Output = ();
         #[inline(always)]
-        fn with_simd<S: pulp::Simd>(self, _: S) -> Vec<T> {
-            let Self(z, c) = self;
-            let mut out = vec![T::zero(); z.len()];
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            let Self(z, out, c) = self;
             for (o, r) in out.chunks_mut(c).zip(z.chunks(c)) {
                 let mut m = T::NEG_INFINITY;
                 for &v in r {
@@ -195,16 +199,23 @@ fn softmax_rows<T: Real>(z: &[T], c: usize) -> Vec<T> {
                     *o *= inv;
                 }
             }
-            out
         }
     }
-    vectorized(Rows(z, c))
+    let mut out = vec![T::zero(); z.len()];
+    let task = ANCHORS_PER_TASK * c.max(1);
+    out.par_chunks_mut(task).zip(z.par_chunks(task)).for_each(|(o, z)| vectorized(Rows(z, o, c)));
+    out
 }
 
 /// `src` at the flat indices `idx`, in parallel: the anchors' values, C rows a pixel apart,
 /// scattered reads over the logits.
 fn gather<T: Real>(src: &[T], idx: &[u32]) -> Vec<T> {
     idx.par_iter().map(|&i| src[i as usize]).collect()
+}
+
+/// `len` zeros, written in parallel (and so are the fresh pages' first-touch faults).
+fn zeros<T: Real>(len: usize) -> Vec<T> {
+    (0..len).into_par_iter().map(|_| T::zero()).collect()
 }
 
 fn dot<T: Real>(a: &[T], b: &[T]) -> T {
@@ -247,17 +258,22 @@ impl UnfoldOp {
                 Some(Layer { a, .. }) => {
                     let z = gather(prev, &a.idx);
                     let e = softmax_rows(&z, c);
-                    let h: Vec<T> = forward_all(&e, c, &a.runs, self.tau).into_iter().map(|v| v * inv_tau).collect();
+                    let mut h = forward_all(&e, c, &a.runs, self.tau);
+                    h.par_iter_mut().for_each(|v| *v *= inv_tau);
                     let step = steps[2 * k + 1];
                     let mut corr = vec![T::zero(); a.n * c];
-                    for (j, ((er, hr), cr)) in e.chunks(c).zip(h.chunks(c)).zip(corr.chunks_mut(c)).enumerate() {
-                        if a.valid[j] {
+                    let task = ANCHORS_PER_TASK * c;
+                    let parts = corr.par_chunks_mut(task).zip(e.par_chunks(task)).zip(h.par_chunks(task));
+                    parts.zip(a.valid.par_chunks(ANCHORS_PER_TASK)).for_each(|(((corr, e), h), valid)| {
+                        for (((cr, er), hr), _) in
+                            corr.chunks_mut(c).zip(e.chunks(c)).zip(h.chunks(c)).zip(valid).filter(|(_, &v)| v)
+                        {
                             let m = dot(er, hr);
                             for ((o, &ev), &hv) in cr.iter_mut().zip(er).zip(hr) {
                                 *o = T::zero() - step * (ev * (hv - m));
                             }
                         }
-                    }
+                    });
                     (e, h, corr)
                 }
             };
@@ -265,7 +281,7 @@ impl UnfoldOp {
             let opts = ForwardOpts { step: Some(steps[2 * k]), adds, plus: last.then_some(x0), next_sums: !last };
             // Intermediate outputs in recycled buffers (every value is overwritten); the last
             // one becomes the op's output tensor.
-            let mut o = if last { vec![T::zero(); x0.len()] } else { self.buffers.take::<T>(x0.len()) };
+            let mut o = if last { zeros(x0.len()) } else { self.buffers.take::<T>(x0.len()) };
             let next = bd_forward_into(prev, lab, &sums, opts, &mut o);
             let sums_k = std::mem::replace(&mut sums, next);
             state.layers.push(Kept { sums: sums_k, e: T::to_cpu_storage_owned(e), h: T::to_cpu_storage_owned(h) });
@@ -307,41 +323,56 @@ impl UnfoldOp {
             if let Some(Layer { a, .. }) = layer {
                 let (e, h) = (kp.e.as_slice::<T>()?, kp.h.as_slice::<T>()?);
                 let step = steps[2 * k + 1];
-                let mut dstep = T::zero();
-                let mut de = vec![T::zero(); a.n * c];
-                let mut dh = vec![T::zero(); a.n * c];
+                let (mut de, mut dy) = (zeros(a.n * c), zeros(a.n * c));
                 let mut d_at = gather(&d, &a.idx);
-                for j in 0..a.n {
-                    if !a.valid[j] {
-                        continue;
-                    }
-                    let (er, hr) = (&e[j * c..(j + 1) * c], &h[j * c..(j + 1) * c]);
-                    let m = dot(er, hr);
-                    // With d the gradient at the anchor: the step's own gradient is −Σ d ⊙ g,
-                    // and dg = −step · d.
-                    let dg = &mut d_at[j * c..(j + 1) * c];
-                    dstep -= (0..c).fold(T::zero(), |s, ch| s + dg[ch] * er[ch] * (hr[ch] - m));
-                    dg.iter_mut().for_each(|v| *v = T::zero() - step * *v);
-                    let q = dot(dg, er);
-                    for ch in 0..c {
-                        de[j * c + ch] = dg[ch] * (hr[ch] - m) - q * hr[ch];
-                        dh[j * c + ch] = er[ch] * (dg[ch] - q);
-                    }
-                }
-                dsteps[2 * k + 1] = dstep;
-                let dy: Vec<T> = dh.iter().map(|&v| v * inv_tau).collect();
+                // Per task of anchors: dg = −step · d at the anchors, ∂e's own part `de`, and
+                // the attention's upstream gradient ∂h / τ; the step's gradient −Σ d ⊙ g in
+                // parts, added in order.
+                let task = ANCHORS_PER_TASK * c;
+                let chunks = d_at.par_chunks_mut(task).zip(de.par_chunks_mut(task)).zip(dy.par_chunks_mut(task));
+                let parts: Vec<T> = chunks
+                    .enumerate()
+                    .map(|(t, ((d_at, de), dy))| {
+                        let j0 = t * ANCHORS_PER_TASK;
+                        let mut dstep = T::zero();
+                        for (i, ((dg, de), dy)) in
+                            d_at.chunks_mut(c).zip(de.chunks_mut(c)).zip(dy.chunks_mut(c)).enumerate()
+                        {
+                            let j = j0 + i;
+                            if !a.valid[j] {
+                                continue;
+                            }
+                            let (er, hr) = (&e[j * c..(j + 1) * c], &h[j * c..(j + 1) * c]);
+                            let m = dot(er, hr);
+                            // With d the gradient at the anchor: the step's own gradient is
+                            // −Σ d ⊙ g, and dg = −step · d.
+                            dstep -= (0..c).fold(T::zero(), |s, ch| s + dg[ch] * er[ch] * (hr[ch] - m));
+                            dg.iter_mut().for_each(|v| *v = T::zero() - step * *v);
+                            let q = dot(dg, er);
+                            for ch in 0..c {
+                                de[ch] = dg[ch] * (hr[ch] - m) - q * hr[ch];
+                                dy[ch] = er[ch] * (dg[ch] - q) * inv_tau;
+                            }
+                        }
+                        dstep
+                    })
+                    .collect();
+                dsteps[2 * k + 1] = parts.into_iter().fold(T::zero(), |s, v| s + v);
                 let de_att = backward_all(e, &dy, c, &a.runs, self.tau);
                 // Through the anchors' softmax, ∂e = de + the attention's part.
-                vals = vec![T::zero(); a.n * c];
-                for ((vr, er), (dej, daj)) in
-                    vals.chunks_mut(c).zip(e.chunks(c)).zip(de.chunks_mut(c).zip(de_att.chunks(c)))
-                {
-                    dej.iter_mut().zip(daj).for_each(|(v, &w)| *v += w);
-                    let s = dot(er, dej);
-                    for ((o, &ev), &dv) in vr.iter_mut().zip(er).zip(dej.iter()) {
-                        *o = ev * (dv - s);
+                vals = zeros(a.n * c);
+                let chunks = vals.par_chunks_mut(task).zip(e.par_chunks(task));
+                chunks.zip(de.par_chunks_mut(task).zip(de_att.par_chunks(task))).for_each(|((vals, e), (de, da))| {
+                    for ((vr, er), (dej, daj)) in
+                        vals.chunks_mut(c).zip(e.chunks(c)).zip(de.chunks_mut(c).zip(da.chunks(c)))
+                    {
+                        dej.iter_mut().zip(daj).for_each(|(v, &w)| *v += w);
+                        let s = dot(er, dej);
+                        for ((o, &ev), &dv) in vr.iter_mut().zip(er).zip(dej.iter()) {
+                            *o = ev * (dv - s);
+                        }
                     }
-                }
+                });
             }
             let adds = layer.as_ref().map(|l| PixelAdds { by_tile: &l.tiles, values: &vals });
             // The last one (layer 0) also adds `u` itself, the gradient through `x⁽⁰⁾ +`.
