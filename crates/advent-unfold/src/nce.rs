@@ -9,7 +9,10 @@
 //! on host slices: candle's matmul cost more in set-up and zero-filling than in arithmetic
 //! on these shapes), and both masked softmaxes are one host pass over the block's rows,
 //! which writes `w^B − w^A` into one (rows, n) matrix (anchors are grouped by class, so `U_a`
-//! is a contiguous run of columns). Each block is one [`pulp::WithSimd`] kernel, compiled for
+//! is a contiguous run of columns). Where an anchor's similarities have a small enough spread
+//! (always for softmax embeddings at the default τ; see [`MAX_SPREAD`]), both softmaxes
+//! subtract the same bound instead of their max, so one `exp` per similarity serves both and
+//! no pass for the max is needed; other anchors take each softmax's own max. Each block is one [`pulp::WithSimd`] kernel, compiled for
 //! the machine's best vector extension. Nothing of size (n, n) is built or kept: the backward
 //! recomputes its block's similarities, which costs one small product where keeping them
 //! would cost 70 MB a layer. Anchors without a loss (empty `U_a` or `V_a`) get zero rows:
@@ -190,7 +193,9 @@ fn forward_rows<T: Real, S: pulp::Simd>(simd: S, im: &Image<'_, T>, s: &[T], p: 
             let (g0, len) = im.group(a);
             let (zv, za) = shifted_exp(simd, s, shift, a, (g0, len), row);
             let f = T::zero() - zv / za;
-            row[g0..g0 + len].iter_mut().for_each(|o| *o *= f);
+            for o in row[g0..g0 + len].iter_mut() {
+                *o *= f;
+            }
             *sc = T::one() / (zv + za);
         } else {
             pa.resize(n, T::zero());
@@ -307,7 +312,9 @@ impl<T: Real> pulp::WithSimd for ForwardBlock<'_, T> {
         let mut y = vec![T::zero(); r * c];
         T::lin_comb(simd, (r, n, c), Strided::rows(p, n), e, &mut y, T::one(), false);
         for (row, &f) in y.chunks_exact_mut(c).zip(&scale) {
-            row.iter_mut().for_each(|v| *v *= f);
+            for v in row.iter_mut() {
+                *v *= f;
+            }
         }
         y
     }
