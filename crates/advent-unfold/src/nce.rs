@@ -12,11 +12,12 @@
 //! is a contiguous run of columns). Where an anchor's similarities have a small enough spread
 //! (always for softmax embeddings at the default τ; see [`MAX_SPREAD`]), both softmaxes
 //! subtract the same bound instead of their max, so one `exp` per similarity serves both and
-//! no pass for the max is needed; other anchors take each softmax's own max. Each block is one [`pulp::WithSimd`] kernel, compiled for
-//! the machine's best vector extension. Nothing of size (n, n) is built or kept: the backward
-//! recomputes its block's similarities, which costs one small product where keeping them
-//! would cost 70 MB a layer. Anchors without a loss (empty `U_a` or `V_a`) get zero rows:
-//! their output is multiplied by 0 downstream anyway.
+//! no pass for the max is needed; other anchors take each softmax's own max. Each block is
+//! one [`pulp::WithSimd`] kernel, compiled for the machine's best vector extension. Nothing
+//! of size (n, n) is built or kept: the backward recomputes its block's similarities, which
+//! costs one small product where keeping them would cost 70 MB a layer. Anchors without a
+//! loss (empty `U_a` or `V_a`) get zero rows: their output is multiplied by 0 downstream
+//! anyway.
 //!
 //! Backward, with `Ȳ` the upstream gradient, `M = Ȳ Eᵀ`, `ρ^X_a = Σ_k w^X_ak M_ak`,
 //! `S̄_ak = w^B_ak (M_ak − ρ^B_a) − w^A_ak (M_ak − ρ^A_a)`:
@@ -351,8 +352,9 @@ impl<T: Real> pulp::WithSimd for BackwardBlock<'_, T> {
         backward_rows(simd, im, sm, ps, lo);
         let (pw, sbar) = ps.split_at(r * n);
         let mut own = vec![T::zero(); r * c];
-        T::lin_comb(simd, (r, n, c), Strided::rows(sbar, n), e, &mut own, inv_tau, false); // S̄ E / τ
-                                                                                           // (w^B − w^A)ᵀ Ȳ_blk + S̄ᵀ E_blk / τ, transposed: (C, n).
+        // S̄ E / τ.
+        T::lin_comb(simd, (r, n, c), Strided::rows(sbar, n), e, &mut own, inv_tau, false);
+        // (w^B − w^A)ᵀ Ȳ_blk + S̄ᵀ E_blk / τ, transposed: (C, n).
         let mut keys = vec![T::zero(); c * n];
         T::lin_comb(simd, (c, r, n), Strided::cols(&ybar[lo * c..], c), pw, &mut keys, T::one(), false);
         T::lin_comb(simd, (c, r, n), Strided::cols(&e[lo * c..], c), sbar, &mut keys, inv_tau, true);
