@@ -103,14 +103,14 @@ impl Buffers {
         any.downcast_ref()
     }
 
-    /// A buffer of exactly `len` values (contents unspecified), or a new zeroed one.
+    /// A buffer of exactly `len` values (contents unspecified), or a new one from [`zeros`].
     fn take<T: Real>(&self, len: usize) -> Vec<T> {
         let found = self.of::<T>().and_then(|m| {
             let mut v = m.lock().ok()?;
             let i = v.iter().position(|b| b.len() == len)?;
             Some(v.swap_remove(i))
         });
-        found.unwrap_or_else(|| vec![T::zero(); len])
+        found.unwrap_or_else(|| zeros(len))
     }
 
     /// Keeps `buf` for a later [`Buffers::take`] (dropped when [`KEEP_BUFFERS`] are kept).
