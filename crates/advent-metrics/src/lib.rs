@@ -35,5 +35,5 @@ pub mod table;
 pub use confusion::{ClassCounts, ConfusionMatrix, Label};
 pub use error::MetricsError;
 pub use scores::{Absent, ClassScores, Report};
-pub use stats::MeanStd;
+pub use stats::{MeanStd, Welch};
 pub use table::Format;

@@ -125,30 +125,62 @@ pub fn per_class<S: AsRef<str>>(rows: &[ClassRow], class_names: &[S], format: Fo
     }
     let body: Vec<(&str, [Option<MeanStd>; 4])> =
         rows.iter().zip(class_names).map(|(r, n)| (n.as_ref(), [r.iou, r.precision, r.recall, r.f1])).collect();
-    Ok(render(format, ["Class", "IoU", "Pre", "Rec", "F1"], &body))
+    Ok(render(format, ["Class", "IoU", "Pre", "Rec", "F1"], &body, [None; 4]))
 }
 
 /// The summary table: one row per method.
 pub fn summary(rows: &[SummaryRow], format: Format) -> String {
-    let body: Vec<(&str, [Option<MeanStd>; 4])> =
-        rows.iter().map(|r| (r.name.as_str(), [r.miou, r.mpre, r.mrec, r.mf1])).collect();
-    render(format, ["Method", "mIoU", "mPre", "mRec", "mF1"], &body)
+    render(format, ["Method", "mIoU", "mPre", "mRec", "mF1"], &summary_body(rows), [None; 4])
 }
 
-fn render(format: Format, head: [&str; 5], body: &[(&str, [Option<MeanStd>; 4])]) -> String {
+/// The summary table with the best mean of each column in bold (`**…**` in Markdown,
+/// `\textbf{…}` in LaTeX; CSV has no emphasis), as papers mark their tables. `first` names
+/// the first column (`"Method"`, `"Depth"`, ...). Ties go to the earlier row; a column with
+/// no defined cell has none in bold.
+pub fn summary_best(rows: &[SummaryRow], first: &str, format: Format) -> String {
+    let body = summary_body(rows);
+    let mut best = [None; 4];
+    for (col, b) in best.iter_mut().enumerate() {
+        let mut top: Option<(usize, f64)> = None;
+        for (i, (_, cells)) in body.iter().enumerate() {
+            if let Some(m) = cells[col] {
+                if top.is_none_or(|(_, t)| m.mean > t) {
+                    top = Some((i, m.mean));
+                }
+            }
+        }
+        *b = top.map(|(i, _)| i);
+    }
+    render(format, [first, "mIoU", "mPre", "mRec", "mF1"], &body, best)
+}
+
+fn summary_body(rows: &[SummaryRow]) -> Vec<(&str, [Option<MeanStd>; 4])> {
+    rows.iter().map(|r| (r.name.as_str(), [r.miou, r.mpre, r.mrec, r.mf1])).collect()
+}
+
+/// Renders `body` under `head`; `best[c]` is the row whose cell of column `c` is in bold.
+fn render(format: Format, head: [&str; 5], body: &[(&str, [Option<MeanStd>; 4])], best: [Option<usize>; 4]) -> String {
     let mut out = String::new();
     match format {
         Format::Markdown => {
             out += &format!("| {} |\n|:--|--:|--:|--:|--:|\n", head.join(" | "));
-            for (name, cells) in body {
-                let cells: Vec<String> = cells.iter().map(|c| text(c, " ± ", "—")).collect();
+            for (row, (name, cells)) in body.iter().enumerate() {
+                let cells: Vec<String> = cells
+                    .iter()
+                    .enumerate()
+                    .map(|(c, v)| bold(text(v, " ± ", "—"), best[c] == Some(row), "**", "**"))
+                    .collect();
                 out += &format!("| {} | {} |\n", markdown_escape(name), cells.join(" | "));
             }
         }
         Format::Latex => {
             out += &format!("\\begin{{tabular}}{{lrrrr}}\n\\hline\n{} \\\\\n\\hline\n", head.join(" & "));
-            for (name, cells) in body {
-                let cells: Vec<String> = cells.iter().map(|c| text(c, " $\\pm$ ", "---")).collect();
+            for (row, (name, cells)) in body.iter().enumerate() {
+                let cells: Vec<String> = cells
+                    .iter()
+                    .enumerate()
+                    .map(|(c, v)| bold(text(v, " $\\pm$ ", "---"), best[c] == Some(row), "\\textbf{", "}"))
+                    .collect();
                 out += &format!("{} & {} \\\\\n", latex_escape(name), cells.join(" & "));
             }
             out += "\\hline\n\\end{tabular}\n";
@@ -173,6 +205,15 @@ fn render(format: Format, head: [&str; 5], body: &[(&str, [Option<MeanStd>; 4])]
         }
     }
     out
+}
+
+/// `s` between `open` and `close` when `on`.
+fn bold(s: String, on: bool, open: &str, close: &str) -> String {
+    if on {
+        format!("{open}{s}{close}")
+    } else {
+        s
+    }
 }
 
 /// A cell's text: `m`, `m<pm>s`, or `undefined`.

@@ -2,7 +2,7 @@
 //! JSON form of a report. Every expected string is written out by hand from the inputs.
 
 use advent_metrics::table::{self, ClassRow, SummaryRow};
-use advent_metrics::{Absent, ClassScores, ConfusionMatrix, Format, MeanStd, MetricsError, Report};
+use advent_metrics::{Absent, ClassScores, ConfusionMatrix, Format, MeanStd, MetricsError, Report, Welch};
 
 // ---------------------------------------------------------------- mean ± std
 
@@ -29,6 +29,31 @@ fn mean_and_sample_std() {
     check_mean_std(&[10.0, 20.0], 15.0, Some(50f64.sqrt()));
     // Around a large mean, the two-pass std stays exact: 1e9 + {1, 2, 3} → std 1.
     check_mean_std(&[1e9 + 1.0, 1e9 + 2.0, 1e9 + 3.0], 1e9 + 2.0, Some(1.0));
+}
+
+// ---------------------------------------------------------------- Welch's test
+
+fn check_welch(a: &[f64], b: &[f64], t: f64, df: f64, p_greater: f64) {
+    let w = Welch::test(&MeanStd::of(a).unwrap(), &MeanStd::of(b).unwrap()).unwrap();
+    assert!((w.t - t).abs() < 1e-9, "{a:?} vs {b:?}: t {} vs {t}", w.t);
+    assert!((w.df - df).abs() < 1e-9, "{a:?} vs {b:?}: df {} vs {df}", w.df);
+    assert!((w.p_greater - p_greater).abs() < 1e-7, "{a:?} vs {b:?}: p {} vs {p_greater}", w.p_greater);
+    assert!((w.p_greater + w.p_less - 1.0).abs() < 1e-12);
+}
+
+#[test]
+fn welch_test_against_scipy() {
+    // Expected values from SciPy 1.x: stats.ttest_ind(a, b, equal_var=False,
+    // alternative="greater") → statistic, df, pvalue.
+    check_welch(&[42.0, 43.5, 41.0], &[40.0, 40.5, 39.0], 2.7456258919345706, 3.297560975609756, 0.03195299160024077);
+    check_welch(&[10.0, 12.0], &[11.0, 11.5, 10.0], 0.15249857033260414, 1.400227186671715, 0.448902089850121);
+    // By hand: a = {1, 3}, b = {0, 2}: diff 1, variances 2 and 2, se = √(2/2 + 2/2) = √2,
+    // t = 1/√2, df = (1 + 1)² / (1/1 + 1/1) = 2.
+    let w = Welch::test(&MeanStd::of(&[1.0, 3.0]).unwrap(), &MeanStd::of(&[0.0, 2.0]).unwrap()).unwrap();
+    assert!((w.diff - 1.0).abs() < 1e-12 && (w.se - 2f64.sqrt()).abs() < 1e-12 && (w.df - 2.0).abs() < 1e-12);
+    // One run, or no spread at all: no test.
+    assert!(Welch::test(&MeanStd::of(&[1.0]).unwrap(), &MeanStd::of(&[0.0, 2.0]).unwrap()).is_none());
+    assert!(Welch::test(&MeanStd::of(&[1.0, 1.0]).unwrap(), &MeanStd::of(&[2.0, 2.0]).unwrap()).is_none());
 }
 
 #[test]
@@ -217,6 +242,38 @@ fn summary_tables() {
          Baseline,2.50,1.29,10.00,0.00,,,6.50,1.29\n\
          Ours,71.23,,80.00,,65.43,,70.12,\n",
     );
+}
+
+#[test]
+fn best_cells_in_bold() {
+    // Column by column: mIoU best is Ours (71.23); mPre Third (90 > 80 > 10); mRec only Ours
+    // has one (65.43); mF1 Ours (70.12 > 6.50 > 1).
+    let mut rows = summary_rows();
+    // A third row that wins mPre alone: mPre 90.
+    rows.push(SummaryRow::from_reports("Third", &[means(Some(1.0), Some(90.0), None, Some(1.0))]).unwrap());
+    let md = table::summary_best(&rows, "Row", Format::Markdown);
+    assert_eq!(
+        md,
+        "| Row | mIoU | mPre | mRec | mF1 |\n\
+         |:--|--:|--:|--:|--:|\n\
+         | Baseline | 2.50 ± 1.29 | 10.00 ± 0.00 | — | 6.50 ± 1.29 |\n\
+         | Ours | **71.23** | 80.00 | **65.43** | **70.12** |\n\
+         | Third | 1.00 | **90.00** | — | 1.00 |\n"
+    );
+    let tex = table::summary_best(&rows[..2], "Row", Format::Latex);
+    assert!(
+        tex.contains("Ours & \\textbf{71.23} & \\textbf{80.00} & \\textbf{65.43} & \\textbf{70.12} \\\\\n"),
+        "{tex}"
+    );
+    // Ties go to the earlier row.
+    let tie = [
+        SummaryRow::from_reports("A", &[means(Some(5.0), None, None, None)]).unwrap(),
+        SummaryRow::from_reports("B", &[means(Some(5.0), None, None, None)]).unwrap(),
+    ];
+    let md = table::summary_best(&tie, "Row", Format::Markdown);
+    assert!(md.contains("| A | **5.00** |") && md.contains("| B | 5.00 |"), "{md}");
+    // CSV carries no emphasis.
+    assert_eq!(table::summary_best(&rows[..2], "Method", Format::Csv), table::summary(&rows[..2], Format::Csv));
 }
 
 #[test]
