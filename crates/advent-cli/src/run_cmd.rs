@@ -64,6 +64,11 @@ pub struct TrainArgs {
     /// run's own saved config is used (with any --set over it).
     #[arg(long)]
     resume: bool,
+    /// Resume when `--out` holds a run (a `config.toml`), start one when it is missing or
+    /// empty: a command line that a scheduler can run again after a kill or a preemption
+    /// (what `cargo xtask ablate --print-commands` prints).
+    #[arg(long, conflicts_with = "resume")]
+    resume_or_start: bool,
 }
 
 /// `advent-cli eval`.
@@ -254,7 +259,8 @@ fn bar(total: u64, unit: &str) -> indicatif::ProgressBar {
 /// Runs `advent-cli train`.
 pub fn train(args: &TrainArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(args.config.run_name()));
-    let cfg = if args.resume && !args.config.given() {
+    let resume = args.resume || (args.resume_or_start && RunDir::new(&out).config().is_file());
+    let cfg = if resume && !args.config.given() {
         let saved = RunDir::new(&out).config();
         if !saved.is_file() {
             bail!("{}: no run to resume (it has no config.toml)", out.display());
@@ -265,7 +271,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let mut cli = Cli::new();
     cli.println(&format!("run folder: {}", out.display()));
-    let outcome = advent_train::train(&cfg, &out, args.resume, &mut cli);
+    let outcome = advent_train::train(&cfg, &out, resume, &mut cli);
     if let Some(b) = &cli.bar {
         b.finish_and_clear();
     }

@@ -230,3 +230,35 @@ fn a_process_killed_mid_run_resumes_to_the_uninterrupted_weights() {
         assert!(d <= 1e-6, "{k} differs by {d} after kill and resume");
     }
 }
+
+#[test]
+fn resume_or_start_starts_an_empty_folder_and_resumes_a_started_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let mut args: Vec<&str> = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&[
+        "--set",
+        "train.epochs=1",
+        "--set",
+        "eval.every=0",
+        "--out",
+        "runs/r",
+        "--resume-or-start",
+    ]);
+    let o = cli(cwd, &args);
+    assert!(o.status.success() && !text(&o).contains("resuming"), "{}", text(&o));
+    // The same line again: the run folder holds a run, so it is resumed (no step left).
+    let o = cli(cwd, &args);
+    assert!(o.status.success() && text(&o).contains("resuming"), "{}", text(&o));
+    // A line of another config is refused like --resume refuses it, naming the key.
+    let mut other = args.clone();
+    other.extend_from_slice(&["--set", "lsm.depth=1"]);
+    let o = cli(cwd, &other);
+    assert!(!o.status.success() && text(&o).contains("lsm.depth"), "{}", text(&o));
+    // The two flags exclude each other.
+    let mut both = args.clone();
+    both.push("--resume");
+    let o = cli(cwd, &both);
+    assert!(!o.status.success() && text(&o).contains("cannot be used with"), "{}", text(&o));
+}

@@ -555,7 +555,7 @@ impl Config {
     /// The first key (in sorted order) whose value differs between `self` and `saved` and
     /// changes the computation (not in [`NON_COMPUTATION_KEYS`]), with both values.
     pub fn computation_diff(&self, saved: &Config) -> Option<(String, String, String)> {
-        let (a, b) = (flatten(self), flatten(saved));
+        let (a, b) = (self.flatten(), saved.flatten());
         let keys: std::collections::BTreeSet<String> = a.keys().chain(b.keys()).cloned().collect();
         // With a constant rate, more epochs only continue the same run.
         let epochs_free =
@@ -566,6 +566,24 @@ impl Config {
                 let (x, y) = (a.get(&k), b.get(&k));
                 (x != y).then(|| (k.clone(), show(x), show(y)))
             })
+    }
+
+    /// Every key with its value, by its dotted name (`lsm.depth`), in sorted order.
+    pub fn flatten(&self) -> std::collections::BTreeMap<String, toml::Value> {
+        fn walk(prefix: &str, t: &toml::Table, out: &mut std::collections::BTreeMap<String, toml::Value>) {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                match v {
+                    toml::Value::Table(sub) => walk(&key, sub, out),
+                    other => {
+                        out.insert(key, other.clone());
+                    }
+                }
+            }
+        }
+        let mut out = std::collections::BTreeMap::new();
+        walk("", &to_tree(self).expect("a Config always serialises"), &mut out);
+        out
     }
 
     /// The advent-models config of the network, for `num_classes` classes.
@@ -651,23 +669,6 @@ fn apply_set(tree: &mut toml::Table, set: &str) -> Result<()> {
         };
     }
     Err(parse_err("empty key".to_string()))
-}
-
-fn flatten(cfg: &Config) -> std::collections::BTreeMap<String, toml::Value> {
-    fn walk(prefix: &str, t: &toml::Table, out: &mut std::collections::BTreeMap<String, toml::Value>) {
-        for (k, v) in t {
-            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
-            match v {
-                toml::Value::Table(sub) => walk(&key, sub, out),
-                other => {
-                    out.insert(key, other.clone());
-                }
-            }
-        }
-    }
-    let mut out = std::collections::BTreeMap::new();
-    walk("", &to_tree(cfg).expect("a Config always serialises"), &mut out);
-    out
 }
 
 fn show(v: Option<&toml::Value>) -> String {
