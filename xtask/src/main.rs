@@ -1,23 +1,117 @@
-//! `cargo xtask`: project automation that is not part of any library.
-//!
-//! Tasks run other tools (cargo, `advent-cli`) as subprocesses; xtask itself holds no
-//! model, data or training code. The ablation grid (`cargo xtask ablate`) lands with the
-//! training engine; until then the only task is `ci`, which runs what `.ci/run` runs.
+//! `cargo xtask <task>`: argument parsing over the xtask library (see its crate doc).
 
+use std::path::PathBuf;
 use std::process::Command;
 
-fn main() -> anyhow::Result<()> {
-    let task = std::env::args().nth(1);
-    match task.as_deref() {
-        Some("ci") => {
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use xtask::grid::GridPreset;
+use xtask::{GridOptions, Mode};
+
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "Project automation for Advent")]
+struct Cli {
+    #[command(subcommand)]
+    task: Task,
+}
+
+#[derive(Subcommand)]
+enum Task {
+    /// Run the test suite as CI does.
+    Ci,
+    /// Train the paper's ablation grid (LSM depth, CE/FI, GSM, regularizers) and write its
+    /// tables, verdicts and figures.
+    Ablate {
+        #[command(flatten)]
+        grid: GridArgs,
+        /// Only these tables, comma separated: depth, policy, gsm, reg.
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+    },
+    /// Train Advent and every baseline the project can train, and write the main,
+    /// complexity and per-condition tables and the prediction grid.
+    Compare {
+        #[command(flatten)]
+        grid: GridArgs,
+    },
+}
+
+#[derive(clap::Args)]
+struct GridArgs {
+    /// smoke (minutes, proves the plumbing), quick (the committed docs/results/quick, about
+    /// 90 minutes on two cores), paper (the paper's settings, a GPU job).
+    #[arg(long, default_value = "quick")]
+    preset: GridPreset,
+    /// Seeds 0..N (default: 2 for smoke, 3 otherwise).
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Override a key of the base config of every run (repeatable), e.g. `--set model.width=0.5`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// The data set's root (`data.root`; other layouts also need `--set data.kind=carla|apollo|cityscapes`).
+    #[arg(long, value_name = "DIR")]
+    data: Option<PathBuf>,
+    /// Where the tables and figures go (default docs/results/<preset>); the run folders go in
+    /// its `runs/`.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Runs trained at once (each gets cores / jobs threads).
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Print one self-contained command line per run (after the data's, when it is
+    /// generated) and stop, for a scheduler; then render with --render-only.
+    #[arg(long, conflicts_with_all = ["render_only", "check"])]
+    print_commands: bool,
+    /// Rebuild every table and figure from the run folders without training.
+    #[arg(long, conflicts_with = "check")]
+    render_only: bool,
+    /// Fail, naming the file, when a table or figure on disk is stale against its run
+    /// folders or this code.
+    #[arg(long)]
+    check: bool,
+    /// The advent-cli binary to run (default: $ADVENT_CLI, else the workspace's, built in
+    /// release).
+    #[arg(long, value_name = "PATH")]
+    advent_cli: Option<PathBuf>,
+}
+
+impl GridArgs {
+    fn options(self) -> GridOptions {
+        let mut sets = self.sets;
+        if let Some(d) = &self.data {
+            sets.push(format!("data.root={}", d.display()));
+        }
+        let mode = if self.print_commands {
+            Mode::PrintCommands
+        } else if self.render_only {
+            Mode::RenderOnly
+        } else if self.check {
+            Mode::Check
+        } else {
+            Mode::Run
+        };
+        let words: Vec<String> = std::env::args().skip(1).map(|a| xtask::runs::shell_quote(&a)).collect();
+        GridOptions {
+            preset: self.preset,
+            seeds: self.seeds.unwrap_or_else(|| self.preset.default_seeds()),
+            sets,
+            out: self.out.unwrap_or_else(|| xtask::report::default_out(self.preset.name())),
+            jobs: self.jobs.max(1),
+            mode,
+            advent_cli: self.advent_cli,
+            command: format!("cargo xtask {}", words.join(" ")),
+        }
+    }
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().task {
+        Task::Ci => {
             let status = Command::new(env!("CARGO")).args(["test", "--workspace", "--locked"]).status()?;
             anyhow::ensure!(status.success(), "cargo test failed");
             Ok(())
         }
-        Some(other) => anyhow::bail!("unknown task `{other}`; available: ci"),
-        None => {
-            eprintln!("usage: cargo xtask <task>\n\ntasks:\n  ci    run the test suite as CI does");
-            Ok(())
-        }
+        Task::Ablate { grid, only } => xtask::ablate(&grid.options(), &only),
+        Task::Compare { grid } => xtask::compare_cmd(&grid.options()),
     }
 }

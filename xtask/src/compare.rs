@@ -1,0 +1,281 @@
+//! `cargo xtask compare`: Advent against every model the project can train, on the data at
+//! hand: the main table (with the paper's beside it), the complexity table (parameters,
+//! GFLOPs and MACs, frames/s measured here by `advent-cli bench`), mIoU per test condition,
+//! and the qualitative grid (frame, ground truth, each method's prediction, one row per
+//! condition).
+//!
+//! The inputs of every output live under the runs folder (evaluations, `bench.json`, the
+//! grid's frames and predictions as small PNGs), so `--render-only` and `--check` need
+//! neither the checkpoints nor the data set.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use advent_metrics::table::{summary_best, SummaryRow};
+use advent_metrics::{Format, MeanStd};
+use advent_train::bench::BenchReport;
+use advent_train::config::Config;
+use anyhow::{Context, Result};
+
+use crate::grid::{self, Model};
+use crate::report::{self, cell, row_of, Body, Output, RunResult};
+use crate::runs::Run;
+
+/// The name of the qualitative grid's folder under the runs folder.
+pub const FRAMES: &str = "grid-frames";
+
+/// Measures each model's cost with `advent-cli bench` into `RUNS/SLUG/bench.json`, unless
+/// it is there already.
+pub fn bench(bin: &Path, preset: &str, models: &[(Model, Run)], iterations: usize, threads: usize) -> Result<()> {
+    for (m, run) in models {
+        let path = bench_path(run);
+        if path.is_file() {
+            continue;
+        }
+        eprintln!("measuring the cost of {} (advent-cli bench, {iterations} iterations)", m.name);
+        let mut args = vec!["bench".to_string(), "--preset".into(), preset.to_string()];
+        for s in run.sets.iter().filter(|s| !s.starts_with("train.seed=")) {
+            args.push("--set".into());
+            args.push(s.clone());
+        }
+        args.extend(["--iterations".into(), iterations.to_string(), "--json".into(), path.display().to_string()]);
+        let log = path.with_extension("log");
+        crate::runs::run_cli(bin, &args, threads, &log, &mut |_| {})?;
+    }
+    Ok(())
+}
+
+fn bench_path(run: &Run) -> PathBuf {
+    run.dir.parent().expect("a run folder has a parent").join("bench.json")
+}
+
+/// One row of the qualitative grid: a test condition, its sequence and frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridRow {
+    /// The condition (weather) name.
+    pub condition: String,
+    /// The sequence's folder of frames.
+    pub frames_dir: PathBuf,
+    /// File stem of the chosen frame.
+    pub stem: String,
+    /// A file-name-safe name of the sequence.
+    pub key: String,
+}
+
+/// The qualitative grid's rows: the first test sequence of each condition, at its last
+/// frame (the one with the most temporal context), whose frame and coloured ground truth
+/// are copied to `RUNS/grid-frames/KEY-rgb.png` and `KEY-gt.png`.
+pub fn prepare_grid(cfg: &Config, runs: &Path) -> Result<Vec<GridRow>> {
+    let ds = advent_data::Dataset::open(&cfg.data.root, &advent_data::LoadOptions::default())
+        .with_context(|| format!("opening {} for the prediction grid", cfg.data.root.display()))?;
+    let dir = runs.join(FRAMES);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut rows = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    for (si, seq) in ds.sequences.iter().enumerate() {
+        let condition = seq.weather.clone().unwrap_or_else(|| "unknown".to_string());
+        if seq.split != advent_data::Split::Test || seq.frames.is_empty() || !seen.insert(condition.clone()) {
+            continue;
+        }
+        let t = seq.frames.len() - 1;
+        let frame = &seq.frames[t];
+        let key: String = seq.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
+        let stem = frame.image.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let rgb = ds.read_rgb(si, t)?;
+        image::RgbImage::from_raw(rgb.width, rgb.height, rgb.data)
+            .expect("a frame holds width × height × 3 bytes")
+            .save(dir.join(format!("{key}-rgb.png")))?;
+        let label = ds.read_label(si, t)?;
+        let gt = image::RgbImage::from_fn(label.width, label.height, |x, y| {
+            let id = label.data[(y * label.width + x) as usize];
+            image::Rgb(if id == advent_data::classes::IGNORE { [0, 0, 0] } else { ds.classes.color(id) })
+        });
+        gt.save(dir.join(format!("{key}-gt.png")))?;
+        let frames_dir = frame.image.parent().expect("a frame has a folder").to_path_buf();
+        rows.push(GridRow { condition, frames_dir, stem, key });
+    }
+    let list: String = rows.iter().map(|r| format!("{}\t{}\n", r.key, r.condition)).collect();
+    std::fs::write(dir.join("rows.tsv"), list)
+        .with_context(|| format!("writing {}", dir.join("rows.tsv").display()))?;
+    Ok(rows)
+}
+
+/// Predicts each grid row's sequence with `run` (streaming, so LSM sees the frames before)
+/// and keeps the chosen frame as `RUN_PARENT/grid/KEY.png`.
+pub fn predict_grid(bin: &Path, run: &Run, rows: &[GridRow], threads: usize) -> Result<()> {
+    let keep = run.dir.parent().expect("a run folder has a parent").join("grid");
+    for r in rows {
+        let target = keep.join(format!("{}.png", r.key));
+        if target.is_file() {
+            continue;
+        }
+        let tmp = keep.join(format!(".predict-{}", r.key));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let args: Vec<String> = vec![
+            "predict".into(),
+            "--run".into(),
+            run.dir.display().to_string(),
+            "--input".into(),
+            r.frames_dir.display().to_string(),
+            "--out".into(),
+            tmp.display().to_string(),
+        ];
+        crate::runs::run_cli(bin, &args, threads, &keep.join("predict.log"), &mut |_| {})?;
+        std::fs::rename(tmp.join(format!("{}.png", r.stem)), &target)
+            .with_context(|| format!("keeping the prediction of {} as {}", r.key, target.display()))?;
+        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
+    }
+    Ok(())
+}
+
+/// The comparison's outputs: `main.{md,tex,csv}`, `complexity.md`, `conditions.md` and,
+/// when its inputs are there, `predictions.png`. `results[m]` holds model `m`'s finished
+/// runs; `data_name` names the data set of the column group.
+pub fn outputs(
+    models: &[(Model, Run)],
+    results: &[Vec<RunResult>],
+    runs_root: &Path,
+    data_name: &str,
+    intro: &str,
+) -> Result<Vec<Output>> {
+    let ours: Vec<SummaryRow> = models
+        .iter()
+        .zip(results)
+        .map(|((m, _), rs)| row_of(m.name, rs, |r| Some(&r.test.overall)))
+        .collect::<Result<_>>()?;
+    let counts: Vec<String> =
+        models.iter().zip(results).map(|((m, _), rs)| format!("{} {}", m.name, rs.len())).collect();
+
+    // The main table.
+    let mut md = format!("# Advent against the baselines\n\n{intro}\n\n");
+    md += &format!(
+        "## Ours: {data_name}, test split\n\nLabel-free evaluation; mean ± sample std over seeds, the best mean of each column in \
+         bold. Finished runs: {}.\n\n",
+        counts.join(", ")
+    );
+    md += &summary_best(&ours, "Method", Format::Markdown);
+    md += "\n## The paper's Table \"perf_comp\"\n\nIts numbers, for reference (its data, full-size models, 200 epochs on GPUs). \
+           Rows marked † are baselines this project cannot train yet.\n\n";
+    let trained = models.iter().map(|(m, _)| (m.name.to_string(), m.paper));
+    let untrained = grid::untrained_baselines().into_iter().map(|u| (format!("{} †", u.name), u.paper));
+    let all: Vec<(String, grid::PaperPerf)> = untrained.chain(trained).collect();
+    for (g, name) in ["Apolloscape", "CARLA_ADV"].iter().enumerate() {
+        let rows: Vec<SummaryRow> = all.iter().map(|(n, p)| grid::paper_row(n, &p[g])).collect();
+        md += &format!("\n{name}:\n\n");
+        md += &summary_best(&rows, "Method", Format::Markdown);
+    }
+    let tex = format!("% ours: {data_name}, test split, label-free\n{}", summary_best(&ours, "Method", Format::Latex));
+    let csv = summary_best(&ours, "Method", Format::Csv);
+
+    // The complexity table.
+    let mut cx = format!(
+        "# Complexity\n\n{intro}\n\nMeasured here by `advent-cli bench` (the code behind every number below; FLOPs = 2 × \
+         multiply-adds of one forward pass of one image, the unfolding not counted; frames/s of batch-1 inference, median of \
+         its runs) at the preset's input size. The paper's Table \"flops_and_fps\" beside it (its input size and GPUs).\n\n"
+    );
+    cx += "| Model | Parameters (M) | GFLOPs | GMACs | frames/s | device | input | paper GFLOPs | paper FPS |\n";
+    cx += "|:--|--:|--:|--:|--:|:--|:--|--:|--:|\n";
+    for (m, run) in models {
+        let path = bench_path(run);
+        let (params, gflops, gmacs, fps, device, input) = match std::fs::read_to_string(&path) {
+            Ok(t) => {
+                let b: BenchReport =
+                    serde_json::from_str(&t).with_context(|| format!("{} is not a bench report", path.display()))?;
+                (
+                    format!("{:.3}", b.parameters as f64 / 1e6),
+                    format!("{:.3}", b.gflops),
+                    format!("{:.3}", b.gflops / 2.0),
+                    format!("{:.1}", b.inference_fps),
+                    b.device.clone(),
+                    format!("{}×{}", b.size[0], b.size[1]),
+                )
+            }
+            Err(_) => ("—".into(), "—".into(), "—".into(), "—".into(), "not measured".into(), "—".into()),
+        };
+        cx += &format!(
+            "| {} | {params} | {gflops} | {gmacs} | {fps} | {device} | {input} | {:.2} | {:.2} |\n",
+            m.name, m.paper_cost.0, m.paper_cost.1
+        );
+    }
+    for u in grid::untrained_baselines() {
+        let (g, f) = u.paper_cost;
+        cx += &format!("| {} † | — | — | — | — | not trainable here yet | — | {g:.2} | {f:.2} |\n", u.name);
+    }
+
+    // mIoU per test condition.
+    let mut conditions: BTreeMap<String, Vec<Option<MeanStd>>> = BTreeMap::new();
+    for (k, rs) in results.iter().enumerate() {
+        let names: std::collections::BTreeSet<&String> = rs.iter().flat_map(|r| r.test.by_weather.keys()).collect();
+        for name in names {
+            let v: Vec<f64> = rs.iter().filter_map(|r| r.test.by_weather.get(name).and_then(|x| x.miou)).collect();
+            let e = conditions.entry(name.clone()).or_insert_with(|| vec![None; models.len()]);
+            e[k] = if v.is_empty() { None } else { Some(MeanStd::of(&v)?) };
+        }
+    }
+    let mut cond = format!(
+        "# mIoU per test condition\n\n{intro}\n\nTest split, label-free, mean ± sample std over seeds; one row per held-out \
+         weather or mixture, so a reader sees where temporal context helps.\n\n| Condition |"
+    );
+    for (m, _) in models {
+        cond += &format!(" {} |", m.name);
+    }
+    cond += "\n|:--|";
+    cond += &"--:|".repeat(models.len());
+    cond += "\n";
+    for (name, cells) in &conditions {
+        cond += &format!("| {} |", name.replace('|', "\\|"));
+        for c in cells {
+            cond += &format!(" {} |", cell(*c));
+        }
+        cond += "\n";
+    }
+
+    let mut out = vec![
+        Output { name: "main.md".into(), body: Body::Text(md) },
+        Output { name: "main.tex".into(), body: Body::Text(tex) },
+        Output { name: "main.csv".into(), body: Body::Text(csv) },
+        Output { name: "complexity.md".into(), body: Body::Text(cx) },
+        Output { name: "conditions.md".into(), body: Body::Text(cond) },
+    ];
+    if let Some(img) = prediction_grid(models, runs_root)? {
+        out.push(Output { name: "predictions.png".into(), body: Body::Png(img) });
+    }
+    Ok(out)
+}
+
+/// The qualitative grid from the files [`prepare_grid`] and [`predict_grid`] left, or
+/// `None` when they are not there (the grid has not been predicted yet).
+fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image::RgbImage>> {
+    let dir = runs.join(FRAMES);
+    let Ok(list) = std::fs::read_to_string(dir.join("rows.tsv")) else { return Ok(None) };
+    let mut columns = vec!["frame".to_string(), "ground truth".to_string()];
+    columns.extend(models.iter().map(|(m, _)| m.name.to_string()));
+    let mut rows = Vec::new();
+    for line in list.lines() {
+        let Some((key, condition)) = line.split_once('\t') else { continue };
+        let mut paths = vec![dir.join(format!("{key}-rgb.png")), dir.join(format!("{key}-gt.png"))];
+        paths.extend(
+            models.iter().map(|(_, r)| {
+                r.dir.parent().expect("a run folder has a parent").join("grid").join(format!("{key}.png"))
+            }),
+        );
+        let mut cells = Vec::new();
+        for p in &paths {
+            match image::open(p) {
+                Ok(i) => cells.push(i.to_rgb8()),
+                Err(_) => return Ok(None),
+            }
+        }
+        rows.push((condition.to_string(), cells));
+    }
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    let title = "Predictions on the test split, one row per condition (seed 0, label-free, CARLA palette)";
+    Ok(Some(crate::plot::image_grid(title, &columns, &rows)?))
+}
+
+/// `report::load` for each seed of each model's runs.
+pub fn results(runs: &[Vec<Run>]) -> Result<Vec<Vec<RunResult>>> {
+    runs.iter().map(|rs| rs.iter().filter_map(|r| report::load(r).transpose()).collect()).collect()
+}
