@@ -99,9 +99,13 @@ pub struct PredictArgs {
     /// A sequence folder: frames (PNG/JPEG) in name order, or a CARLA sequence with `rgb/`.
     #[arg(long, value_name = "SEQUENCE_DIR")]
     input: PathBuf,
-    /// Output folder for the colour PNGs (created).
+    /// Output folder for the PNGs (created). An existing non-empty folder is refused unless it
+    /// holds an earlier prediction of the same run; the input's own folder always is.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
+    /// Write into a non-empty --out even when it holds other files (they may be overwritten).
+    #[arg(long)]
+    overwrite: bool,
     /// Put each frame to the left of its prediction.
     #[arg(long, conflicts_with = "ids")]
     side_by_side: bool,
@@ -314,7 +318,7 @@ pub fn predict(args: &PredictArgs) -> Result<()> {
         (false, true) => advent_train::predict::Output::SideBySide,
         (false, false) => advent_train::predict::Output::Colour,
     };
-    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, output, &mut cli)?;
+    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, output, args.overwrite, &mut cli)?;
     println!("wrote {n} predictions to {}", args.out.display());
     Ok(())
 }

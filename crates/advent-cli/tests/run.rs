@@ -81,10 +81,42 @@ fn train_eval_predict_on_a_tiny_world() {
     );
     assert!(o.status.success(), "{}", text(&o));
     let frames = std::fs::read_dir(seq.join("rgb")).unwrap().count();
-    let written: Vec<_> = std::fs::read_dir(cwd.join("pred")).unwrap().map(|e| e.unwrap().path()).collect();
+    let written: Vec<_> = std::fs::read_dir(cwd.join("pred"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "png"))
+        .collect();
     assert_eq!(written.len(), frames, "one picture per frame");
+    assert!(cwd.join("pred/.advent-predict").is_file(), "the folder is marked as this run's prediction");
     let img = image::open(&written[0]).unwrap();
     assert_eq!((img.width(), img.height()), (2 * 64, 32), "frame and prediction side by side at the frame's size");
+
+    // Nothing is lost: predicting again into the run's own earlier output is fine; into a
+    // folder of other files, or into the frames' own folder, it is refused and the files
+    // stay as they were; --overwrite allows the first, never the second.
+    let again = ["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "pred", "--side-by-side"];
+    assert!(cli(cwd, &again).status.success());
+    std::fs::create_dir_all(cwd.join("mine")).unwrap();
+    std::fs::write(cwd.join("mine/000000.png"), b"my own file").unwrap();
+    let into_mine = ["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "mine"];
+    let o = cli(cwd, &into_mine);
+    assert!(
+        !o.status.success() && text(&o).contains("mine: is not empty") && text(&o).contains("--overwrite"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(std::fs::read(cwd.join("mine/000000.png")).unwrap(), b"my own file");
+    let mut forced = into_mine.to_vec();
+    forced.push("--overwrite");
+    assert!(cli(cwd, &forced).status.success());
+    let rgb = seq.join("rgb");
+    let before = std::fs::read(rgb.join("000000.png")).unwrap();
+    for out in [rgb.to_str().unwrap(), seq.to_str().unwrap()] {
+        let o =
+            cli(cwd, &["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", out, "--overwrite"]);
+        assert!(!o.status.success() && text(&o).contains("never written among the frames"), "{}", text(&o));
+    }
+    assert_eq!(std::fs::read(rgb.join("000000.png")).unwrap(), before);
 
     // Class ids instead of colours, scored by `metrics` against the sequence's own labels
     // (CARLA tags in the red channel): every frame of the sequence is scored.

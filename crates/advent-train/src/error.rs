@@ -38,6 +38,14 @@ pub enum TrainError {
         /// What is wrong.
         message: String,
     },
+    /// An output folder that writing into would lose data (`predict --out`).
+    #[error("{}: {message}", path.display())]
+    Output {
+        /// The folder.
+        path: PathBuf,
+        /// Why nothing was written there.
+        message: String,
+    },
     /// `--resume` with a config that changes the computation.
     #[error("cannot resume {}: config key `{key}` is {requested} but the run was started with {saved}", run.display())]
     ResumeMismatch {

@@ -72,14 +72,70 @@ pub enum Output {
     Ids,
 }
 
+/// The file that marks a folder as `predict`'s output, naming the run that wrote it.
+pub const MARKER: &str = ".advent-predict";
+
+/// Makes `out` ready for the predictions of `run` over `frames` (of the input folder
+/// `input`) without losing anything: never the input folder or the frames' folder (not even
+/// with `overwrite`); an existing non-empty folder only when it holds nothing but an
+/// earlier prediction of the same run (its [`MARKER`] and PNGs), or with `overwrite`.
+/// Writes the marker.
+pub fn prepare_output(run: &Path, input: &Path, frames: &[PathBuf], out: &Path, overwrite: bool) -> Result<()> {
+    let canon = |p: &Path| std::fs::canonicalize(p).map_err(|e| TrainError::io(p, e));
+    let marker = format!("run = {:?}\n", canon(run)?.display().to_string());
+    if out.exists() {
+        let here = canon(out)?;
+        let frames_dir = frames.first().and_then(|f| f.parent()).unwrap_or(input);
+        if here == canon(input)? || here == canon(frames_dir)? {
+            return Err(TrainError::Output {
+                path: out.to_path_buf(),
+                message: "is the input sequence's folder: predictions are never written among the frames; choose another --out"
+                    .to_string(),
+            });
+        }
+        let entries: Vec<PathBuf> = std::fs::read_dir(out)
+            .map_err(|e| TrainError::io(out, e))?
+            .map(|e| e.map(|e| e.path()).map_err(|e| TrainError::io(out, e)))
+            .collect::<Result<_>>()?;
+        let ours = std::fs::read_to_string(out.join(MARKER)).is_ok_and(|t| t == marker);
+        let only_pngs = entries.iter().all(|p| {
+            p.file_name().is_some_and(|n| n == MARKER)
+                || (p.is_file() && p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
+        });
+        if !(entries.is_empty() || overwrite || ours && only_pngs) {
+            let first = entries.iter().find(|p| p.file_name().is_none_or(|n| n != MARKER)).unwrap_or(&entries[0]);
+            let why =
+                if ours { "holds files that are not predictions" } else { "is not an earlier prediction of this run" };
+            return Err(TrainError::Output {
+                path: out.to_path_buf(),
+                message: format!(
+                    "is not empty ({} entries, among them {}) and {why}; choose an empty or new folder, or pass --overwrite",
+                    entries.len(),
+                    first.display()
+                ),
+            });
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    checkpoint::atomic_write(&out.join(MARKER), marker.as_bytes())
+}
+
 /// Predicts every frame of `input` with the run at `run` into `out` (created), one PNG per
 /// frame under the frame's file name, at the frame's size. Returns the number of frames
-/// written.
-pub fn predict(run: &Path, input: &Path, out: &Path, output: Output, observer: &mut dyn Observer) -> Result<usize> {
+/// written. `out` is checked first by [`prepare_output`]: nothing is overwritten that is not
+/// an earlier prediction of the same run, unless `overwrite`.
+pub fn predict(
+    run: &Path,
+    input: &Path,
+    out: &Path,
+    output: Output,
+    overwrite: bool,
+    observer: &mut dyn Observer,
+) -> Result<usize> {
     let (cfg, net, device) = load_run(run)?;
     let classes = class_set(&cfg);
     let frames = sequence_frames(input)?;
-    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    prepare_output(run, input, &frames, out, overwrite)?;
     let [h, w] = cfg.data.size;
     let bc = cfg.batch_config();
     let mut stream = cfg.lsm_config().map(|l| Stream::new(l.depth, l.derivative));
