@@ -393,7 +393,7 @@ pub fn describe(cfg: &Config) -> String {
         RegKind::Urs => format!("URs ({} layers, {} anchors a class)", cfg.reg.layers, cfg.reg.anchors_per_class),
     };
     format!(
-        "{lsm}, {gsm}, {reg}; {:?} DeepLabv3+ at width {}, {}×{}; {} epochs, batch {}, {:?} lr {}",
+        "{lsm}, {gsm}, {reg}; {:?} DeepLabv3+ at width {}, {}×{}; {} epochs, batch {}, {:?} lr {} ({:?} schedule)",
         cfg.model.backbone,
         cfg.model.width,
         cfg.data.size[0],
@@ -401,6 +401,7 @@ pub fn describe(cfg: &Config) -> String {
         cfg.train.epochs,
         cfg.train.batch_size,
         cfg.train.optimizer,
-        cfg.train.lr
+        cfg.train.lr,
+        cfg.train.schedule
     )
 }

@@ -353,6 +353,17 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
     md += "Ours: test split, label-free evaluation; mean ± sample std over seeds, the best mean of each column in bold.\n\n";
     md += &summary_best(&ours, table.first, Format::Markdown);
     md += &format!("\nFinished runs per row: {}.\n", seeds.join(", "));
+    let val: Vec<crate::plot::Series> = table
+        .rows
+        .iter()
+        .zip(results)
+        .map(|(row, runs)| {
+            crate::plot::Series::over_seeds(row.label, runs.iter().map(|r| &r.epochs[..]), |l| l.val_miou.flatten())
+        })
+        .collect();
+    if let Some(line) = plateau(&val) {
+        md += &format!("\n{line}\n");
+    }
     md += &format!(
         "\n## Verdicts\n\nOn test mIoU, Welch's one-sided t-test over seeds at α = {ALPHA} (a claim is confirmed only when the \
          difference is significant in its direction, reversed when significant the other way).\n\n{}\n",
@@ -418,6 +429,30 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
         outputs.push(Output { name: format!("{}-val-{file}.png", table.id), body: Body::Png(img) });
     }
     Ok(outputs)
+}
+
+/// Whether training ran long enough to compare: each row's change in mean validation mIoU
+/// over the last quarter of its epochs, beside its seed std at the end. `None` without
+/// curves of at least 4 epochs.
+pub fn plateau(series: &[crate::plot::Series]) -> Option<String> {
+    let parts: Vec<String> = series
+        .iter()
+        .filter_map(|s| {
+            let last = s.points.last()?;
+            let from_epoch = (last.0 - (last.0 / 4.0).floor()).max(1.0);
+            let from = s.points.iter().find(|p| p.0 == from_epoch)?;
+            (last.0 >= 4.0).then(|| format!("{} {:+.2} (seed std {:.2})", s.name, last.1 - from.1, last.2))
+        })
+        .collect();
+    let epochs = series.iter().filter_map(|s| s.points.last()).map(|p| p.0).fold(0.0, f64::max);
+    (!parts.is_empty()).then(|| {
+        format!(
+            "Did training run long enough? Mean validation mIoU over the last quarter of the epochs (from epoch {} to {}): {}.",
+            epochs - (epochs / 4.0).floor(),
+            epochs,
+            parts.join(", ")
+        )
+    })
 }
 
 /// `mean ± std`, the mean alone, or `—`.

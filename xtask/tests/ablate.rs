@@ -324,3 +324,15 @@ fn check_catches_stale_files() {
     let err = xtask::ablate(&check, &[]).unwrap_err().to_string();
     assert!(err.contains("policy-val-mf1.png"), "{err}");
 }
+
+#[test]
+fn plateau_line_reads_the_last_quarter() {
+    // 8 epochs, validation 11, 12, ..., 18 with std 0.5: the last quarter is epoch 6 (16)
+    // to 8 (18), +2.00; with 3 epochs there is no quarter to speak of.
+    let s =
+        xtask::plot::Series { name: "A".into(), points: (1..=8).map(|e| (e as f64, 10.0 + e as f64, 0.5)).collect() };
+    let line = xtask::report::plateau(std::slice::from_ref(&s)).unwrap();
+    assert!(line.contains("from epoch 6 to 8") && line.contains("A +2.00 (seed std 0.50)"), "{line}");
+    let short = xtask::plot::Series { name: "B".into(), points: s.points[..3].to_vec() };
+    assert!(xtask::report::plateau(&[short]).is_none());
+}
