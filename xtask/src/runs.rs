@@ -108,8 +108,9 @@ pub fn dedup(runs: Vec<Run>) -> Vec<Run> {
 pub fn status(run: &Run) -> Result<Status> {
     let dir = RunDir::new(&run.dir);
     if !dir.config().is_file() {
+        // A killed run can leave its (released) lock file and nothing else.
         let empty = match std::fs::read_dir(&run.dir) {
-            Ok(mut d) => d.next().is_none(),
+            Ok(d) => d.flatten().all(|e| e.file_name() == advent_train::train::LOCK),
             Err(_) => true,
         };
         if !empty {

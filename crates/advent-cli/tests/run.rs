@@ -294,3 +294,35 @@ fn resume_or_start_starts_an_empty_folder_and_resumes_a_started_one() {
     let o = cli(cwd, &both);
     assert!(!o.status.success() && text(&o).contains("cannot be used with"), "{}", text(&o));
 }
+
+#[test]
+fn one_training_process_per_run_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let mut args: Vec<&str> = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&["--set", "train.epochs=500", "--set", "eval.every=0", "--out", "runs/busy"]);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_advent-cli"))
+        .current_dir(cwd)
+        .args(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let config = cwd.join("runs/busy/config.toml");
+    let start = std::time::Instant::now();
+    while !config.is_file() && start.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // A second training process on the same folder is refused, naming the first's PID, and
+    // writes nothing there.
+    let o = cli(cwd, &["train", "--out", "runs/busy", "--resume", "--set", "train.device=cpu"]);
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains(&format!("another training process (PID {})", child.id())), "{t}");
+    assert!(child.try_wait().unwrap().is_none(), "the first run ended before the check");
+    child.kill().unwrap(); // SIGKILL: no destructor runs
+    child.wait().unwrap();
+    // The kernel released the lock with the process.
+    let lock = std::fs::File::options().read(true).write(true).open(cwd.join("runs/busy/.lock")).unwrap();
+    fs4::FileExt::try_lock(&lock).expect("a dead run leaves no lock held");
+}

@@ -38,6 +38,14 @@ pub enum TrainError {
         /// What is wrong.
         message: String,
     },
+    /// Another live process trains in this run folder (it holds the folder's lock).
+    #[error("{}: another training process (PID {holder}) is using this run folder; wait for it or stop it", run.display())]
+    RunLocked {
+        /// The run folder.
+        run: PathBuf,
+        /// The PID the lock file names (`unknown` if it names none).
+        holder: String,
+    },
     /// An output folder that writing into would lose data (`predict --out`).
     #[error("{}: {message}", path.display())]
     Output {

@@ -33,4 +33,4 @@ pub use error::{Result, TrainError};
 pub use eval::{evaluate, EvalRecord, Evaluation};
 pub use network::Network;
 pub use observer::{EpochLog, Observer, Quiet, StepReport};
-pub use train::{train, Outcome, RunDir};
+pub use train::{train, Outcome, RunDir, RunLock};

@@ -25,6 +25,17 @@ use crate::eval::{evaluate, EvalRecord};
 use crate::network::{seed_of, Network, Stream};
 use crate::observer::{EpochLog, Observer, StepReport};
 
+/// The lock file of a run folder (see [`RunDir::lock`]).
+pub const LOCK: &str = ".lock";
+
+/// A run folder's exclusive lock, held while it lives: one training process a folder. The
+/// operating system releases it when the process ends, however it ends (an advisory
+/// `flock`), so a killed run never leaves its folder locked.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
 /// The files of a run folder.
 #[derive(Debug, Clone)]
 pub struct RunDir {
@@ -54,6 +65,35 @@ impl RunDir {
         match labels {
             EvalLabels::LabelFree => self.root.join(format!("eval-{split}.json")),
             EvalLabels::Oracle => self.root.join(format!("eval-{split}-oracle.json")),
+        }
+    }
+
+    /// Takes the folder's lock (creating the folder), writing this process's PID into it;
+    /// [`TrainError::RunLocked`], naming the holder's PID, when another process has it.
+    pub fn lock(&self) -> Result<RunLock> {
+        use std::io::Write;
+        std::fs::create_dir_all(&self.root).map_err(|e| TrainError::io(&self.root, e))?;
+        let path = self.root.join(LOCK);
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| TrainError::io(&path, e))?;
+        // fs4's call by name: Rust 1.89+ has an inherent `File::try_lock` of another type.
+        match fs4::FileExt::try_lock(&file) {
+            Ok(()) => {
+                file.set_len(0).map_err(|e| TrainError::io(&path, e))?;
+                write!(file, "{}", std::process::id()).map_err(|e| TrainError::io(&path, e))?;
+                Ok(RunLock { _file: file })
+            }
+            Err(fs4::TryLockError::WouldBlock) => {
+                let holder = std::fs::read_to_string(&path).unwrap_or_default().trim().to_string();
+                let holder = if holder.is_empty() { "unknown".to_string() } else { holder };
+                Err(TrainError::RunLocked { run: self.root.clone(), holder })
+            }
+            Err(fs4::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
         }
     }
 
@@ -109,6 +149,7 @@ pub struct Outcome {
 /// `resume`), then evaluates on the test split.
 pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer) -> Result<Outcome> {
     let dir = RunDir::new(run);
+    let _lock = dir.lock()?;
     prepare(cfg, &dir, resume)?;
     let device = device(cfg.train.device)?;
     let ds = crate::data::open(cfg, observer)?;
@@ -148,8 +189,8 @@ fn prepare(cfg: &Config, dir: &RunDir, resume: bool) -> Result<()> {
         if let Some((key, requested, saved)) = cfg.computation_diff(&saved) {
             return Err(TrainError::ResumeMismatch { run: dir.root.clone(), key, requested, saved });
         }
-    } else if let Ok(mut entries) = std::fs::read_dir(&dir.root) {
-        if entries.next().is_some() {
+    } else if let Ok(entries) = std::fs::read_dir(&dir.root) {
+        if entries.flatten().any(|e| e.file_name() != LOCK) {
             return Err(TrainError::checkpoint(
                 &dir.root,
                 "the run folder is not empty: pass --resume to continue it, or choose another --out",
