@@ -125,6 +125,8 @@ pub struct Table {
     pub id: &'static str,
     /// A title.
     pub title: &'static str,
+    /// A short name for its figures' titles.
+    pub figure: &'static str,
     /// The header of the first column.
     pub first: &'static str,
     /// The keys its rows vary (for the description).
@@ -144,6 +146,7 @@ pub fn ablation_tables() -> Vec<Table> {
     vec![
         Table {
             id: "depth",
+            figure: "LSM depth",
             title: "LSM depth",
             first: "Depth",
             varies: "`lsm.depth`",
@@ -175,6 +178,7 @@ pub fn ablation_tables() -> Vec<Table> {
         },
         Table {
             id: "policy",
+            figure: "Merge policy",
             title: "Merge policy: CE against FI",
             first: "Merge policy",
             varies: "`lsm.policy`",
@@ -196,6 +200,7 @@ pub fn ablation_tables() -> Vec<Table> {
         },
         Table {
             id: "gsm",
+            figure: "GSM",
             title: "GSM off against on",
             first: "GSM",
             varies: "`gsm.enabled`",
@@ -217,6 +222,7 @@ pub fn ablation_tables() -> Vec<Table> {
         },
         Table {
             id: "regularizers",
+            figure: "Regularizers",
             title: "Regularizers: CE, VRs, URs (2), URs (5)",
             first: "Loss",
             varies: "`reg.kind` and `reg.layers`",

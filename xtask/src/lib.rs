@@ -142,6 +142,8 @@ fn train_all(opts: &GridOptions, base: &Config, runs: &[Run], prov_name: &str) -
         return Ok(Some(bin));
     }
     let start = Instant::now();
+    // The tree the binary was built from, not the one at the end of a long grid.
+    let commit = report::commit();
     if let Some(args) = runs::synth_args(base) {
         // Once, before the runs, so that parallel runs never generate one world together.
         runs::run_cli(&bin, &args, threads, &opts.runs_root().join("data-synth.log"), &mut |_| {})?;
@@ -153,7 +155,7 @@ fn train_all(opts: &GridOptions, base: &Config, runs: &[Run], prov_name: &str) -
         .sum::<Result<f64>>()?;
     let prov = Provenance {
         command: opts.command.clone(),
-        commit: report::commit(),
+        commit,
         device: report::device(threads),
         date: report::today(),
         preset: opts.preset.name().to_string(),
@@ -263,5 +265,13 @@ pub fn compare_cmd(opts: &GridOptions) -> Result<()> {
     };
     let results = compare::results(&per_model)?;
     let outputs = compare::outputs(&seed0, &results, &opts.runs_root(), &data_name, &opts.intro(&base))?;
+    let grid = opts.out.join("predictions.png");
+    if opts.mode == Mode::Check && grid.is_file() && !outputs.iter().any(|o| o.name == "predictions.png") {
+        bail!(
+            "{}: cannot be checked, its inputs are missing ({} and each model's runs/*/grid)",
+            grid.display(),
+            opts.runs_root().join(compare::FRAMES).display()
+        );
+    }
     finish(opts, &outputs, "compare.json")
 }

@@ -42,6 +42,8 @@ pub struct Series {
     pub name: String,
     /// `(epoch, mean, std)`; std 0 for a single seed.
     pub points: Vec<(f64, f64, f64)>,
+    /// The most seeds behind a point.
+    pub seeds: usize,
 }
 
 impl Series {
@@ -59,6 +61,7 @@ impl Series {
                 }
             }
         }
+        let seeds = by_epoch.values().map(Vec::len).max().unwrap_or(0);
         let points = by_epoch
             .into_iter()
             .map(|(e, v)| {
@@ -66,12 +69,12 @@ impl Series {
                 (e as f64, m.mean, m.std.unwrap_or(0.0))
             })
             .collect();
-        Series { name: name.to_string(), points }
+        Series { name: name.to_string(), points, seeds }
     }
 }
 
 /// Figure size in pixels.
-const SIZE: (u32, u32) = (800, 500);
+const SIZE: (u32, u32) = (900, 520);
 
 /// A figure of `series` against epoch, titled `title`, the y axis labelled `y_label`.
 pub fn curves(title: &str, y_label: &str, series: &[Series]) -> Result<RgbImage> {
@@ -88,7 +91,7 @@ pub fn curves(title: &str, y_label: &str, series: &[Series]) -> Result<RgbImage>
         let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
         let pad = ((hi - lo) * 0.08).max(0.5);
         let mut chart = ChartBuilder::on(&root)
-            .caption(title, (FONT, 22))
+            .caption(title, (FONT, 21))
             .margin(14)
             .x_label_area_size(44)
             .y_label_area_size(56)

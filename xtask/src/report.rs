@@ -424,7 +424,7 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
             .zip(results)
             .map(|(row, runs)| crate::plot::Series::over_seeds(row.label, runs.iter().map(|r| &r.epochs[..]), get))
             .collect();
-        let title = format!("{}: validation {metric} by epoch ({preset}; mean over seeds, band ±1 std)", table.title);
+        let title = format!("{}: validation {metric} by epoch ({preset}; mean, band ±1 std over seeds)", table.figure);
         let img = crate::plot::curves(&title, &format!("validation {metric} (%)"), &series)?;
         outputs.push(Output { name: format!("{}-val-{file}.png", table.id), body: Body::Png(img) });
     }
@@ -441,7 +441,8 @@ pub fn plateau(series: &[crate::plot::Series]) -> Option<String> {
             let last = s.points.last()?;
             let from_epoch = (last.0 - (last.0 / 4.0).floor()).max(1.0);
             let from = s.points.iter().find(|p| p.0 == from_epoch)?;
-            (last.0 >= 4.0).then(|| format!("{} {:+.2} (seed std {:.2})", s.name, last.1 - from.1, last.2))
+            let spread = if s.seeds < 2 { "1 seed".to_string() } else { format!("seed std {:.2}", last.2) };
+            (last.0 >= 4.0).then(|| format!("{} {:+.2} ({spread})", s.name, last.1 - from.1))
         })
         .collect();
     let epochs = series.iter().filter_map(|s| s.points.last()).map(|p| p.0).fold(0.0, f64::max);
@@ -508,7 +509,8 @@ pub fn device(threads: usize) -> String {
         })
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    format!("CPU {model}, {cores} cores, {threads} threads a run")
+    let s = if threads == 1 { "" } else { "s" };
+    format!("CPU {model}, {cores} cores, {threads} thread{s} a run")
 }
 
 /// Today's date, UTC, as YYYY-MM-DD.
