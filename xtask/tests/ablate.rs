@@ -339,3 +339,22 @@ fn plateau_line_reads_the_last_quarter() {
     assert!(xtask::report::plateau(&[one]).unwrap().contains("C +2.00 (1 seed)"));
 }
 
+#[test]
+fn committed_quick_results_are_fresh() {
+    // docs/results/quick as committed is what this code renders from the run records
+    // committed beside it: a change to the renderer or to a record without rendering again
+    // fails here, naming the file.
+    let out = xtask::workspace_root().join("docs/results/quick");
+    let opts = GridOptions {
+        preset: GridPreset::Quick,
+        seeds: 3,
+        sets: vec![],
+        out,
+        jobs: 1,
+        mode: Mode::Check,
+        advent_cli: None,
+        command: "test".to_string(),
+    };
+    xtask::ablate(&opts, &[]).unwrap();
+    xtask::compare_cmd(&opts).unwrap();
+}
