@@ -9,6 +9,23 @@ fn cli(cwd: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_advent-cli")).current_dir(cwd).args(args).output().expect("advent-cli runs")
 }
 
+/// Starts advent-cli with `args` in `cwd`, its output discarded, and waits (two minutes at
+/// most) until `file` exists.
+fn spawn_until(cwd: &Path, args: &[&str], file: &Path) -> std::process::Child {
+    let child = Command::new(env!("CARGO_BIN_EXE_advent-cli"))
+        .current_dir(cwd)
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while !file.is_file() && start.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child
+}
+
 fn text(o: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
@@ -235,18 +252,8 @@ fn a_process_killed_mid_run_resumes_to_the_uninterrupted_weights() {
     // The same run, SIGKILLed once its first checkpoint is on disk, then resumed.
     let mut killed = base.clone();
     killed.extend_from_slice(&["--out", "runs/killed"]);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_advent-cli"))
-        .current_dir(cwd)
-        .args(&killed)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
     let ckpt = cwd.join("runs/killed/checkpoint.safetensors");
-    let start = std::time::Instant::now();
-    while !ckpt.is_file() && start.elapsed().as_secs() < 120 {
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    let mut child = spawn_until(cwd, &killed, &ckpt);
     child.kill().unwrap(); // SIGKILL: no destructor, no flush
     let status = child.wait().unwrap();
     assert!(ckpt.is_file(), "no checkpoint was written before the kill");
@@ -302,18 +309,7 @@ fn one_training_process_per_run_folder() {
     let mut args: Vec<&str> = vec!["train"];
     args.extend_from_slice(TINY);
     args.extend_from_slice(&["--set", "train.epochs=500", "--set", "eval.every=0", "--out", "runs/busy"]);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_advent-cli"))
-        .current_dir(cwd)
-        .args(&args)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let config = cwd.join("runs/busy/config.toml");
-    let start = std::time::Instant::now();
-    while !config.is_file() && start.elapsed().as_secs() < 120 {
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    let mut child = spawn_until(cwd, &args, &cwd.join("runs/busy/config.toml"));
     // A second training process on the same folder is refused, naming the first's PID, and
     // writes nothing there.
     let o = cli(cwd, &["train", "--out", "runs/busy", "--resume", "--set", "train.device=cpu"]);
