@@ -275,6 +275,20 @@ fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image:
     Ok(Some(crate::plot::image_grid(title, &columns, &rows)?))
 }
 
+/// Whether the grid's files are all there already (then neither the data set nor the
+/// checkpoints are needed again, as in a clean clone of committed results).
+pub fn grid_complete(models: &[(Model, Run)], runs: &Path) -> bool {
+    let dir = runs.join(FRAMES);
+    let Ok(list) = std::fs::read_to_string(dir.join("rows.tsv")) else { return false };
+    list.lines().filter_map(|l| l.split_once('\t')).all(|(key, _)| {
+        dir.join(format!("{key}-rgb.png")).is_file()
+            && dir.join(format!("{key}-gt.png")).is_file()
+            && models.iter().all(|(_, r)| {
+                r.dir.parent().expect("a run folder has a parent").join("grid").join(format!("{key}.png")).is_file()
+            })
+    })
+}
+
 /// `report::load` for each seed of each model's runs.
 pub fn results(runs: &[Vec<Run>]) -> Result<Vec<Vec<RunResult>>> {
     runs.iter().map(|rs| rs.iter().filter_map(|r| report::load(r).transpose()).collect()).collect()

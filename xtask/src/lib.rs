@@ -254,9 +254,11 @@ pub fn compare_cmd(opts: &GridOptions) -> Result<()> {
         let Some(bin) = train_all(opts, &base, &unique, "compare.json")? else { return Ok(()) };
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         compare::bench(&bin, opts.preset.cli_preset().name(), &seed0, 5, threads)?;
-        let rows = compare::prepare_grid(&base, &opts.runs_root())?;
-        for (_, run) in &seed0 {
-            compare::predict_grid(&bin, run, &rows, threads)?;
+        if !compare::grid_complete(&seed0, &opts.runs_root()) {
+            let rows = compare::prepare_grid(&base, &opts.runs_root())?;
+            for (_, run) in &seed0 {
+                compare::predict_grid(&bin, run, &rows, threads)?;
+            }
         }
     }
     let data_name = match base.data.kind {

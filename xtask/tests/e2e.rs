@@ -137,4 +137,14 @@ fn smoke_grid_end_to_end() {
     // 64×128 cells: four columns (frame, truth, two methods) and a row per test condition.
     assert!(grid.width() > 4 * 128 && grid.height() > 64, "{}×{}", grid.width(), grid.height());
     xtask::compare_cmd(&options(&a, &world, Mode::Check)).unwrap();
+
+    // As in a clean clone of committed results: no data set, no checkpoints. Both commands
+    // find every run finished and every input of their outputs there, and need neither.
+    std::fs::remove_dir_all(&world).unwrap();
+    for (ckpt, _) in mtimes(&a.join("runs")) {
+        std::fs::remove_file(ckpt).unwrap();
+    }
+    xtask::ablate(&opts, &only).unwrap();
+    xtask::compare_cmd(&opts).unwrap();
+    xtask::compare_cmd(&options(&a, &world, Mode::Check)).unwrap();
 }
