@@ -306,7 +306,7 @@ pub fn write(out: &Path, outputs: &[Output], header: &[String]) -> Result<()> {
 }
 
 /// Fails, naming every file, where what is on disk in `out` differs from `outputs` (headers
-/// aside; figures compared pixel by pixel) or is missing.
+/// aside; figures compared pixel by pixel, see [`same_figure`]) or is missing.
 pub fn check(out: &Path, outputs: &[Output]) -> Result<()> {
     let mut stale: Vec<String> = Vec::new();
     for o in outputs {
@@ -317,7 +317,7 @@ pub fn check(out: &Path, outputs: &[Output]) -> Result<()> {
                 Err(_) => false,
             },
             Body::Png(img) => match image::open(&path) {
-                Ok(disk) => disk.to_rgb8() == *img,
+                Ok(disk) => same_figure(&disk.to_rgb8(), img),
                 Err(_) => false,
             },
         };
@@ -329,6 +329,18 @@ pub fn check(out: &Path, outputs: &[Output]) -> Result<()> {
         bail!("stale against the run folders or the code (rerun with --render-only to update): {}", stale.join(", "));
     }
     Ok(())
+}
+
+/// Whether two renderings are the same figure: equal sizes and at most 0.1% of the pixels
+/// different. The slack is for the system's libm (plotters places ticks with `log10` and
+/// `powf`, which glibc may round differently on another processor); a changed number or
+/// label moves far more pixels than that.
+pub fn same_figure(a: &image::RgbImage, b: &image::RgbImage) -> bool {
+    if a.dimensions() != b.dimensions() {
+        return false;
+    }
+    let differ = a.pixels().zip(b.pixels()).filter(|(p, q)| p != q).count();
+    differ * 1000 <= (a.width() * a.height()) as usize
 }
 
 /// The outputs of one ablation table: `ID.md`, `ID.tex`, `ID.csv` and the curves

@@ -358,3 +358,18 @@ fn committed_quick_results_are_fresh() {
     xtask::ablate(&opts, &[]).unwrap();
     xtask::compare_cmd(&opts).unwrap();
 }
+
+#[test]
+fn figures_compare_with_a_slack_of_a_thousandth() {
+    // 100 × 100 pixels: 10 different pixels are the same figure, 11 are not; another size
+    // never is.
+    let a = image::RgbImage::new(100, 100);
+    let mut b = a.clone();
+    for x in 0..10 {
+        b.put_pixel(x, 0, image::Rgb([1, 0, 0]));
+    }
+    assert!(xtask::report::same_figure(&a, &b));
+    b.put_pixel(10, 0, image::Rgb([1, 0, 0]));
+    assert!(!xtask::report::same_figure(&a, &b));
+    assert!(!xtask::report::same_figure(&a, &image::RgbImage::new(100, 99)));
+}
