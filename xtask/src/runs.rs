@@ -48,8 +48,8 @@ pub enum Status {
     Finished,
 }
 
-/// The config of base overrides `base`, user overrides `user`, row overrides `row` and seed
-/// `seed`, over the `advent-cli` preset of `preset`.
+/// The `--set` overrides of one run, in the order they apply over `preset`'s advent-cli
+/// preset: the grid's base, the user's `user`, the row's `row`, then `train.seed=seed`.
 pub fn sets_for(preset: GridPreset, user: &[String], row: &[&str], seed: u64) -> Vec<String> {
     let mut sets = preset.base_sets();
     sets.extend(user.iter().cloned());
@@ -108,12 +108,7 @@ pub fn dedup(runs: Vec<Run>) -> Vec<Run> {
 pub fn status(run: &Run) -> Result<Status> {
     let dir = RunDir::new(&run.dir);
     if !dir.config().is_file() {
-        // A killed run can leave its (released) lock file and nothing else.
-        let empty = match std::fs::read_dir(&run.dir) {
-            Ok(d) => d.flatten().all(|e| e.file_name() == advent_train::train::LOCK),
-            Err(_) => true,
-        };
-        if !empty {
+        if !dir.is_fresh() {
             bail!(
                 "{}: not empty and not a run folder (no config.toml); remove it or choose another --out",
                 run.dir.display()

@@ -97,6 +97,12 @@ impl RunDir {
         }
     }
 
+    /// Whether a new run can start here: the folder is missing (or unreadable: creating it
+    /// will say why) or holds nothing but its lock file (a run killed before its config).
+    pub fn is_fresh(&self) -> bool {
+        std::fs::read_dir(&self.root).map_or(true, |d| d.flatten().all(|e| e.file_name() == LOCK))
+    }
+
     /// The run's saved config.
     pub fn load_config(&self) -> Result<Config> {
         let p = self.config();
@@ -189,13 +195,11 @@ fn prepare(cfg: &Config, dir: &RunDir, resume: bool) -> Result<()> {
         if let Some((key, requested, saved)) = cfg.computation_diff(&saved) {
             return Err(TrainError::ResumeMismatch { run: dir.root.clone(), key, requested, saved });
         }
-    } else if let Ok(entries) = std::fs::read_dir(&dir.root) {
-        if entries.flatten().any(|e| e.file_name() != LOCK) {
-            return Err(TrainError::checkpoint(
-                &dir.root,
-                "the run folder is not empty: pass --resume to continue it, or choose another --out",
-            ));
-        }
+    } else if !dir.is_fresh() {
+        return Err(TrainError::checkpoint(
+            &dir.root,
+            "the run folder is not empty: pass --resume to continue it, or choose another --out",
+        ));
     }
     std::fs::create_dir_all(&dir.root).map_err(|e| TrainError::io(&dir.root, e))?;
     checkpoint::atomic_write(&dir.config(), cfg.to_toml().as_bytes())
