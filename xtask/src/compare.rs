@@ -81,16 +81,17 @@ pub fn prepare_grid(cfg: &Config, runs: &Path) -> Result<Vec<GridRow>> {
         let frame = &seq.frames[t];
         let key: String = seq.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
         let stem = frame.image.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let [rgb_file, gt_file] = frame_files(runs, &key);
         let rgb = ds.read_rgb(si, t)?;
         image::RgbImage::from_raw(rgb.width, rgb.height, rgb.data)
             .expect("a frame holds width × height × 3 bytes")
-            .save(dir.join(format!("{key}-rgb.png")))?;
+            .save(&rgb_file)?;
         let label = ds.read_label(si, t)?;
         let gt = image::RgbImage::from_fn(label.width, label.height, |x, y| {
             let id = label.data[(y * label.width + x) as usize];
             image::Rgb(if id == advent_data::classes::IGNORE { [0, 0, 0] } else { ds.classes.color(id) })
         });
-        gt.save(dir.join(format!("{key}-gt.png")))?;
+        gt.save(&gt_file)?;
         let frames_dir = frame.image.parent().expect("a frame has a folder").to_path_buf();
         rows.push(GridRow { condition, frames_dir, stem, key });
     }
@@ -103,7 +104,7 @@ pub fn prepare_grid(cfg: &Config, runs: &Path) -> Result<Vec<GridRow>> {
 /// Predicts each grid row's sequence with `run` (streaming, so LSM sees the frames before)
 /// and keeps the chosen frame as `RUN_PARENT/grid/KEY.png`.
 pub fn predict_grid(bin: &Path, run: &Run, rows: &[GridRow], threads: usize) -> Result<()> {
-    let keep = run.dir.parent().expect("a run folder has a parent").join("grid");
+    let keep = grid_dir(run);
     for r in rows {
         let target = keep.join(format!("{}.png", r.key));
         if target.is_file() {
@@ -243,22 +244,37 @@ pub fn outputs(
     Ok(out)
 }
 
+/// `RUNS/grid-frames/KEY-rgb.png` and `KEY-gt.png`: the frame and ground truth of a grid row.
+fn frame_files(runs: &Path, key: &str) -> [PathBuf; 2] {
+    let dir = runs.join(FRAMES);
+    [dir.join(format!("{key}-rgb.png")), dir.join(format!("{key}-gt.png"))]
+}
+
+/// Where [`predict_grid`] keeps `run`'s predictions: `RUN_PARENT/grid`.
+fn grid_dir(run: &Run) -> PathBuf {
+    run.dir.parent().expect("a run folder has a parent").join("grid")
+}
+
+/// The grid's rows as `rows.tsv` lists them: the condition and the files of its cells in
+/// column order (frame, ground truth, each model's prediction); `None` without the list.
+fn grid_files(models: &[(Model, Run)], runs: &Path) -> Option<Vec<(String, Vec<PathBuf>)>> {
+    let list = std::fs::read_to_string(runs.join(FRAMES).join("rows.tsv")).ok()?;
+    let rows = list.lines().filter_map(|l| l.split_once('\t')).map(|(key, condition)| {
+        let mut files = frame_files(runs, key).to_vec();
+        files.extend(models.iter().map(|(_, r)| grid_dir(r).join(format!("{key}.png"))));
+        (condition.to_string(), files)
+    });
+    Some(rows.collect())
+}
+
 /// The qualitative grid from the files [`prepare_grid`] and [`predict_grid`] left, or
 /// `None` when they are not there (the grid has not been predicted yet).
 fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image::RgbImage>> {
-    let dir = runs.join(FRAMES);
-    let Ok(list) = std::fs::read_to_string(dir.join("rows.tsv")) else { return Ok(None) };
+    let Some(files) = grid_files(models, runs) else { return Ok(None) };
     let mut columns = vec!["frame".to_string(), "ground truth".to_string()];
     columns.extend(models.iter().map(|(m, _)| m.name.to_string()));
     let mut rows = Vec::new();
-    for line in list.lines() {
-        let Some((key, condition)) = line.split_once('\t') else { continue };
-        let mut paths = vec![dir.join(format!("{key}-rgb.png")), dir.join(format!("{key}-gt.png"))];
-        paths.extend(
-            models.iter().map(|(_, r)| {
-                r.dir.parent().expect("a run folder has a parent").join("grid").join(format!("{key}.png"))
-            }),
-        );
+    for (condition, paths) in files {
         let mut cells = Vec::new();
         for p in &paths {
             match image::open(p) {
@@ -266,7 +282,7 @@ fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image:
                 Err(_) => return Ok(None),
             }
         }
-        rows.push((condition.to_string(), cells));
+        rows.push((condition, cells));
     }
     if rows.is_empty() {
         return Ok(None);
@@ -278,15 +294,7 @@ fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image:
 /// Whether the grid's files are all there already (then neither the data set nor the
 /// checkpoints are needed again, as in a clean clone of committed results).
 pub fn grid_complete(models: &[(Model, Run)], runs: &Path) -> bool {
-    let dir = runs.join(FRAMES);
-    let Ok(list) = std::fs::read_to_string(dir.join("rows.tsv")) else { return false };
-    list.lines().filter_map(|l| l.split_once('\t')).all(|(key, _)| {
-        dir.join(format!("{key}-rgb.png")).is_file()
-            && dir.join(format!("{key}-gt.png")).is_file()
-            && models.iter().all(|(_, r)| {
-                r.dir.parent().expect("a run folder has a parent").join("grid").join(format!("{key}.png")).is_file()
-            })
-    })
+    grid_files(models, runs).is_some_and(|rows| rows.iter().flat_map(|(_, f)| f).all(|p| p.is_file()))
 }
 
 /// `report::load` for each seed of each model's runs.

@@ -365,15 +365,25 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
     md += "Ours: test split, label-free evaluation; mean ± sample std over seeds, the best mean of each column in bold.\n\n";
     md += &summary_best(&ours, table.first, Format::Markdown);
     md += &format!("\nFinished runs per row: {}.\n", seeds.join(", "));
-    let val: Vec<crate::plot::Series> = table
-        .rows
-        .iter()
-        .zip(results)
-        .map(|(row, runs)| {
-            crate::plot::Series::over_seeds(row.label, runs.iter().map(|r| &r.epochs[..]), |l| l.val_miou.flatten())
-        })
-        .collect();
-    if let Some(line) = plateau(&val) {
+    // Validation curves over the seeds, per row: mIoU and mF1; the mIoU ones also say
+    // whether training ran long enough.
+    let curves: Vec<(&str, &str, Vec<crate::plot::Series>)> = [
+        ("mIoU", "miou", (|l: &EpochLog| l.val_miou.flatten()) as fn(&EpochLog) -> Option<f64>),
+        ("mF1", "mf1", |l: &EpochLog| l.val_mf1.flatten()),
+    ]
+    .into_iter()
+    .map(|(metric, file, get)| {
+        let series = table
+            .rows
+            .iter()
+            .zip(results)
+            .map(|(row, runs)| crate::plot::Series::over_seeds(row.label, runs.iter().map(|r| &r.epochs[..]), get))
+            .collect();
+        (metric, file, series)
+    })
+    .collect();
+    let val = &curves[0].2;
+    if let Some(line) = plateau(val) {
         md += &format!("\n{line}\n");
     }
     md += &format!(
@@ -426,18 +436,9 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
         Output { name: format!("{}.tex", table.id), body: Body::Text(tex) },
         Output { name: format!("{}.csv", table.id), body: Body::Text(csv) },
     ];
-    for (metric, get, file) in [
-        ("mIoU", (|l: &EpochLog| l.val_miou.flatten()) as fn(&EpochLog) -> Option<f64>, "miou"),
-        ("mF1", |l: &EpochLog| l.val_mf1.flatten(), "mf1"),
-    ] {
-        let series: Vec<crate::plot::Series> = table
-            .rows
-            .iter()
-            .zip(results)
-            .map(|(row, runs)| crate::plot::Series::over_seeds(row.label, runs.iter().map(|r| &r.epochs[..]), get))
-            .collect();
+    for (metric, file, series) in &curves {
         let title = format!("{}: validation {metric} by epoch ({preset}; mean, band ±1 std over seeds)", table.figure);
-        let img = crate::plot::curves(&title, &format!("validation {metric} (%)"), &series)?;
+        let img = crate::plot::curves(&title, &format!("validation {metric} (%)"), series)?;
         outputs.push(Output { name: format!("{}-val-{file}.png", table.id), body: Body::Png(img) });
     }
     Ok(outputs)
