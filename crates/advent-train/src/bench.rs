@@ -218,7 +218,7 @@ impl Timed {
 /// Measures `cfg`'s network with `iterations` timed runs (after one warm-up) of each, the
 /// training step on `labels`.
 pub fn bench(cfg: &Config, iterations: usize, labels: BenchLabels) -> Result<BenchReport> {
-    let iterations = iterations.max(1);
+    check_iterations(iterations)?;
     let mut t = Timed::new(cfg, labels)?;
     let inference = (0..=iterations).map(|_| t.infer()).collect::<Result<Vec<_>>>()?;
     let train = (0..=iterations).map(|_| t.train()).collect::<Result<Vec<_>>>()?;
@@ -269,7 +269,7 @@ pub struct Comparison {
 /// then falls on both alike, and the median ratio is steadier than the ratio of two
 /// medians taken minutes apart. One warm-up run each, then `iterations` pairs of each kind.
 pub fn compare(base: &Config, other: &Config, iterations: usize, labels: BenchLabels) -> Result<Comparison> {
-    let iterations = iterations.max(1);
+    check_iterations(iterations)?;
     let mut a = Timed::new(base, labels)?;
     let mut b = Timed::new(other, labels)?;
     let (ia, ib) = alternate(&mut a, &mut b, iterations, |t| t.infer())?;
@@ -281,6 +281,19 @@ pub fn compare(base: &Config, other: &Config, iterations: usize, labels: BenchLa
         base: a.report(ia, ta),
         other: b.report(ib, tb),
     })
+}
+
+/// The most timed repetitions a benchmark takes.
+pub const MAX_ITERATIONS: usize = 1000;
+
+fn check_iterations(iterations: usize) -> Result<()> {
+    if !(1..=MAX_ITERATIONS).contains(&iterations) {
+        return Err(crate::TrainError::config(
+            "--iterations",
+            format!("{iterations} is out of range: 1 ≤ iterations ≤ {MAX_ITERATIONS} (a median needs one run)"),
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

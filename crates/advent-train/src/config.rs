@@ -72,6 +72,7 @@ pub struct DataConfig {
     /// The data set's root folder (relative paths are relative to the working directory).
     pub root: PathBuf,
     /// Training size `[height, width]`, multiples of 32.
+    #[serde(deserialize_with = "height_width")]
     pub size: [usize; 2],
     /// `"resize"` (bilinear) or `"crop"` (random in training, centred in evaluation).
     pub fit: advent_data::batch::Fit,
@@ -445,27 +446,147 @@ impl std::str::FromStr for Preset {
 pub const NON_COMPUTATION_KEYS: &[&str] =
     &["train.checkpoint_every", "train.device", "eval.every", "eval.batch_size", "eval.absent", "reg.eval_labels"];
 
+/// The allowed range of a numeric key.
+#[derive(Debug, Clone, Copy)]
+pub struct Bound {
+    /// The dotted key (`data.size` checks each element).
+    pub key: &'static str,
+    /// The smallest allowed value.
+    pub min: f64,
+    /// Whether `min` itself is allowed.
+    pub min_inclusive: bool,
+    /// The largest allowed value.
+    pub max: f64,
+    /// Why the range is what it is, for the error message.
+    pub why: &'static str,
+}
+
+impl Bound {
+    const fn new(key: &'static str, min: f64, max: f64, why: &'static str) -> Bound {
+        Bound { key, min, min_inclusive: true, max, why }
+    }
+
+    const fn above(key: &'static str, min: f64, max: f64, why: &'static str) -> Bound {
+        Bound { key, min, min_inclusive: false, max, why }
+    }
+
+    /// The range as a reader writes it: `1 ≤ x ≤ 16`, `0 < x ≤ 4`.
+    pub fn range(&self) -> String {
+        let open = if self.min_inclusive { "≤" } else { "<" };
+        let max = if self.max == f64::MAX { String::new() } else { format!(" ≤ {}", self.max) };
+        format!("{} {open} {}{max}", self.min, self.key)
+    }
+
+    fn check(&self, v: &toml::Value) -> Result<()> {
+        let values: Vec<f64> = match v {
+            toml::Value::Integer(i) => vec![*i as f64],
+            toml::Value::Float(f) => vec![*f],
+            toml::Value::Array(a) => a.iter().filter_map(|x| x.as_integer().map(|i| i as f64)).collect(),
+            _ => return Ok(()),
+        };
+        for x in values {
+            let low = if self.min_inclusive { x >= self.min } else { x > self.min };
+            if !(x.is_finite() && low && x <= self.max) {
+                return Err(TrainError::config(self.key, format!("{v} is out of range: {} ({})", self.range(), self.why)));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The range of every numeric key that has one; [`Config::validate`] checks each before any
+/// work. Keys where every value works (`train.seed`, `train.checkpoint_every`,
+/// `eval.every`, `data.synth.seed`) are not listed.
+pub const BOUNDS: &[Bound] = &[
+    Bound::new("data.size", 32.0, 4096.0, "height and width, multiples of 32"),
+    Bound::new("data.synth.sequences", 3.0, 10_000.0, "train, val and test need one each"),
+    Bound::new("data.synth.frames", 1.0, 100_000.0, "frames a sequence"),
+    Bound::new("model.width", 0.0625, 4.0, "below 1/16 the stem has fewer than 4 channels"),
+    Bound::new("lsm.depth", 1.0, 16.0, "past frames; the paper uses 1–4"),
+    Bound::new("reg.layers", 1.0, 32.0, "unfolded layers; the paper uses up to 5"),
+    Bound::above("reg.tau", 0.0, 100.0, "the InfoNCE temperature"),
+    Bound::new("reg.anchors_per_class", 1.0, 1024.0, "InfoNCE's matrices grow with the square of the anchors"),
+    Bound::new("reg.alpha", 0.0, 1e6, "a regularizer weight; negative would reward the divergence"),
+    Bound::new("reg.gamma", 0.0, 1e6, "a regularizer weight; negative would reward the divergence"),
+    Bound::new("reg.eta", 0.0, 1e6, "the unfolding's step size"),
+    Bound::new("train.epochs", 1.0, 1e6, "passes over the training segments"),
+    Bound::new("train.batch_size", 2.0, 4096.0, "BatchNorm needs at least 2 images a batch"),
+    Bound::above("train.lr", 0.0, f64::MAX, "the learning rate"),
+    Bound::new("train.weight_decay", 0.0, f64::MAX, "the weight decay"),
+    Bound::new("eval.batch_size", 1.0, 4096.0, "frames an inference batch"),
+];
+
+/// Where each key of a config was last given: a file line or a `--set` argument.
+#[derive(Debug, Default)]
+struct Origins(std::collections::BTreeMap<String, String>);
+
+impl Origins {
+    /// Records the line of every key of the file `path` (text `text`).
+    fn file(&mut self, path: &Path, text: &str) {
+        fn walk(prefix: &str, t: &dyn toml_edit::TableLike, text: &str, path: &Path, out: &mut Origins) {
+            for (k, item) in t.iter() {
+                let key = if prefix.is_empty() { k.to_string() } else { format!("{prefix}.{k}") };
+                match item.as_table_like() {
+                    Some(sub) => walk(&key, sub, text, path, out),
+                    None => {
+                        if let Some(span) = t.key(k).and_then(|k| k.span()) {
+                            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+                            out.0.insert(key, format!("{}, line {line}", path.display()));
+                        }
+                    }
+                }
+            }
+        }
+        if let Ok(doc) = toml_edit::ImDocument::parse(text.to_string()) {
+            walk("", doc.as_table(), text, path, self);
+        }
+    }
+
+    fn set(&mut self, key: &str, arg: &str) {
+        self.0.insert(key.to_string(), format!("--set {arg}"));
+    }
+
+    /// Adds to a key's error where the user gave that key.
+    fn locate(&self, e: TrainError) -> TrainError {
+        match e {
+            TrainError::Config { key, message } => match self.0.get(&key) {
+                Some(origin) => TrainError::Config { message: format!("{message} (given at {origin})"), key },
+                None => TrainError::Config { key, message },
+            },
+            other => other,
+        }
+    }
+}
+
 impl Config {
     /// Builds a config: `preset` (or the defaults of [`Preset::Quick`] when `None`), then
     /// the TOML file `file` merged over it, then each `key=value` of `sets` in order, then
-    /// [`Config::validate`].
+    /// [`Config::validate`]. Every error points at the user's text: a parse error or an
+    /// unknown key at the file's own line, a bad `--set` by its argument, a value out of
+    /// range at the file line or `--set` that gave it.
     pub fn load(preset: Option<Preset>, file: Option<&Path>, sets: &[String]) -> Result<Config> {
         let base = preset.unwrap_or(Preset::Quick).config();
         let mut tree = to_tree(&base)?;
+        let mut origins = Origins::default();
         if let Some(path) = file {
             let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-            let layer: toml::Table = toml::from_str(&text).map_err(|e| TrainError::ConfigParse {
+            let parse_err = |e: toml::de::Error| TrainError::ConfigParse {
                 source_name: path.display().to_string(),
                 message: e.to_string(),
-            })?;
+            };
+            let layer: toml::Table = toml::from_str(&text).map_err(parse_err)?;
+            // The file alone, every key it omits at its default: unknown keys and wrong types
+            // are reported at the file's own lines.
+            toml::from_str::<Config>(&text).map_err(parse_err)?;
+            origins.file(path, &text);
             merge(&mut tree, layer);
         }
         for set in sets {
-            apply_set(&mut tree, set)?;
+            let key = apply_set(&mut tree, set)?;
+            origins.set(&key, set);
         }
-        let source = file.map_or_else(|| "config".to_string(), |p| p.display().to_string());
-        let cfg = from_tree(tree, &source)?;
-        cfg.validate()?;
+        let cfg = from_tree(tree, "the merged config")?;
+        cfg.validate().map_err(|e| origins.locate(e))?;
         Ok(cfg)
     }
 
@@ -483,21 +604,21 @@ impl Config {
         toml::to_string(self).expect("a Config always serialises")
     }
 
-    /// Checks what serde cannot: impossible values, each named by its key. (A batch larger
-    /// than the data is checked once the data is open.)
+    /// Checks what serde cannot: every numeric key against its range ([`BOUNDS`]) and the
+    /// values that cannot work together, each named by its key. (A batch larger than the
+    /// data, and epochs × batches past a step counter, are checked once the data is open.)
     pub fn validate(&self) -> Result<()> {
         let bad = |key: &str, msg: String| Err(TrainError::config(key, msg));
+        for b in BOUNDS {
+            if let Some(v) = self.flatten().get(b.key) {
+                b.check(v)?;
+            }
+        }
         let [h, w] = self.data.size;
-        if h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
+        if h % 32 != 0 || w % 32 != 0 {
             return bad("data.size", format!("[{h}, {w}] must be positive multiples of 32 (the backbone's stride)"));
         }
         if self.data.kind == DataKind::WeatherWorld {
-            if self.data.synth.sequences < 3 {
-                return bad(
-                    "data.synth.sequences",
-                    format!("{} is too few for train, val and test splits (≥ 3)", self.data.synth.sequences),
-                );
-            }
             let need = self.lsm.data_depth() + 1;
             if self.data.synth.frames < need {
                 return bad(
@@ -505,49 +626,6 @@ impl Config {
                     format!("{} frames cannot hold a window of {need}", self.data.synth.frames),
                 );
             }
-        }
-        if !(self.model.width.is_finite() && self.model.width > 0.0) {
-            return bad("model.width", format!("{} must be a positive number", self.model.width));
-        }
-        if self.lsm.enabled && !(1..=16).contains(&self.lsm.depth) {
-            return bad(
-                "lsm.depth",
-                format!("{} must be between 1 and 16 when LSM is on (the paper uses 1–4)", self.lsm.depth),
-            );
-        }
-        if self.reg.kind == RegKind::Urs && self.reg.layers == 0 {
-            return bad("reg.layers", "URs need at least one layer".to_string());
-        }
-        if self.reg.kind != RegKind::None {
-            if !(self.reg.tau.is_finite() && self.reg.tau > 0.0) {
-                return bad("reg.tau", format!("{} must be a positive number", self.reg.tau));
-            }
-            if self.reg.anchors_per_class == 0 {
-                return bad("reg.anchors_per_class", "must be at least 1".to_string());
-            }
-            for (key, v) in [("reg.alpha", self.reg.alpha), ("reg.gamma", self.reg.gamma), ("reg.eta", self.reg.eta)] {
-                if !v.is_finite() {
-                    return bad(key, format!("{v} is not a finite number"));
-                }
-            }
-        }
-        if self.train.epochs == 0 {
-            return bad("train.epochs", "must be at least 1".to_string());
-        }
-        if self.train.batch_size < 2 {
-            return bad(
-                "train.batch_size",
-                format!("{} is too small: BatchNorm needs at least 2 images per training batch", self.train.batch_size),
-            );
-        }
-        if !(self.train.lr.is_finite() && self.train.lr > 0.0) {
-            return bad("train.lr", format!("{} must be a positive number", self.train.lr));
-        }
-        if !(self.train.weight_decay.is_finite() && self.train.weight_decay >= 0.0) {
-            return bad("train.weight_decay", format!("{} must be a number ≥ 0", self.train.weight_decay));
-        }
-        if self.eval.batch_size == 0 {
-            return bad("eval.batch_size", "must be at least 1".to_string());
         }
         Ok(())
     }
@@ -642,11 +720,15 @@ fn merge(base: &mut toml::Table, layer: toml::Table) {
 
 /// Applies one `key=value`: the value is read as a TOML value (`3`, `true`, `"ce"`, `[64,
 /// 128]`) and, failing that, as a bare string (`ce`). The key must exist in the tree, so a
-/// typo is an error here rather than a silently added table.
-fn apply_set(tree: &mut toml::Table, set: &str) -> Result<()> {
+/// typo is an error here rather than a silently added table, and the value must have the
+/// key's type; both errors quote the `--set` argument. Returns the key.
+fn apply_set(tree: &mut toml::Table, set: &str) -> Result<String> {
     let parse_err = |m: String| TrainError::ConfigParse { source_name: format!("--set {set}"), message: m };
     let (key, raw) = set.split_once('=').ok_or_else(|| parse_err("expected key=value".to_string()))?;
     let (key, raw) = (key.trim(), raw.trim());
+    if key.is_empty() {
+        return Err(parse_err("empty key".to_string()));
+    }
     let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
         Ok(mut t) => t.remove("v").expect("the key parsed"),
         Err(_) => toml::Value::String(raw.to_string()),
@@ -656,11 +738,15 @@ fn apply_set(tree: &mut toml::Table, set: &str) -> Result<()> {
     for (i, part) in parts.iter().enumerate() {
         let here = parts[..=i].join(".");
         if i + 1 == parts.len() {
-            if !table.contains_key(*part) {
-                return Err(TrainError::config(key, format!("unknown key `{here}`")));
+            if !table.contains_key(*part) || table.get(*part).is_some_and(toml::Value::is_table) {
+                let what = if table.contains_key(*part) { "a section, not a value" } else { "an unknown key" };
+                return Err(TrainError::config(key, format!("`{here}` is {what}")));
             }
+            // The value alone at its key, every other key at its default: a wrong type is
+            // reported against this argument.
+            Config::deserialize(single_key(&parts, value.clone())).map_err(|e| parse_err(e.message().to_string()))?;
             table.insert(part.to_string(), value);
-            return Ok(());
+            return Ok(key.to_string());
         }
         table = match table.get_mut(*part) {
             Some(toml::Value::Table(t)) => t,
@@ -668,7 +754,19 @@ fn apply_set(tree: &mut toml::Table, set: &str) -> Result<()> {
             None => return Err(TrainError::config(key, format!("unknown key `{here}`"))),
         };
     }
-    Err(parse_err("empty key".to_string()))
+    unreachable!("the loop returns at the last part")
+}
+
+/// A config tree holding only `value` at the dotted key `parts`.
+fn single_key(parts: &[&str], value: toml::Value) -> toml::Value {
+    parts.iter().rev().fold(value, |v, part| toml::Value::Table(toml::Table::from_iter([(part.to_string(), v)])))
+}
+
+/// `data.size`: exactly two values (serde's arrays ignore extra ones).
+fn height_width<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<[usize; 2], D::Error> {
+    let v: Vec<usize> = Vec::deserialize(d)?;
+    <[usize; 2]>::try_from(v.as_slice())
+        .map_err(|_| serde::de::Error::custom(format!("expected [height, width], found {} values", v.len())))
 }
 
 fn show(v: Option<&toml::Value>) -> String {

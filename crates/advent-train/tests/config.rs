@@ -32,11 +32,105 @@ fn impossible_values_name_their_key() {
     check_rejected(&["data.synth.sequences=2"], "data.synth.sequences");
 }
 
+/// Every numeric key with values it must refuse, the key the error must name and a piece of
+/// its message. `every_numeric_key_is_in_the_table` keeps it complete.
+const BAD_VALUES: &[(&str, &str, &str)] = &[
+    ("data.size=[0, 64]", "data.size", "out of range"),
+    ("data.size=[8192, 64]", "data.size", "out of range"),
+    ("data.size=[100, 256]", "data.size", "multiples of 32"),
+    ("data.size=[64, 128, 3]", "data.size", "found 3 values"),
+    ("data.size=[64]", "data.size", "found 1 values"),
+    ("data.synth.sequences=2", "data.synth.sequences", "out of range"),
+    ("data.synth.sequences=1000000", "data.synth.sequences", "out of range"),
+    ("data.synth.frames=0", "data.synth.frames", "out of range"),
+    ("data.synth.frames=3", "data.synth.frames", "window of 4"),
+    ("data.synth.seed=-1", "data.synth.seed", "expected u64"),
+    ("model.width=1e-6", "model.width", "out of range"),
+    ("model.width=0", "model.width", "out of range"),
+    ("model.width=-1.5", "model.width", "out of range"),
+    ("model.width=nan", "model.width", "out of range"),
+    ("model.width=100", "model.width", "out of range"),
+    ("lsm.depth=0", "lsm.depth", "out of range"),
+    ("lsm.depth=17", "lsm.depth", "out of range"),
+    ("reg.layers=0", "reg.layers", "out of range"),
+    ("reg.layers=1000000", "reg.layers", "out of range"),
+    ("reg.tau=0", "reg.tau", "out of range"),
+    ("reg.tau=inf", "reg.tau", "out of range"),
+    ("reg.anchors_per_class=0", "reg.anchors_per_class", "out of range"),
+    ("reg.anchors_per_class=1000000000", "reg.anchors_per_class", "out of range"),
+    ("reg.alpha=-1", "reg.alpha", "out of range"),
+    ("reg.gamma=-0.5", "reg.gamma", "out of range"),
+    ("reg.eta=-0.1", "reg.eta", "out of range"),
+    ("reg.eta=inf", "reg.eta", "out of range"),
+    ("train.epochs=0", "train.epochs", "out of range"),
+    ("train.epochs=10000000", "train.epochs", "out of range"),
+    ("train.epochs=-3", "train.epochs", "expected u64"),
+    ("train.batch_size=1", "train.batch_size", "out of range"),
+    ("train.batch_size=100000", "train.batch_size", "out of range"),
+    ("train.lr=0", "train.lr", "out of range"),
+    ("train.lr=-1", "train.lr", "out of range"),
+    ("train.lr=nan", "train.lr", "out of range"),
+    ("train.weight_decay=-1", "train.weight_decay", "out of range"),
+    ("train.seed=-1", "train.seed", "expected u64"),
+    ("train.checkpoint_every=-1", "train.checkpoint_every", "expected u64"),
+    ("eval.every=1.5", "eval.every", "expected u64"),
+    ("eval.batch_size=0", "eval.batch_size", "out of range"),
+    ("eval.batch_size=100000", "eval.batch_size", "out of range"),
+];
+
+#[test]
+fn every_bad_value_is_refused_naming_its_key() {
+    for (set, key, fragment) in BAD_VALUES {
+        match Config::load(Some(Preset::Quick), None, &sets(&[set])) {
+            Ok(_) => panic!("--set {set} was accepted"),
+            Err(e) => {
+                let e = e.to_string();
+                assert!(e.contains(key) && e.contains(fragment), "--set {set}: `{e}` lacks `{key}` or `{fragment}`");
+            }
+        }
+    }
+    let cfg = Preset::Smoke.config();
+    let e = advent_train::bench::bench(&cfg, 0, advent_train::bench::BenchLabels::World).unwrap_err().to_string();
+    assert!(e.contains("--iterations") && e.contains("out of range"), "{e}");
+}
+
+#[test]
+fn every_numeric_key_is_in_the_table() {
+    for (key, value) in Preset::Quick.config().flatten() {
+        let numeric = matches!(value, toml::Value::Integer(_) | toml::Value::Float(_) | toml::Value::Array(_));
+        if numeric {
+            assert!(BAD_VALUES.iter().any(|(_, k, _)| *k == key), "numeric key `{key}` has no bad value in the table");
+        }
+    }
+}
+
+#[test]
+fn errors_point_at_the_users_file_line_or_set_argument() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("exp.toml");
+    // An unknown key on line 2 of a two-line file is reported at line 2 of that file.
+    std::fs::write(&p, "[train]\nepohcs = 3\n").unwrap();
+    let e = Config::load(None, Some(&p), &[]).unwrap_err().to_string();
+    assert!(e.contains("exp.toml") && e.contains("line 2") && e.contains("epohcs"), "{e}");
+    // A value out of range is reported where it was given.
+    std::fs::write(&p, "# mine\n\n[lsm]\ndepth = 0\n").unwrap();
+    let e = Config::load(None, Some(&p), &[]).unwrap_err().to_string();
+    assert!(e.contains("lsm.depth") && e.contains("exp.toml, line 4"), "{e}");
+    let e = Config::load(None, Some(&p), &sets(&["lsm.depth=99"])).unwrap_err().to_string();
+    assert!(e.contains("--set lsm.depth=99") && !e.contains("exp.toml"), "the later layer gave it: {e}");
+    // A wrong type in --set quotes the argument, not the merged document.
+    let e = Config::load(None, None, &sets(&["train.epochs=abc"])).unwrap_err().to_string();
+    assert!(e.starts_with("--set train.epochs=abc:") && e.contains("expected u64"), "{e}");
+    assert!(!e.contains("line") && !e.contains("[train]"), "an internal line is quoted: {e}");
+}
+
 #[test]
 fn unknown_keys_and_wrong_types_name_the_key() {
     check_rejected(&["lsm.dept=3"], "lsm.dept");
     check_rejected(&["nosuch.key=1"], "nosuch");
     check_rejected(&["lsm=3"], "lsm");
+    check_rejected(&["lsm.depth.x=3"], "lsm.depth");
+    check_rejected(&["=3"], "empty key");
     check_rejected(&["lsm.depth=three"], "depth");
     check_rejected(&["lsm.policy=xy"], "policy");
     check_rejected(&["reg.kind=\"sometimes\""], "kind");
