@@ -66,6 +66,18 @@ pub enum TrainError {
         /// Its value in the run's saved config.
         saved: String,
     },
+    /// A checkpoint written under another computation than the config it is used with.
+    #[error("checkpoint {}: written with `{key}` = {checkpoint}, but the config says {config} (a checkpoint of another run, or an edited config.toml)", path.display())]
+    CheckpointMismatch {
+        /// The checkpoint.
+        path: PathBuf,
+        /// The first differing key.
+        key: String,
+        /// Its value in the config in use.
+        config: String,
+        /// Its value in the checkpoint's metadata.
+        checkpoint: String,
+    },
     /// The loss became NaN or infinite: the run stops rather than train on garbage.
     #[error("loss is {loss} at step {step} (epoch {epoch}); last good checkpoint: {}", checkpoint.as_ref().map_or("none yet".to_string(), |p| p.display().to_string()))]
     NonFiniteLoss {

@@ -37,7 +37,7 @@ pub fn load_run(run: &Path) -> Result<(Config, Network, Device)> {
         return Err(TrainError::checkpoint(&ckpt, "missing: the run has not written a checkpoint yet"));
     }
     let net = Network::new(&cfg, class_set(&cfg).len(), &device)?;
-    checkpoint::load_weights(&ckpt, net.vars.varmap(), &device)?;
+    checkpoint::load_weights(&ckpt, net.vars.varmap(), &cfg, &device)?;
     Ok((cfg, net, device))
 }
 

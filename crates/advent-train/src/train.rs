@@ -18,7 +18,7 @@ use advent_gsm::{Sampler, ShortBatch};
 use advent_nn::optim::{split_decay, Adam, AdamConfig, LrSchedule};
 use candle_core::{Device, Tensor};
 
-use crate::checkpoint::{self, LoopState};
+use crate::checkpoint::{self, Geometry, LoopState};
 use crate::config::{Config, DeviceKind, EvalLabels, OptimizerKind, ScheduleKind};
 use crate::error::{Result, TrainError};
 use crate::eval::{evaluate, EvalRecord};
@@ -154,8 +154,16 @@ pub struct Outcome {
 /// Trains `cfg` into the run folder `run` (created; it must be new or empty unless
 /// `resume`), then evaluates on the test split.
 pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer) -> Result<Outcome> {
+    cfg.validate()?;
     let dir = RunDir::new(run);
     let _lock = dir.lock()?;
+    for (path, bytes) in checkpoint::remove_stale_temporaries(&dir.root)? {
+        observer.info(&format!(
+            "removed {} ({:.1} MB), left by a writer that was killed",
+            path.display(),
+            bytes as f64 / 1e6
+        ));
+    }
     prepare(cfg, &dir, resume)?;
     let device = device(cfg.train.device)?;
     let ds = crate::data::open(cfg, observer)?;
@@ -277,7 +285,12 @@ impl<'a> Trainer<'a> {
             OptimizerKind::Adamw => AdamConfig::adamw(cfg.train.lr),
         };
         let optim = Adam::new(groups.to_vec(), adam)?;
-        let total = cfg.train.epochs * sampler.batches_in_epoch() as u64;
+        let total = cfg.train.epochs.checked_mul(sampler.batches_in_epoch() as u64).ok_or_else(|| {
+            TrainError::config(
+                "train.epochs",
+                format!("{} epochs of {} batches overflow the step counter", cfg.train.epochs, sampler.batches_in_epoch()),
+            )
+        })?;
         let schedule = match cfg.train.schedule {
             ScheduleKind::Constant => LrSchedule::Constant,
             ScheduleKind::Poly => LrSchedule::poly(total),
@@ -302,15 +315,20 @@ impl<'a> Trainer<'a> {
         self.cfg.train.epochs * self.sampler.batches_in_epoch() as u64
     }
 
-    /// Continues from the checkpoint at `path`.
+    /// The loop's shape: epochs and batches an epoch.
+    pub fn geometry(&self) -> Geometry {
+        Geometry { epochs: self.cfg.train.epochs, batches_per_epoch: self.sampler.batches_in_epoch() as u64 }
+    }
+
+    /// Continues from the checkpoint at `path`, which must have been written under this
+    /// config's computation and loop geometry.
     pub fn restore(&mut self, path: &Path) -> Result<()> {
         let loaded = checkpoint::load(path, &self.device)?;
+        checkpoint::check_config(path, &loaded, self.cfg)?;
+        let now = self.geometry();
+        loaded.geometry.unwrap_or(now).check(&now, &loaded.state, path)?;
         checkpoint::restore_vars(path, self.net.vars.varmap(), &loaded.model)?;
         self.optim.load_state(&loaded.optim).map_err(|e| TrainError::checkpoint(path, e.to_string()))?;
-        let batches = self.sampler.batches_in_epoch() as u64;
-        if loaded.state.batch >= batches && batches > 0 {
-            return Err(TrainError::checkpoint(path, format!("batch {} of an epoch of {batches}", loaded.state.batch)));
-        }
         self.state = loaded.state;
         self.last_checkpoint = Some(path.to_path_buf());
         Ok(())
@@ -339,7 +357,8 @@ impl<'a> Trainer<'a> {
             });
         }
         let p = dir.checkpoint();
-        checkpoint::save(&p, self.net.vars.varmap(), &self.optim, &self.state, &self.cfg.to_toml())?;
+        let geometry = self.geometry();
+        checkpoint::save(&p, self.net.vars.varmap(), &self.optim, &self.state, &geometry, &self.cfg.to_toml())?;
         self.last_checkpoint = Some(p);
         Ok(())
     }

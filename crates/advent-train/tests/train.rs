@@ -282,3 +282,64 @@ fn a_frame_scores_the_same_in_any_evaluation_batch() {
         assert_eq!(confusion(1, labels), confusion(5, labels), "{labels:?}: batch 1 and batch 5 disagree");
     }
 }
+
+#[test]
+fn a_checkpoint_of_another_config_or_with_flipped_bytes_is_refused() {
+    let run = runs().join("depth-2");
+    let other = runs().join("depth-1");
+    advent_train::train(&config(&["train.epochs=1"]), &run, false, &mut Quiet).unwrap();
+    advent_train::train(&config(&["train.epochs=1", "lsm.depth=1"]), &other, false, &mut Quiet).unwrap();
+    let (a, b) = (RunDir::new(&run), RunDir::new(&other));
+
+    // Another run's checkpoint in this folder: resume, eval and predict all refuse it by key.
+    let saved = std::fs::read(a.checkpoint()).unwrap();
+    std::fs::copy(b.checkpoint(), a.checkpoint()).unwrap();
+    let mismatch = |r: Result<(), TrainError>| match r {
+        Err(TrainError::CheckpointMismatch { key, config, checkpoint, .. }) => {
+            assert_eq!((key.as_str(), config.as_str(), checkpoint.as_str()), ("lsm.depth", "2", "1"))
+        }
+        other => panic!("expected a checkpoint mismatch on lsm.depth, got {other:?}"),
+    };
+    mismatch(advent_train::train(&config(&["train.epochs=1"]), &run, true, &mut Quiet).map(|_| ()));
+    mismatch(advent_train::predict::load_run(&run).map(|_| ()));
+
+    // A hand-edited config.toml under the run's own checkpoint.
+    std::fs::write(a.checkpoint(), &saved).unwrap();
+    let text = std::fs::read_to_string(a.config()).unwrap();
+    std::fs::write(a.config(), text.replace("depth = 2", "depth = 1")).unwrap();
+    match advent_train::predict::load_run(&run) {
+        Err(TrainError::CheckpointMismatch { key, .. }) => assert_eq!(key, "lsm.depth"),
+        other => panic!("expected a checkpoint mismatch, got {:?}", other.map(|_| ())),
+    }
+    std::fs::write(a.config(), text).unwrap();
+    advent_train::predict::load_run(&run).expect("the restored pair loads");
+
+    // One flipped bit in the tensor data (the file's last byte) is an error naming the file.
+    let mut flipped = saved.clone();
+    *flipped.last_mut().unwrap() ^= 0x10;
+    std::fs::write(a.checkpoint(), &flipped).unwrap();
+    let e = checkpoint::load(&a.checkpoint(), &Device::Cpu).unwrap_err().to_string();
+    assert!(e.contains("checkpoint.safetensors") && e.contains("checksum"), "{e}");
+    let e = advent_train::predict::load_run(&run).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("checksum"), "{e}");
+}
+
+#[test]
+fn resume_removes_the_temporaries_of_killed_writers_only() {
+    let cfg = config(&["train.epochs=1"]);
+    let run = runs().join("leftovers");
+    advent_train::train(&cfg, &run, false, &mut Quiet).unwrap();
+    // A killed writer's temporary (no process has PID 4194399: Linux's pid_max is 4194304),
+    // and files that are not temporaries of ours.
+    let stale = run.join(".checkpoint.safetensors.tmp-4194399");
+    std::fs::write(&stale, vec![0u8; 4096]).unwrap();
+    let keep = [run.join("notes.tmp-12"), run.join(".notes.tmp-"), run.join("results.csv")];
+    for k in &keep {
+        std::fs::write(k, b"mine").unwrap();
+    }
+    advent_train::train(&cfg, &run, true, &mut Quiet).unwrap();
+    assert!(!stale.exists(), "the stale temporary is still there");
+    for k in &keep {
+        assert!(k.exists(), "{} was removed", k.display());
+    }
+}
