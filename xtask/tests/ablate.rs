@@ -73,6 +73,7 @@ fn finished_run(opts: &GridOptions, row: &[&str], seed: u64, miou: f64) {
         overall: report(m),
         by_weather: BTreeMap::from([("FogNoon".to_string(), report(m - 1.0))]),
         confusion: vec![],
+        skipped: vec![],
     };
     std::fs::write(run.dir.join("eval-test.json"), serde_json::to_string(&record("label-free", miou)).unwrap())
         .unwrap();

@@ -300,8 +300,11 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
         eprintln!("note: this run has no unfolded regularizers; oracle and label-free are the same");
     }
     let mut cli = Cli::new();
-    let ds = advent_train::data::open(&cfg, &mut cli)?;
+    let ds = advent_train::data::open_for_run(&cfg, &mut cli)?;
     let ev = advent_train::evaluate(&net, &ds, &cfg, split, labels, &device, &mut cli)?;
+    for w in &ev.skipped {
+        eprintln!("warning: skipped {}: {}", w.path.display(), w.message);
+    }
     let rec = ev.record(cfg.eval.absent);
     print_eval(&rec, &class_names(&cfg))?;
     if let Some(p) = &args.json {

@@ -1,8 +1,9 @@
 //! Loader of CARLA recordings in their native layout, which the built-in weather world
 //! writes too: `ROOT/<sequence>/rgb/%06d.png`, `ROOT/<sequence>/semantic/%06d.png` (the
 //! tag in the red channel), an optional `ROOT/<sequence>/weather.toml` and an optional
-//! `ROOT/manifest.toml`. It lists files and, with [`LoadOptions::verify`], decodes them;
-//! it never reads `weather.toml` (the weather module does).
+//! `ROOT/manifest.toml`. It lists files and, with [`LoadOptions::verify`], decodes them
+//! and checks each `weather.toml` ([`read_weather_file`]: it parses, its values are in
+//! range, and its condition is the manifest's weather for the sequence).
 //!
 //! Sequences and splits:
 //! - with a manifest, the sequences are those it lists, with its splits and weathers; a
@@ -31,6 +32,7 @@ use crate::dataset::{Dataset, Frame, LabelFormat, Layout, LoadOptions, Split};
 use crate::error::{DataError, Result};
 use crate::manifest::{Manifest, MANIFEST_FILE};
 use crate::open::{drop_frames, finish, list_dir, runs_by_step, Listed, Parts, Problems};
+use crate::weather::{read_weather_file, WEATHER_FILE};
 
 /// Folder of the RGB frames in a sequence.
 pub const RGB_DIR: &str = "rgb";
@@ -91,6 +93,11 @@ pub fn open(root: &Path, opts: &LoadOptions) -> Result<Dataset> {
         }
         (LabelFormat::Direct { classes: CARLA.len() }, from_folders(&entries, &mut problems)?)
     };
+    if opts.verify {
+        for c in &candidates {
+            check_weather_file(c, &mut problems)?;
+        }
+    }
     let mut listed = Vec::new();
     for c in candidates {
         if let Some(l) = list_sequence(c, &mut problems)? {
@@ -99,6 +106,28 @@ pub fn open(root: &Path, opts: &LoadOptions) -> Result<Dataset> {
     }
     let parts = Parts { layout: Layout::Carla, root: root.to_path_buf(), classes: CARLA, label_format, listed };
     finish(parts, problems, opts)
+}
+
+/// Checks the `weather.toml` of a sequence, where it has one.
+fn check_weather_file(c: &Candidate, problems: &mut Problems) -> Result<()> {
+    let path = c.dir.join(WEATHER_FILE);
+    if std::fs::symlink_metadata(&path).is_err() {
+        return Ok(());
+    }
+    let found = match read_weather_file(&path) {
+        Ok(w) => w,
+        Err(e) => return problems.report(e, "weather.toml ignored"),
+    };
+    if let (Some(listed), Some(file)) = (c.weather.as_deref(), found.condition()) {
+        if listed != file {
+            let e = DataError::Toml {
+                path,
+                message: format!("condition `{file}` is not the manifest's weather `{listed}` for `{}`", c.name),
+            };
+            return problems.report(e, "weather.toml ignored");
+        }
+    }
+    Ok(())
 }
 
 fn from_manifest(

@@ -213,6 +213,10 @@ pub struct LabelMap {
 }
 
 fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    // Opening a FIFO blocks until something writes to it: check before opening.
+    if !std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.is_file() {
+        return Err(crate::open::not_regular(path));
+    }
     let reader = image::ImageReader::open(path).map_err(|e| DataError::io(path, e))?;
     let reader = reader.with_guessed_format().map_err(|e| DataError::io(path, e))?;
     reader.decode().map_err(|e| DataError::CorruptImage { path: path.to_path_buf(), message: e.to_string() })

@@ -118,8 +118,9 @@ pub(crate) struct Entry {
 }
 
 /// The entries of `dir`, sorted by name, without hidden ones (`.DS_Store`, ...). A name
-/// that is not UTF-8 is reported (and left out when skipped); without `problems` it is
-/// left out silently (layout detection only).
+/// that is not UTF-8, and an entry that is neither a folder nor a regular file (a FIFO, a
+/// socket, a device: reading one can block forever), is reported (and left out when
+/// skipped); without `problems` it is left out silently (layout detection only).
 pub(crate) fn list_dir(dir: &Path, mut problems: Option<&mut Problems>) -> Result<Vec<Entry>> {
     let mut out = Vec::new();
     for entry in fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
@@ -135,11 +136,22 @@ pub(crate) fn list_dir(dir: &Path, mut problems: Option<&mut Problems>) -> Resul
             continue;
         }
         // Follows symbolic links: data sets are often linked in.
-        let is_dir = fs::metadata(&path).map_err(|e| DataError::io(&path, e))?.is_dir();
-        out.push(Entry { name, path, is_dir });
+        let meta = fs::metadata(&path).map_err(|e| DataError::io(&path, e))?;
+        if !meta.is_dir() && !meta.is_file() {
+            if let Some(p) = problems.as_deref_mut() {
+                p.report(not_regular(&path), "file ignored")?;
+            }
+            continue;
+        }
+        out.push(Entry { name, path, is_dir: meta.is_dir() });
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(out)
+}
+
+/// The error for a path that is not a regular file where one is expected.
+pub(crate) fn not_regular(path: &Path) -> DataError {
+    DataError::layout(path, "not a regular file (a FIFO, socket or device?): only files and folders are read")
 }
 
 /// A sequence as a loader lists it, before verification: runs of consecutive frames.

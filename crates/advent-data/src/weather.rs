@@ -279,6 +279,111 @@ pub struct FrameWeather {
     pub parameters: WeatherParameters,
 }
 
+/// File name of a sequence's weather file.
+pub const WEATHER_FILE: &str = "weather.toml";
+
+/// A sequence's `weather.toml`, read back and checked ([`read_weather_file`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum SequenceWeather {
+    /// The weather world's own file.
+    World(WeatherFile),
+    /// A recording's flat table of `carla.WeatherParameters` fields (any of them), with an
+    /// optional `preset` or `condition` name.
+    Recording {
+        /// The `preset` or `condition` value, if any.
+        name: Option<String>,
+        /// The numeric fields, by name.
+        fields: std::collections::BTreeMap<String, f64>,
+    },
+}
+
+impl SequenceWeather {
+    /// The condition's name, where the file gives one.
+    pub fn condition(&self) -> Option<&str> {
+        match self {
+            SequenceWeather::World(w) => Some(&w.condition),
+            SequenceWeather::Recording { name, .. } => name.as_deref(),
+        }
+    }
+}
+
+/// The fields of `carla.WeatherParameters` (CARLA 0.9.13+) and the weather world's `snow`,
+/// with their ranges.
+const RECORDING_FIELDS: &[(&str, f64, f64)] = &[
+    ("cloudiness", 0.0, 100.0),
+    ("precipitation", 0.0, 100.0),
+    ("precipitation_deposits", 0.0, 100.0),
+    ("wind_intensity", 0.0, 100.0),
+    ("sun_azimuth_angle", -360.0, 360.0),
+    ("sun_altitude_angle", -90.0, 90.0),
+    ("fog_density", 0.0, 100.0),
+    ("fog_distance", 0.0, f64::MAX),
+    ("fog_falloff", 0.0, f64::MAX),
+    ("wetness", 0.0, 100.0),
+    ("scattering_intensity", 0.0, f64::MAX),
+    ("mie_scattering_scale", 0.0, f64::MAX),
+    ("rayleigh_scattering_scale", 0.0, f64::MAX),
+    ("dust_storm", 0.0, 100.0),
+    ("snow", 0.0, 100.0),
+];
+
+/// Reads and checks a sequence's `weather.toml`: the weather world's form (a `condition`
+/// with `parameters` or per-frame `[[frame]]` tables, every value in its range) or a
+/// recording's flat table of `carla.WeatherParameters` fields. Anything else (not TOML, an
+/// unknown key, a value of the wrong type or out of its range, not a regular file) is a
+/// [`DataError::Toml`] naming the file and the key.
+pub fn read_weather_file(path: &std::path::Path) -> Result<SequenceWeather> {
+    let bad = |message: String| DataError::Toml { path: path.to_path_buf(), message };
+    if !std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.is_file() {
+        return Err(crate::open::not_regular(path));
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    let table: toml::Table = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    let world = table.values().any(toml::Value::is_table)
+        || ["parameters", "frame", "drift"].iter().any(|k| table.contains_key(*k));
+    if world {
+        let file: WeatherFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let check = |p: &WeatherParameters, at: &str| p.validate().map_err(|e| bad(format!("{at}{e}")));
+        if let Some(p) = &file.parameters {
+            check(p, "")?;
+        }
+        for f in &file.frames {
+            check(&f.parameters, &format!("frame {}: ", f.index))?;
+        }
+        if file.parameters.is_none() && file.frames.is_empty() {
+            return Err(bad("has neither `parameters` nor `[[frame]]` tables".to_string()));
+        }
+        return Ok(SequenceWeather::World(file));
+    }
+    let mut name = None;
+    let mut fields = std::collections::BTreeMap::new();
+    for (key, value) in &table {
+        if key == "preset" || key == "condition" {
+            match value.as_str() {
+                Some(s) => name = Some(s.to_string()),
+                None => return Err(bad(format!("`{key}` must be a string, found {value}"))),
+            }
+            continue;
+        }
+        let Some(&(_, lo, hi)) = RECORDING_FIELDS.iter().find(|(k, _, _)| k == key) else {
+            return Err(bad(format!(
+                "unknown key `{key}`: expected `preset`, `condition` or a carla.WeatherParameters field"
+            )));
+        };
+        let v = match value {
+            toml::Value::Float(f) => *f,
+            toml::Value::Integer(i) => *i as f64,
+            other => return Err(bad(format!("`{key}` must be a number, found {other}"))),
+        };
+        if !(v.is_finite() && (lo..=hi).contains(&v)) {
+            let hi = if hi == f64::MAX { "∞".to_string() } else { hi.to_string() };
+            return Err(bad(format!("`{key}` = {v} is outside {lo}..={hi}")));
+        }
+        fields.insert(key.clone(), v);
+    }
+    Ok(SequenceWeather::Recording { name, fields })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -22,13 +22,40 @@ pub struct Segment {
 }
 
 /// All segments of `split` for LSM depth `depth`, in `(seq, t)` order: every `t ≥ depth`
-/// whose frame `t` has a label. `depth = 0` is a single-frame model (LSM off).
+/// whose frame `t` has a label. `depth = 0` is a single-frame model (LSM off). This is what
+/// training uses: only full windows.
 ///
 /// A sequence with fewer than `depth + 1` frames is [`DataError::ShortSequence`] naming its
 /// folder, or under [`OnBadInput::Skip`] a [`Warning`] (one per sequence, returned beside
 /// the segments). A split that yields no segment at all is an error naming the data set's
 /// root and the split, whatever `on_bad` says.
 pub fn segments(ds: &Dataset, split: Split, depth: usize, on_bad: OnBadInput) -> Result<(Vec<Segment>, Vec<Warning>)> {
+    collect(ds, split, depth, on_bad, depth)
+}
+
+/// Every labelled frame of `split` whose sequence can hold an LSM window of `depth`, in
+/// `(seq, t)` order, the first `depth` frames of each sequence included: what evaluation
+/// scores, a frame before `t = depth` through the padded window a stream gives it. Short
+/// sequences and an empty split are treated as by [`segments`], so that a sequence too short
+/// for the model is reported, never scored on fewer frames than its window.
+pub fn labelled_frames(
+    ds: &Dataset,
+    split: Split,
+    depth: usize,
+    on_bad: OnBadInput,
+) -> Result<(Vec<Segment>, Vec<Warning>)> {
+    collect(ds, split, depth, on_bad, 0)
+}
+
+/// The labelled frames `t ≥ first` of the sequences of `split` with at least `depth + 1`
+/// frames.
+fn collect(
+    ds: &Dataset,
+    split: Split,
+    depth: usize,
+    on_bad: OnBadInput,
+    first: usize,
+) -> Result<(Vec<Segment>, Vec<Warning>)> {
     let needed = depth.saturating_add(1);
     let mut out = Vec::new();
     let mut warnings = Vec::new();
@@ -54,8 +81,17 @@ pub fn segments(ds: &Dataset, split: Split, depth: usize, on_bad: OnBadInput) ->
             }
         }
         out.extend(
-            s.frames.iter().enumerate().skip(depth).filter(|(_, f)| f.label.is_some()).map(|(t, _)| Segment { seq, t }),
+            s.frames.iter().enumerate().skip(first).filter(|(_, f)| f.label.is_some()).map(|(t, _)| Segment { seq, t }),
         );
+    }
+    if sequences == 0 {
+        return Err(DataError::layout(
+            &ds.root,
+            format!(
+                "split `{split}` has no sequences (a CARLA data set without manifest.toml or train/ val/ test/ \
+                 folders puts every sequence in train)"
+            ),
+        ));
     }
     if out.is_empty() {
         return Err(DataError::layout(

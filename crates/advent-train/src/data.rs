@@ -1,6 +1,9 @@
 //! The data a config names: open `data.root` in the layout `data.kind` says, generating the
-//! built-in weather world there first when it is not yet there. A root that holds another
-//! layout, or a weather world made with other settings, is an error, never overwritten.
+//! built-in weather world there first when it is not yet there (saying where, as an
+//! absolute path). A root that holds another layout, or a weather world made with other
+//! settings, is an error, never overwritten. With `data.skip_bad` every frame is checked
+//! at open, the same pass as `advent-cli data check --skip-bad`, so training skips exactly
+//! what the check reports.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
@@ -26,6 +29,18 @@ pub fn synth_config(cfg: &Config) -> SynthConfig {
 
 /// Opens the data set of `cfg`, generating the weather world on first use.
 pub fn open(cfg: &Config, observer: &mut dyn Observer) -> Result<Dataset> {
+    open_as(cfg, observer, false)
+}
+
+/// Opens the data set a finished run was trained on (`eval`): like [`open`], but a weather
+/// world that is no longer at `data.root` is generated again only with a message that says
+/// so and names the absolute folder (a relative root is relative to the working directory,
+/// which may not be the one the run was trained from).
+pub fn open_for_run(cfg: &Config, observer: &mut dyn Observer) -> Result<Dataset> {
+    open_as(cfg, observer, true)
+}
+
+fn open_as(cfg: &Config, observer: &mut dyn Observer, again: bool) -> Result<Dataset> {
     let root = &cfg.data.root;
     if cfg.data.kind == DataKind::WeatherWorld {
         let synth = synth_config(cfg);
@@ -50,12 +65,20 @@ pub fn open(cfg: &Config, observer: &mut dyn Observer) -> Result<Dataset> {
                     ),
                 ));
             }
+            if again {
+                observer.info(&format!(
+                    "the run's weather world is not at {} (data.root = {}); generating it again there: the same \
+                     generator, seed and settings give the frames the run was trained on",
+                    absolute(root).display(),
+                    root.display()
+                ));
+            }
             generate(root, &synth, observer)?;
         }
     }
     let opts = LoadOptions {
         on_bad_input: if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error },
-        verify: false,
+        verify: cfg.data.skip_bad,
     };
     let ds = Dataset::open(root, &opts)?;
     let want = cfg.data.kind.expected_layout();
@@ -69,6 +92,12 @@ pub fn open(cfg: &Config, observer: &mut dyn Observer) -> Result<Dataset> {
         observer.info(&format!("skipped {}: {}", w.path.display(), w.message));
     }
     Ok(ds)
+}
+
+/// `path` from the root of the file system (relative to the working directory when it is
+/// relative; as given if the working directory is unknown).
+fn absolute(path: &std::path::Path) -> std::path::PathBuf {
+    std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf())
 }
 
 fn generate(root: &std::path::Path, synth: &SynthConfig, observer: &mut dyn Observer) -> Result<()> {

@@ -3,7 +3,8 @@
 //!
 //! Every labelled frame is scored, whatever the LSM depth: a frame with fewer than D
 //! predecessors gets the padded window a stream would give it (SPEC §1), so a plain model
-//! and an LSM model of any depth are scored on exactly the same pixels. Labels reach the
+//! and an LSM model of any depth are scored on exactly the same pixels (a sequence shorter
+//! than the window is an error, or with `data.skip_bad` left out by name). Labels reach the
 //! network only in oracle mode; label-free evaluation reads them after the forward pass,
 //! for the confusion matrix alone.
 
@@ -11,8 +12,8 @@ use std::collections::btree_map::Entry;
 use std::collections::BTreeMap;
 
 use advent_data::batch::Batcher;
-use advent_data::window::segments;
-use advent_data::{Dataset, OnBadInput, Split};
+use advent_data::window::labelled_frames;
+use advent_data::{Dataset, OnBadInput, Split, Warning};
 use advent_metrics::{Absent, ConfusionMatrix, Report};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
@@ -35,6 +36,8 @@ pub struct Evaluation {
     pub overall: ConfusionMatrix,
     /// Per weather condition (sequences without one are under `"unknown"`).
     pub by_weather: BTreeMap<String, ConfusionMatrix>,
+    /// Sequences left out (shorter than the LSM window, under `data.skip_bad`).
+    pub skipped: Vec<Warning>,
 }
 
 /// An evaluation as written to a run folder and read by the report tools.
@@ -52,6 +55,9 @@ pub struct EvalRecord {
     pub by_weather: BTreeMap<String, Report>,
     /// The confusion matrix, row-major (ground truth × prediction).
     pub confusion: Vec<u64>,
+    /// Sequences left out and why (under `data.skip_bad`; absent when none was).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub skipped: Vec<String>,
 }
 
 impl Evaluation {
@@ -64,12 +70,14 @@ impl Evaluation {
             overall: self.overall.report(absent),
             by_weather: self.by_weather.iter().map(|(k, m)| (k.clone(), m.report(absent))).collect(),
             confusion: self.overall.counts().to_vec(),
+            skipped: self.skipped.iter().map(|w| format!("{}: {}", w.path.display(), w.message)).collect(),
         }
     }
 }
 
 /// Scores `net` on `split` of `ds`. `labels` is what the unfolding sees (ignored by networks
-/// without one).
+/// without one). A sequence shorter than the network's LSM window is an error, or with
+/// `data.skip_bad` left out and listed in [`Evaluation::skipped`].
 pub fn evaluate(
     net: &Network,
     ds: &Dataset,
@@ -80,7 +88,7 @@ pub fn evaluate(
     observer: &mut dyn Observer,
 ) -> Result<Evaluation> {
     let on_bad = if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error };
-    let (segs, _) = segments(ds, split, 0, on_bad)?;
+    let (segs, skipped) = labelled_frames(ds, split, net.depth(), on_bad)?;
     let batcher = Batcher::new(cfg.batch_config(), net.depth())?.padded();
     let c = net.num_classes();
     let mut overall = ConfusionMatrix::new(c)?;
@@ -110,5 +118,5 @@ pub fn evaluate(
         done += chunk.len();
         observer.eval_progress(split, done, segs.len());
     }
-    Ok(Evaluation { split, labels, frames: segs.len(), overall, by_weather })
+    Ok(Evaluation { split, labels, frames: segs.len(), overall, by_weather, skipped })
 }

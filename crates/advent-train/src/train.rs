@@ -168,6 +168,7 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
     let device = device(cfg.train.device)?;
     let ds = crate::data::open(cfg, observer)?;
     let mut trainer = Trainer::new(cfg, &ds, &device)?;
+    check_eval_splits(cfg, &ds, observer)?;
     if resume && dir.checkpoint().is_file() {
         trainer.restore(&dir.checkpoint())?;
         observer.info(&format!(
@@ -194,6 +195,25 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
         evals.push(rec);
     }
     Ok(Outcome { epochs: dir.epoch_logs()?, evals })
+}
+
+/// Checks, before the first step, the splits the run will evaluate on (val when it
+/// validates and has one, test always) with the real LSM depth: a missing split or a
+/// sequence too short for the window stops the run now, not after its last epoch.
+fn check_eval_splits(cfg: &Config, ds: &Dataset, observer: &mut dyn Observer) -> Result<()> {
+    let on_bad = if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error };
+    let depth = cfg.lsm.data_depth();
+    let mut splits = vec![Split::Test];
+    if cfg.eval.every > 0 && ds.split(Split::Val).next().is_some() {
+        splits.insert(0, Split::Val);
+    }
+    for split in splits {
+        let (_, skipped) = advent_data::window::labelled_frames(ds, split, depth, on_bad)?;
+        for w in skipped {
+            observer.info(&format!("{split}: skipped {}: {}", w.path.display(), w.message));
+        }
+    }
+    Ok(())
 }
 
 /// Checks the folder against `resume` and writes the config.

@@ -343,3 +343,126 @@ fn resume_removes_the_temporaries_of_killed_writers_only() {
         assert!(k.exists(), "{} was removed", k.display());
     }
 }
+
+/// Records the observer's messages and counts the steps.
+#[derive(Default)]
+struct Record {
+    info: Vec<String>,
+    steps: u64,
+}
+
+impl Observer for Record {
+    fn info(&mut self, message: &str) {
+        self.info.push(message.to_string());
+    }
+    fn step(&mut self, _: &StepReport) {
+        self.steps += 1;
+    }
+}
+
+/// A copy of the shared weather world at `to`, as a CARLA data set (splits from its
+/// manifest; without `manifest`, every sequence is train).
+fn copy_world(to: &Path, manifest: bool) {
+    fn copy(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            let target = to.join(e.file_name());
+            if e.file_type().unwrap().is_dir() {
+                copy(&e.path(), &target);
+            } else {
+                std::fs::copy(e.path(), target).unwrap();
+            }
+        }
+    }
+    copy(&world().join("ww"), to);
+    if !manifest {
+        std::fs::remove_file(to.join("manifest.toml")).unwrap();
+    }
+}
+
+fn carla(root: &Path, sets: &[&str]) -> Config {
+    let mut all = vec!["data.kind=carla", "train.epochs=1"];
+    all.extend_from_slice(sets);
+    base(root, &all)
+}
+
+#[test]
+fn skip_bad_training_skips_exactly_what_data_check_reports() {
+    use advent_fixtures::{damage, Damage};
+    let root = runs().join("broken-data");
+    copy_world(&root, true);
+    // Train sequences seq0000..seq0002 (7 frames each): an undecodable frame, a label of
+    // another size, a label value outside the class map.
+    damage(&root.join("seq0000/rgb/000003.png"), Damage::Corrupt).unwrap();
+    damage(&root.join("seq0001/semantic/000004.png"), Damage::Resize).unwrap();
+    damage(&root.join("seq0002/semantic/000002.png"), Damage::Value(200)).unwrap();
+
+    let stop = advent_train::train(&carla(&root, &[]), &runs().join("broken-stop"), false, &mut Quiet);
+    assert!(matches!(stop, Err(TrainError::Data(_))), "without skip_bad the bad data stops the run: {stop:?}");
+
+    let cfg = carla(&root, &["data.skip_bad=true"]);
+    let mut rec = Record::default();
+    advent_train::train(&cfg, &runs().join("broken-skip"), false, &mut rec).expect("skip_bad trains past bad frames");
+    let check = advent_data::Dataset::open(
+        &root,
+        &advent_data::LoadOptions { on_bad_input: advent_data::OnBadInput::Skip, verify: true },
+    )
+    .unwrap();
+    let opened = advent_train::data::open(&cfg, &mut Quiet).unwrap();
+    assert_eq!(check.warnings.len(), 3, "{:?}", check.warnings);
+    assert_eq!(opened.warnings, check.warnings, "training and data check skip the same files");
+    assert_eq!(opened.sequences, check.sequences);
+    for w in &check.warnings {
+        assert!(rec.info.iter().any(|m| m.contains(&w.path.display().to_string())), "{} not reported", w.path.display());
+    }
+}
+
+#[test]
+fn a_missing_test_split_or_a_short_sequence_stops_before_the_first_step() {
+    // No manifest and no split folders: every sequence is train, and there is no test split.
+    let flat = runs().join("flat-data");
+    copy_world(&flat, false);
+    let mut rec = Record::default();
+    let e = advent_train::train(&carla(&flat, &[]), &runs().join("flat-run"), false, &mut rec).unwrap_err();
+    assert!(e.to_string().contains("split `test` has no sequences"), "{e}");
+    assert_eq!(rec.steps, 0, "the run stopped before training, not after it");
+
+    // A test sequence shorter than the LSM window (depth 2: 3 frames): an error before the
+    // first step, or with skip_bad a counted warning and a test score without it.
+    let short = runs().join("short-test");
+    copy_world(&short, true);
+    for t in 2..7 {
+        for sub in ["rgb", "semantic"] {
+            std::fs::remove_file(short.join(format!("seq0005/{sub}/{t:06}.png"))).unwrap();
+        }
+    }
+    let mut rec = Record::default();
+    match advent_train::train(&carla(&short, &[]), &runs().join("short-stop"), false, &mut rec) {
+        Err(TrainError::Data(advent_data::DataError::ShortSequence { path, frames: 2, needed: 3, .. })) => {
+            assert_eq!(path, short.join("seq0005"))
+        }
+        other => panic!("expected the short test sequence to stop the run, got {other:?}"),
+    }
+    assert_eq!(rec.steps, 0);
+    let mut rec = Record::default();
+    let out = advent_train::train(&carla(&short, &["data.skip_bad=true"]), &runs().join("short-skip"), false, &mut rec)
+        .unwrap();
+    assert!(rec.info.iter().any(|m| m.starts_with("test: skipped") && m.contains("seq0005")), "{:?}", rec.info);
+    assert_eq!(out.evals[0].frames, 7, "only seq0004's 7 frames are scored");
+    assert!(out.evals[0].skipped.iter().any(|s| s.contains("seq0005")), "{:?}", out.evals[0].skipped);
+}
+
+#[test]
+fn a_run_whose_weather_world_is_gone_regenerates_it_only_saying_where() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = base(&dir.path().join("gone"), &["data.synth.frames=3"]);
+    let mut rec = Record::default();
+    advent_train::data::open_for_run(&cfg, &mut rec).unwrap();
+    let abs = std::path::absolute(dir.path().join("gone")).unwrap();
+    assert!(
+        rec.info.iter().any(|m| m.contains("is not at") && m.contains(&abs.display().to_string())),
+        "{:?}",
+        rec.info
+    );
+}
