@@ -212,19 +212,31 @@ pub struct LabelMap {
     pub data: Vec<u8>,
 }
 
-fn open_image(path: &Path) -> Result<image::DynamicImage> {
+fn open_image(path: &Path) -> Result<Vec<u8>> {
     // Opening a FIFO blocks until something writes to it: check before opening.
     if !std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.is_file() {
         return Err(crate::open::not_regular(path));
     }
-    let reader = image::ImageReader::open(path).map_err(|e| DataError::io(path, e))?;
-    let reader = reader.with_guessed_format().map_err(|e| DataError::io(path, e))?;
-    reader.decode().map_err(|e| DataError::CorruptImage { path: path.to_path_buf(), message: e.to_string() })
+    std::fs::read(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Decodes image `bytes` (PNG or JPEG, by their content), errors naming `path`.
+fn decode_image(bytes: &[u8], path: &Path) -> Result<image::DynamicImage> {
+    let corrupt = |message: String| DataError::CorruptImage { path: path.to_path_buf(), message };
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| corrupt(e.to_string()))?;
+    reader.decode().map_err(|e| corrupt(e.to_string()))
 }
 
 /// Decodes an RGB (or RGBA, or grey) image into 8-bit RGB.
 pub fn read_rgb(path: &Path) -> Result<RgbFrame> {
-    let img = open_image(path)?.into_rgb8();
+    decode_rgb(&open_image(path)?, path)
+}
+
+/// Decodes the bytes of an image file (PNG or JPEG) into 8-bit RGB; errors name `path`.
+pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbFrame> {
+    let img = decode_image(bytes, path)?.into_rgb8();
     Ok(RgbFrame { width: img.width(), height: img.height(), data: img.into_raw() })
 }
 
@@ -232,7 +244,12 @@ pub fn read_rgb(path: &Path) -> Result<RgbFrame> {
 /// semantic images) holds the raw value. A value outside the class map is an error that
 /// names the file and the first offending pixel.
 pub fn read_label(path: &Path, format: &LabelFormat) -> Result<LabelMap> {
-    let img = open_image(path)?;
+    decode_label(&open_image(path)?, format, path)
+}
+
+/// [`read_label`] of the bytes of a label file; errors name `path`.
+pub fn decode_label(bytes: &[u8], format: &LabelFormat, path: &Path) -> Result<LabelMap> {
+    let img = decode_image(bytes, path)?;
     let (width, height) = (img.width(), img.height());
     let raw: Vec<u8> = match img {
         image::DynamicImage::ImageLuma8(g) => g.into_raw(),

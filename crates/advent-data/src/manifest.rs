@@ -75,7 +75,12 @@ impl Manifest {
     /// Reads and parses `path`; a parse error names the file and the key.
     pub fn read(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-        toml::from_str(&text).map_err(|e| DataError::Toml { path: path.to_path_buf(), message: e.to_string() })
+        Manifest::parse(&text, path)
+    }
+
+    /// Parses the text of a manifest; errors name `path`.
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        toml::from_str(text).map_err(|e| DataError::Toml { path: path.to_path_buf(), message: e.to_string() })
     }
 
     /// The manifest as TOML text.

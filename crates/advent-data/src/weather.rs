@@ -333,16 +333,21 @@ const RECORDING_FIELDS: &[(&str, f64, f64)] = &[
 /// unknown key, a value of the wrong type or out of its range, not a regular file) is a
 /// [`DataError::Toml`] naming the file and the key.
 pub fn read_weather_file(path: &std::path::Path) -> Result<SequenceWeather> {
-    let bad = |message: String| DataError::Toml { path: path.to_path_buf(), message };
     if !std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.is_file() {
         return Err(crate::open::not_regular(path));
     }
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    let table: toml::Table = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    parse_weather_file(&text, path)
+}
+
+/// [`read_weather_file`] of a file's text; errors name `path`.
+pub fn parse_weather_file(text: &str, path: &std::path::Path) -> Result<SequenceWeather> {
+    let bad = |message: String| DataError::Toml { path: path.to_path_buf(), message };
+    let table: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
     let world = table.values().any(toml::Value::is_table)
         || ["parameters", "frame", "drift"].iter().any(|k| table.contains_key(*k));
     if world {
-        let file: WeatherFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let file: WeatherFile = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         let check = |p: &WeatherParameters, at: &str| p.validate().map_err(|e| bad(format!("{at}{e}")));
         if let Some(p) = &file.parameters {
             check(p, "")?;

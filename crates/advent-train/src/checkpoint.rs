@@ -178,8 +178,13 @@ pub struct Loaded {
 /// the checksum written with them.
 pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
     let bytes = std::fs::read(path).map_err(|e| TrainError::io(path, e))?;
+    load_bytes(&bytes, path, device)
+}
+
+/// [`load`] of a checkpoint file's bytes; errors name `path`.
+pub fn load_bytes(bytes: &[u8], path: &Path, device: &Device) -> Result<Loaded> {
     let bad = |m: String| TrainError::checkpoint(path, m);
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| bad(format!("not a safetensors file ({e}); is it truncated?")))?;
     let meta = header.metadata().clone().unwrap_or_default();
     let v1 = match meta.get("format") {
@@ -202,7 +207,7 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
         .transpose()?;
     let config = json("config")?.cloned().unwrap_or_default();
     if let Some(expected) = json("checksum")? {
-        let st = safetensors::SafeTensors::deserialize(&bytes)
+        let st = safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
         let views = st.tensors();
         let actual = checksum(views.iter().map(|(k, v)| (k.as_str(), v)));
@@ -213,7 +218,7 @@ pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
             )));
         }
     }
-    let all = candle_core::safetensors::load_buffer(&bytes, device)
+    let all = candle_core::safetensors::load_buffer(bytes, device)
         .map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
     let (mut model, mut optim) = (HashMap::new(), HashMap::new());
     for (k, t) in all {

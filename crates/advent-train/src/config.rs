@@ -565,20 +565,29 @@ impl Config {
     /// unknown key at the file's own line, a bad `--set` by its argument, a value out of
     /// range at the file line or `--set` that gave it.
     pub fn load(preset: Option<Preset>, file: Option<&Path>, sets: &[String]) -> Result<Config> {
+        let text = match file {
+            Some(path) => Some(std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?),
+            None => None,
+        };
+        Config::load_text(preset, file.zip(text.as_deref()), sets)
+    }
+
+    /// [`Config::load`] with the config file already read: `file` is its path (for
+    /// messages) and its text.
+    pub fn load_text(preset: Option<Preset>, file: Option<(&Path, &str)>, sets: &[String]) -> Result<Config> {
         let base = preset.unwrap_or(Preset::Quick).config();
         let mut tree = to_tree(&base)?;
         let mut origins = Origins::default();
-        if let Some(path) = file {
-            let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        if let Some((path, text)) = file {
             let parse_err = |e: toml::de::Error| TrainError::ConfigParse {
                 source_name: path.display().to_string(),
                 message: e.to_string(),
             };
-            let layer: toml::Table = toml::from_str(&text).map_err(parse_err)?;
+            let layer: toml::Table = toml::from_str(text).map_err(parse_err)?;
             // The file alone, every key it omits at its default: unknown keys and wrong types
             // are reported at the file's own lines.
-            toml::from_str::<Config>(&text).map_err(parse_err)?;
-            origins.file(path, &text);
+            toml::from_str::<Config>(text).map_err(parse_err)?;
+            origins.file(path, text);
             merge(&mut tree, layer);
         }
         for set in sets {
