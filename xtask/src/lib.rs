@@ -6,6 +6,8 @@
 //!   folders ([`report`], [`plot`]), with verdicts on the paper's claims.
 //! - `compare`: Advent against the baselines the project can train: the main, complexity
 //!   and per-condition tables and the qualitative grid ([`compare`]).
+//! - `kill-resume`: the kill-and-resume harness ([`kill`]): smoke runs killed at random
+//!   moments and resumed must end byte-identical to an uninterrupted one.
 //! - `ci`: what `.ci/run` runs.
 //!
 //! What the grid is (presets, rows, the paper's numbers and claims) is written once, in
@@ -15,6 +17,7 @@
 
 pub mod compare;
 pub mod grid;
+pub mod kill;
 pub mod plot;
 pub mod report;
 pub mod runs;
@@ -95,7 +98,13 @@ impl GridOptions {
 /// The advent-cli binary: `opts.advent_cli`, else `$ADVENT_CLI`, else the workspace's,
 /// built in release first.
 pub fn advent_cli(opts: &GridOptions) -> Result<PathBuf> {
-    if let Some(p) = opts.advent_cli.clone().or_else(|| std::env::var_os("ADVENT_CLI").map(PathBuf::from)) {
+    advent_cli_binary(opts.advent_cli.clone())
+}
+
+/// The advent-cli binary: `explicit`, else `$ADVENT_CLI`, else the workspace's, built in
+/// release first.
+pub fn advent_cli_binary(explicit: Option<PathBuf>) -> Result<PathBuf> {
+    if let Some(p) = explicit.or_else(|| std::env::var_os("ADVENT_CLI").map(PathBuf::from)) {
         return Ok(p);
     }
     let root = workspace_root();

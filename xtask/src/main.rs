@@ -34,6 +34,28 @@ enum Task {
         #[command(flatten)]
         grid: GridArgs,
     },
+    /// Kill smoke runs at random moments, resume them, and check that each ends
+    /// byte-identical to an uninterrupted run (docs/RELIABILITY.md).
+    KillResume {
+        /// Killed runs.
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        /// Kills a run before it is let finish.
+        #[arg(long, default_value_t = 3)]
+        kills: usize,
+        /// Seed of the kill moments.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The working folder (cleared when it is one of this command's).
+        #[arg(long, default_value = "target/kill-resume")]
+        out: PathBuf,
+        /// Override a key of the smoke preset (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// The advent-cli binary (default: $ADVENT_CLI, else the workspace's, built in release).
+        #[arg(long, value_name = "PATH")]
+        advent_cli: Option<PathBuf>,
+    },
 }
 
 #[derive(clap::Args)]
@@ -113,5 +135,22 @@ fn main() -> Result<()> {
         }
         Task::Ablate { grid, only } => xtask::ablate(&grid.options(), &only),
         Task::Compare { grid } => xtask::compare_cmd(&grid.options()),
+        Task::KillResume { runs, kills, seed, out, sets, advent_cli } => {
+            let opts = xtask::kill::KillOptions {
+                runs,
+                kills,
+                seed,
+                out,
+                sets,
+                advent_cli: xtask::advent_cli_binary(advent_cli)?,
+            };
+            let (wall, report) = xtask::kill::kill_resume(&opts, |m| eprintln!("{m}"))?;
+            let text = xtask::kill::render(&opts, wall, &report);
+            std::fs::write(opts.out.join("report.md"), &text)?;
+            print!("{text}");
+            let bad = report.iter().filter(|r| r.difference.is_some()).count();
+            anyhow::ensure!(bad == 0, "{bad} killed run(s) did not end as the uninterrupted one");
+            Ok(())
+        }
     }
 }

@@ -148,3 +148,38 @@ fn smoke_grid_end_to_end() {
     xtask::compare_cmd(&opts).unwrap();
     xtask::compare_cmd(&options(&a, &world, Mode::Check)).unwrap();
 }
+
+/// The kill-and-resume harness, CI-sized: one run killed twice, then compared with the
+/// uninterrupted one; and a run that differs (another seed) is caught.
+#[test]
+fn kill_resume_harness_finds_resumed_runs_identical_and_a_changed_one_different() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = xtask::kill::KillOptions {
+        runs: 1,
+        kills: 2,
+        seed: 5,
+        out: dir.path().join("kr"),
+        sets: vec!["train.epochs=1".into()],
+        advent_cli: advent_cli(),
+    };
+    let (wall, runs) = xtask::kill::kill_resume(&opts, |_| {}).unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0].difference, None, "{}", xtask::kill::render(&opts, wall, &runs));
+    // A run of another seed is not the reference: the comparison can fail.
+    let other = dir.path().join("other");
+    let status = Command::new(advent_cli())
+        .args(["train", "--preset", "smoke", "--set"])
+        .arg(format!("data.root={}", opts.out.join("world").display()))
+        .args(["--set", "train.epochs=1", "--set", "train.seed=1", "--out"])
+        .arg(&other)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let d = xtask::kill::compare_runs(&opts.out.join("reference"), &other).unwrap();
+    assert!(d.is_some_and(|d| d.contains("differs")), "another seed compared equal");
+    // A folder of something else is refused, not cleared.
+    std::fs::write(dir.path().join("mine.txt"), b"keep").unwrap();
+    let e = xtask::kill::kill_resume(&xtask::kill::KillOptions { out: dir.path().to_path_buf(), ..opts }, |_| {});
+    assert!(e.unwrap_err().to_string().contains("not a kill-resume folder"));
+    assert!(dir.path().join("mine.txt").is_file());
+}
