@@ -56,7 +56,9 @@ pub fn kill_resume(opts: &KillOptions, mut progress: impl FnMut(&str)) -> Result
     prepare(&opts.out)?;
     let world = opts.out.join("world");
     let mut base: Vec<String> = vec!["train".into(), "--preset".into(), "smoke".into()];
-    for s in std::iter::once(format!("data.root={}", world.display())).chain(opts.sets.iter().cloned()) {
+    // A checkpoint every second step, so that kills often land inside a write or a rename.
+    let ours = [format!("data.root={}", world.display()), "train.checkpoint_every=2".to_string()];
+    for s in ours.into_iter().chain(opts.sets.iter().cloned()) {
         base.push("--set".into());
         base.push(s);
     }
@@ -73,8 +75,10 @@ pub fn kill_resume(opts: &KillOptions, mut progress: impl FnMut(&str)) -> Result
     for i in 0..opts.runs {
         let dir = opts.out.join(format!("run-{i}"));
         let mut run = KilledRun { dir: dir.clone(), kills: Vec::new(), finished_early: 0, difference: None };
-        for _ in 0..opts.kills {
-            let at = rng.range(0.02, 1.0) * wall;
+        for k in 0..opts.kills {
+            // A resumed process has less left to do: the k-th kill is drawn from a window that
+            // shrinks, so that most kills land before the run ends.
+            let at = rng.range(0.02, 1.0) * wall * (opts.kills - k) as f64 / opts.kills as f64;
             let mut child = spawn(&opts.advent_cli, base.iter().cloned(), &dir)?;
             let start = Instant::now();
             let deadline = start + Duration::from_secs_f64(at);
@@ -110,10 +114,13 @@ pub fn kill_resume(opts: &KillOptions, mut progress: impl FnMut(&str)) -> Result
 /// The report as Markdown.
 pub fn render(opts: &KillOptions, wall: f64, runs: &[KilledRun]) -> String {
     let same = runs.iter().filter(|r| r.difference.is_none()).count();
+    let killed: usize = runs.iter().map(|r| r.kills.len()).sum();
     let mut s = format!(
-        "{same} of {} killed runs ended byte-identical to the uninterrupted one (smoke preset, {} kills a run, \
-         seed {}, uninterrupted wall time {wall:.1} s).\n\n| run | killed at (s) → checkpoint step | result |\n|---|---|---|\n",
+        "{same} of {} killed runs ended byte-identical to the uninterrupted one (smoke preset with a checkpoint \
+         every 2 steps{}, {killed} kills in all, at most {} a run, seed {}, uninterrupted wall time {wall:.1} s).\n\n\
+         | run | killed at (s) → step of the checkpoint left | result |\n|---|---|---|\n",
         runs.len(),
+        if opts.sets.is_empty() { String::new() } else { format!(", --set {}", opts.sets.join(" --set ")) },
         opts.kills,
         opts.seed
     );
