@@ -466,3 +466,16 @@ fn a_run_whose_weather_world_is_gone_regenerates_it_only_saying_where() {
         rec.info
     );
 }
+
+#[test]
+fn a_data_root_holding_something_else_is_refused_never_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("photos");
+    std::fs::create_dir_all(&root).unwrap();
+    std::fs::write(root.join("holiday.jpg"), b"mine").unwrap();
+    let e = advent_train::train(&base(&root, &[]), &dir.path().join("run"), false, &mut Quiet).unwrap_err();
+    assert!(matches!(&e, TrainError::Config { key, .. } if key == "data.root"), "{e}");
+    let names: Vec<_> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names, ["holiday.jpg"], "nothing was written into the folder");
+    assert_eq!(std::fs::read(root.join("holiday.jpg")).unwrap(), b"mine");
+}
