@@ -139,7 +139,7 @@ struct Plan {
     left: usize,
 }
 
-/// Batching hashes with SplitMix64 ([`crate::rng`]): a sample's key is
+/// Batching hashes with SplitMix64 ([`advent_rng`]): a sample's key is
 /// `splitmix64(splitmix64(splitmix64(seed) ^ seq) ^ t)`, and its k-th random draw is the
 /// k-th output of a SplitMix64 generator started at that key,
 /// `splitmix64(key + k · GOLDEN)`. Draw 0 decides the flip (its top bit), draws 1 and 2 the

@@ -26,7 +26,8 @@ pub mod dataset;
 pub mod error;
 pub mod manifest;
 mod open;
-pub mod rng;
+/// The seeded generator (the `advent-rng` crate), under its old path.
+pub use advent_rng as rng;
 pub mod synth;
 pub mod weather;
 pub mod window;

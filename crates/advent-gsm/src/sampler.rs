@@ -5,7 +5,9 @@
 
 use std::ops::Range;
 
-use crate::rng::{shuffle, SplitMix64};
+use advent_rng::shuffle;
+
+use crate::rng::for_epoch;
 use crate::GsmError;
 
 /// How segments are ordered within an epoch.
@@ -157,8 +159,8 @@ impl Sampler {
         let order = match self.order {
             Order::Shuffled { seed } => {
                 let mut v: Vec<usize> = (0..self.len).collect();
-                let mut rng = SplitMix64::for_epoch(seed, epoch);
-                shuffle(&mut v, |n| rng.below(n));
+                let mut rng = for_epoch(seed, epoch);
+                shuffle(&mut v, |n| rng.below_exact(n));
                 v
             }
             Order::Sequential => self.sequential.clone(),

@@ -21,29 +21,15 @@
 //! depends on the element count and the seed only, not on the shape. This module does not
 //! choose seeds: a caller derives one per step (and per layer) itself.
 
+use advent_rng::{mix64, unit, SplitMix64, GOLDEN};
 use candle_core::{bail, DType, Result, Tensor};
-
-/// SplitMix64's increment, the golden ratio in 64-bit fixed point.
-const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
-
-/// SplitMix64's output function (its finaliser).
-fn mix(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
 
 /// The keep decisions of `n` elements for drop probability `p` and `seed` (the rule of the
 /// module docs): `true` where the element is kept.
 pub fn keep_mask(n: usize, p: f32, seed: u64) -> Vec<bool> {
-    let key = mix(seed.wrapping_add(GAMMA));
+    let mut stream = SplitMix64::from_state(mix64(seed.wrapping_add(GOLDEN)));
     let p = p as f64;
-    (1..=n as u64)
-        .map(|i| {
-            let u = (mix(key.wrapping_add(i.wrapping_mul(GAMMA))) >> 11) as f64 * 2f64.powi(-53);
-            u >= p
-        })
-        .collect()
+    (0..n).map(|_| unit(stream.next_u64()) >= p).collect()
 }
 
 /// Inverted dropout of `x` (any shape, float dtype, any device) with drop probability `p` and

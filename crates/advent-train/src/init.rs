@@ -6,7 +6,7 @@
 //! keyed by `(seed, variable name)`: the same seed gives the same weights whatever the order
 //! in which layers are built, on any device.
 
-use advent_data::rng::{splitmix64, GOLDEN};
+use advent_rng::{splitmix64, GOLDEN};
 use candle_core::{DType, Device, Result, Shape, Tensor, Var};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder, VarMap};

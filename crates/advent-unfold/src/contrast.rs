@@ -5,6 +5,7 @@
 
 use std::collections::BTreeMap;
 
+use advent_rng::SplitMix64;
 use candle_core::{DType, Device, Result, Tensor};
 use rayon::prelude::*;
 
@@ -39,20 +40,10 @@ pub struct ImageAnchors {
     pub classes: Vec<u32>,
 }
 
-/// One SplitMix64 step.
-pub(crate) fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// The RNG state for one (seed, image, class) stream.
-fn stream(seed: u64, image: usize, class: u32) -> u64 {
-    let mut s = seed;
-    let mut s = splitmix64(&mut s) ^ image as u64;
-    splitmix64(&mut s) ^ u64::from(class)
+/// The generator of one (seed, image, class) stream.
+fn stream(seed: u64, image: usize, class: u32) -> SplitMix64 {
+    let s = SplitMix64::from_state(seed).next_u64() ^ image as u64;
+    SplitMix64::from_state(SplitMix64::from_state(s).next_u64() ^ u64::from(class))
 }
 
 /// The valid pixels of one image by class: `(class, pixels)` in ascending class order, the
@@ -115,9 +106,9 @@ pub(crate) fn draw_anchors(buckets: &[ClassPixels], m: usize, seed: u64) -> Vec<
                     continue;
                 }
                 let mut pix = pix.clone();
-                let mut state = stream(seed, img, class);
+                let mut rng = stream(seed, img, class);
                 for i in 0..m {
-                    let j = i + (splitmix64(&mut state) % (pix.len() - i) as u64) as usize;
+                    let j = i + (rng.next_u64() % (pix.len() - i) as u64) as usize;
                     pix.swap(i, j);
                 }
                 pix.truncate(m);
@@ -269,7 +260,9 @@ pub fn info_nce_grad(logits: &Tensor, target: &Tensor, cfg: &ContrastConfig) -> 
 mod tests {
     use std::collections::BTreeMap;
 
-    use super::{bucket_by_class, splitmix64, ClassPixels};
+    use advent_rng::SplitMix64;
+
+    use super::{bucket_by_class, ClassPixels};
 
     /// The grouping by the definition: an ordered map of label to pixels, image by image.
     fn reference(labels: &[u32], b: usize, p: usize, ignore: Option<u32>) -> Vec<ClassPixels> {
@@ -291,11 +284,11 @@ mod tests {
     #[test]
     fn buckets_match_the_definition() {
         let (b, p) = (4, 300);
-        let mut state = 7u64;
+        let mut rng = SplitMix64::from_state(7);
         for (range, big) in [(5u64, 0u32), (40, 0), (5, 100_000)] {
             let mut labels: Vec<u32> = (0..b * p)
                 .map(|i| {
-                    let y = (splitmix64(&mut state) % range) as u32;
+                    let y = (rng.next_u64() % range) as u32;
                     // A few very large labels in image 2 (the sparse path there only).
                     if big > 0 && i / p == 2 && y == 0 {
                         big

@@ -31,7 +31,9 @@ use std::sync::Arc;
 use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
-use crate::contrast::{bucket_by_class, draw_anchors, splitmix64, ClassPixels, ImageAnchors};
+use advent_rng::splitmix64;
+
+use crate::contrast::{bucket_by_class, draw_anchors, ClassPixels, ImageAnchors};
 use crate::fused::{fast, BdLabels};
 use crate::nce::ImageRuns;
 use crate::whole::{Buffers, LayerAnchors, UnfoldOp};
@@ -90,10 +92,7 @@ pub enum RegLabels<'a> {
 /// different layers, calls and bases draw independent anchors. [`vrs_penalty`] uses
 /// `layer_seed(base, seed, 0)`.
 pub fn layer_seed(base: u64, seed: u64, layer: usize) -> u64 {
-    let mut s = base;
-    let mut s = splitmix64(&mut s) ^ seed;
-    let mut s = splitmix64(&mut s) ^ layer as u64;
-    splitmix64(&mut s)
+    splitmix64(splitmix64(splitmix64(base) ^ seed) ^ layer as u64)
 }
 
 /// The K-layer unfolding of SPEC §3.3 with its learnable scalars.
