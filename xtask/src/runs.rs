@@ -197,7 +197,7 @@ pub fn synth_args(cfg: &Config) -> Option<Vec<String>> {
     if cfg.data.kind != advent_train::config::DataKind::WeatherWorld {
         return None;
     }
-    let s = advent_train::data::synth_config(cfg);
+    let s = cfg.synth_config();
     Some(vec![
         "data".into(),
         "synth".into(),

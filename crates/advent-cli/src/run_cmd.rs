@@ -19,8 +19,8 @@ pub struct ConfigArgs {
     /// A TOML config file, merged over the preset (`--preset`, default `quick`).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// The built-in starting point: smoke (a minute or two), quick (the default, about a
-    /// quarter of an hour on two cores), paper (the paper's setting, a GPU job).
+    /// The built-in starting point: smoke (seconds), quick (the default, 6 to 12 minutes
+    /// on two cores), paper (the paper's setting, a GPU job).
     #[arg(long, value_name = "P", value_parser = ["smoke", "quick", "paper"])]
     pub preset: Option<String>,
     /// Override one key, e.g. `--set lsm.depth=2 --set reg.kind=urs` (repeatable; applied

@@ -45,6 +45,13 @@ pub struct LsmConfig {
     pub derivative: Derivative,
 }
 
+impl Default for LsmConfig {
+    /// SPEC §1's default: depth 3, CE, `Δ = I_t − Ī_t`.
+    fn default() -> Self {
+        LsmConfig { depth: 3, policy: Policy::Ce, derivative: Derivative::VsIntegral }
+    }
+}
+
 impl LsmConfig {
     /// An error unless the depth is at least 1.
     pub fn validate(&self) -> std::result::Result<(), LsmError> {

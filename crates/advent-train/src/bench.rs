@@ -150,7 +150,7 @@ impl Timed {
         let net = Network::new(cfg, classes, &dev)?;
         let [h, w] = cfg.data.size;
         let counts = net.model.counts((h, w));
-        let depth = net.depth();
+        let depth = cfg.lsm_depth();
         let b = cfg.train.batch_size;
         let window = |n: usize| -> Result<Vec<Tensor>> {
             (0..=depth).map(|_| Ok(Tensor::randn(0f32, 1.0, (n, 3, h, w), &dev)?)).collect()

@@ -10,7 +10,9 @@
 
 use std::path::{Path, PathBuf};
 
-use advent_lsm::{Derivative, Policy};
+use advent_data::synth::SynthConfig;
+use advent_lsm::{Derivative, LsmConfig, Policy};
+use advent_unfold::{ContrastConfig, UnfoldConfig, VrsConfig};
 use advent_metrics::Absent;
 use advent_models::Backbone;
 use serde::{Deserialize, Serialize};
@@ -112,8 +114,10 @@ pub struct SynthSection {
 }
 
 impl Default for SynthSection {
+    /// advent-data's defaults ([`SynthConfig::default`]).
     fn default() -> Self {
-        SynthSection { sequences: 24, frames: 40, seed: 0 }
+        let d = SynthConfig::default();
+        SynthSection { sequences: d.sequences, frames: d.frames, seed: d.seed }
     }
 }
 
@@ -159,19 +163,10 @@ pub struct LsmSection {
 }
 
 impl Default for LsmSection {
+    /// On, with advent-lsm's defaults ([`LsmConfig::default`]).
     fn default() -> Self {
-        LsmSection { enabled: true, depth: 3, policy: Policy::Ce, derivative: Derivative::VsIntegral }
-    }
-}
-
-impl LsmSection {
-    /// The LSM depth the data must provide: `depth` when on, 0 when off.
-    pub fn data_depth(&self) -> usize {
-        if self.enabled {
-            self.depth
-        } else {
-            0
-        }
+        let d = LsmConfig::default();
+        LsmSection { enabled: true, depth: d.depth, policy: d.policy, derivative: d.derivative }
     }
 }
 
@@ -259,15 +254,17 @@ pub struct RegSection {
 }
 
 impl Default for RegSection {
+    /// Off, with advent-unfold's defaults ([`UnfoldConfig::default`]) for when it is on.
     fn default() -> Self {
+        let d = UnfoldConfig::default();
         RegSection {
             kind: RegKind::None,
-            layers: 5,
-            tau: 0.1,
-            anchors_per_class: 64,
-            alpha: 1.0,
-            gamma: 1.0,
-            eta: 0.1,
+            layers: d.layers,
+            tau: d.contrast.tau,
+            anchors_per_class: d.contrast.anchors_per_class,
+            alpha: d.alpha,
+            gamma: d.gamma,
+            eta: d.eta,
             eval_labels: EvalLabels::LabelFree,
         }
     }
@@ -371,12 +368,12 @@ impl Default for EvalSection {
 /// The built-in starting points of a config.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Preset {
-    /// A minute or two on two cores: a tiny world and a tiny model; checks that everything
-    /// runs end to end, not that it learns much.
+    /// Seconds on two cores (a release build): a tiny world and a tiny model; checks that
+    /// everything runs end to end, not that it learns much.
     Smoke,
     /// The default: Advent (LSM-CE depth 3, GSM, URs with 2 layers and 16 anchors a class)
-    /// at width 0.25 for 9 epochs on the default weather world, about a quarter of an hour on
-    /// two cores.
+    /// at width 0.25 for 9 epochs on the default weather world: 6 minutes on two AVX-512
+    /// cores, about 12 on two AVX2-only ones.
     Quick,
     /// The paper's setting: ResNet-18 at full width, 200 epochs, batch 8, Adam lr 3e-4,
     /// weight decay 1e-4, URs with 5 layers (a GPU job).
@@ -628,7 +625,12 @@ impl Config {
             return bad("data.size", format!("[{h}, {w}] must be positive multiples of 32 (the backbone's stride)"));
         }
         if self.data.kind == DataKind::WeatherWorld {
-            let need = self.lsm.data_depth() + 1;
+            self.synth_config().validate().map_err(|e| match e {
+                advent_data::DataError::Invalid { key, message } if key == "size" => TrainError::config("data.size", message),
+                advent_data::DataError::Invalid { key, message } => TrainError::config(format!("data.synth.{key}"), message),
+                other => TrainError::config("data.synth", other.to_string()),
+            })?;
+            let need = self.lsm_depth() + 1;
             if self.data.synth.frames < need {
                 return bad(
                     "data.synth.frames",
@@ -673,8 +675,8 @@ impl Config {
         out
     }
 
-    /// The advent-models config of the network, for `num_classes` classes.
-    pub fn model_config(&self, num_classes: usize) -> advent_models::DeepLabV3PlusConfig {
+    /// The DeepLabv3+ config of `model.*`, for `num_classes` classes.
+    pub fn deeplab_config(&self, num_classes: usize) -> advent_models::DeepLabV3PlusConfig {
         advent_models::DeepLabV3PlusConfig {
             backbone: self.model.backbone,
             in_channels: 3,
@@ -683,13 +685,52 @@ impl Config {
         }
     }
 
-    /// The LSM config, `None` when LSM is off.
-    pub fn lsm_config(&self) -> Option<advent_lsm::LsmConfig> {
-        self.lsm.enabled.then_some(advent_lsm::LsmConfig {
+    /// The advent-lsm config of `lsm.*`, `None` when LSM is off: the one conversion.
+    pub fn lsm_config(&self) -> Option<LsmConfig> {
+        self.lsm.enabled.then_some(LsmConfig {
             depth: self.lsm.depth,
             policy: self.lsm.policy,
             derivative: self.lsm.derivative,
         })
+    }
+
+    /// The LSM depth D that the data windows, the model, the evaluation and the stream all
+    /// use: `lsm.depth` when LSM is on, 0 when it is off. The one accessor of the depth.
+    pub fn lsm_depth(&self) -> usize {
+        self.lsm_config().map_or(0, |l| l.depth)
+    }
+
+    /// The InfoNCE config of `reg.*` (τ, M; the labels' ignore index; base seed 0).
+    pub fn contrast_config(&self) -> ContrastConfig {
+        ContrastConfig {
+            tau: self.reg.tau,
+            anchors_per_class: self.reg.anchors_per_class,
+            ignore_index: advent_data::IGNORE as u32,
+            seed: 0,
+        }
+    }
+
+    /// The advent-unfold config of the unfolding (`reg.kind = "urs"`).
+    pub fn unfold_config(&self) -> UnfoldConfig {
+        let r = &self.reg;
+        UnfoldConfig { layers: r.layers, alpha: r.alpha, gamma: r.gamma, eta: r.eta, contrast: self.contrast_config() }
+    }
+
+    /// The advent-unfold config of the vanilla regularizers (`reg.kind = "vrs"`).
+    pub fn vrs_config(&self) -> VrsConfig {
+        VrsConfig { alpha: self.reg.alpha, gamma: self.reg.gamma, contrast: self.contrast_config() }
+    }
+
+    /// The advent-data config of the weather world `data.synth.*` and `data.size` describe.
+    pub fn synth_config(&self) -> SynthConfig {
+        SynthConfig {
+            sequences: self.data.synth.sequences,
+            frames: self.data.synth.frames,
+            height: self.data.size[0] as u32,
+            width: self.data.size[1] as u32,
+            seed: self.data.synth.seed,
+            ..SynthConfig::default()
+        }
     }
 
     /// The batching config of the data section.

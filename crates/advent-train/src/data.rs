@@ -15,18 +15,6 @@ use crate::config::{Config, DataKind};
 use crate::error::{Result, TrainError};
 use crate::observer::Observer;
 
-/// The weather world `cfg` asks for.
-pub fn synth_config(cfg: &Config) -> SynthConfig {
-    SynthConfig {
-        sequences: cfg.data.synth.sequences,
-        frames: cfg.data.synth.frames,
-        height: cfg.data.size[0] as u32,
-        width: cfg.data.size[1] as u32,
-        seed: cfg.data.synth.seed,
-        ..SynthConfig::default()
-    }
-}
-
 /// Opens the data set of `cfg`, generating the weather world on first use.
 pub fn open(cfg: &Config, observer: &mut dyn Observer) -> Result<Dataset> {
     open_as(cfg, observer, false)
@@ -43,7 +31,7 @@ pub fn open_for_run(cfg: &Config, observer: &mut dyn Observer) -> Result<Dataset
 fn open_as(cfg: &Config, observer: &mut dyn Observer, again: bool) -> Result<Dataset> {
     let root = &cfg.data.root;
     if cfg.data.kind == DataKind::WeatherWorld {
-        let synth = synth_config(cfg);
+        let synth = cfg.synth_config();
         if !is_generated(root, &synth) {
             let empty = match std::fs::read_dir(root) {
                 Ok(mut d) => d.next().is_none(),

@@ -88,8 +88,8 @@ pub fn evaluate(
     observer: &mut dyn Observer,
 ) -> Result<Evaluation> {
     let on_bad = if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error };
-    let (segs, skipped) = labelled_frames(ds, split, net.depth(), on_bad)?;
-    let batcher = Batcher::new(cfg.batch_config(), net.depth())?.padded();
+    let (segs, skipped) = labelled_frames(ds, split, cfg.lsm_depth(), on_bad)?;
+    let batcher = Batcher::new(cfg.batch_config(), cfg.lsm_depth())?.padded();
     let c = net.num_classes();
     let mut overall = ConfusionMatrix::new(c)?;
     let mut by_weather: BTreeMap<String, ConfusionMatrix> = BTreeMap::new();

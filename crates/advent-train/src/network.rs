@@ -6,10 +6,10 @@
 
 use advent_lsm::LsmModel;
 use advent_models::Mode;
-use advent_unfold::{ContrastConfig, RegLabels, UnfoldConfig, Unfolding, VrsConfig};
+use advent_unfold::{RegLabels, Unfolding, VrsConfig};
 use candle_core::{Device, Tensor};
 
-use crate::config::{Config, EvalLabels, RegKind, RegSection};
+use crate::config::{Arch, Config, EvalLabels, RegKind};
 use crate::error::Result;
 use crate::init::SeededVarMap;
 
@@ -44,7 +44,8 @@ pub struct Network {
     pub model: LsmModel,
     /// The unfolding, when `reg.kind = "urs"`.
     pub unfold: Option<Unfolding>,
-    reg: RegSection,
+    /// The vanilla regularizers, when `reg.kind = "vrs"`.
+    vrs: Option<VrsConfig>,
     num_classes: usize,
     seed: u64,
 }
@@ -55,22 +56,20 @@ impl Network {
     pub fn new(cfg: &Config, num_classes: usize, device: &Device) -> Result<Self> {
         let vars = SeededVarMap::new(cfg.train.seed);
         let vb = vars.builder(device);
-        let model = LsmModel::new(&cfg.model_config(num_classes), cfg.lsm_config(), vb.clone())?;
+        let model = match cfg.model.arch {
+            Arch::DeepLabV3Plus => LsmModel::new(&cfg.deeplab_config(num_classes), cfg.lsm_config(), vb.clone())?,
+        };
         let unfold = match cfg.reg.kind {
-            RegKind::Urs => Some(Unfolding::new(&unfold_config(&cfg.reg), vb.pp(UNFOLD_PREFIX))?),
+            RegKind::Urs => Some(Unfolding::new(&cfg.unfold_config(), vb.pp(UNFOLD_PREFIX))?),
             RegKind::None | RegKind::Vrs => None,
         };
-        Ok(Network { vars, model, unfold, reg: cfg.reg.clone(), num_classes, seed: cfg.train.seed })
+        let vrs = (cfg.reg.kind == RegKind::Vrs).then(|| cfg.vrs_config());
+        Ok(Network { vars, model, unfold, vrs, num_classes, seed: cfg.train.seed })
     }
 
     /// The number of classes of the logits.
     pub fn num_classes(&self) -> usize {
         self.num_classes
-    }
-
-    /// The LSM depth the inputs need (0 without LSM).
-    pub fn depth(&self) -> usize {
-        self.model.depth()
     }
 
     /// The training loss of one batch at global step `step`: cross-entropy on the logits
@@ -80,16 +79,13 @@ impl Network {
         let mode = Mode::Train { dropout_seed: seed_of(self.seed, Stream::Dropout, step) };
         let x0 = self.model.forward(frames, mode)?;
         let anchors = seed_of(self.seed, Stream::Anchors, step);
-        let loss = match (&self.unfold, self.reg.kind) {
+        let loss = match (&self.unfold, &self.vrs) {
             (Some(u), _) => {
                 let out = u.forward(&x0, RegLabels::Truth(labels), anchors)?;
                 ce(&out, labels)?
             }
-            (None, RegKind::Vrs) => {
-                let vrs = VrsConfig { alpha: self.reg.alpha, gamma: self.reg.gamma, contrast: contrast(&self.reg) };
-                (ce(&x0, labels)? + advent_unfold::vrs_penalty(&x0, labels, &vrs, anchors)?)?
-            }
-            (None, _) => ce(&x0, labels)?,
+            (None, Some(vrs)) => (ce(&x0, labels)? + advent_unfold::vrs_penalty(&x0, labels, vrs, anchors)?)?,
+            (None, None) => ce(&x0, labels)?,
         };
         Ok(loss)
     }
@@ -156,15 +152,4 @@ fn ce(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
     Ok(advent_nn::loss::cross_entropy2d(logits, labels, advent_data::IGNORE as u32, None)?)
 }
 
-fn contrast(reg: &RegSection) -> ContrastConfig {
-    ContrastConfig {
-        tau: reg.tau,
-        anchors_per_class: reg.anchors_per_class,
-        ignore_index: advent_data::IGNORE as u32,
-        seed: 0,
-    }
-}
 
-fn unfold_config(reg: &RegSection) -> UnfoldConfig {
-    UnfoldConfig { layers: reg.layers, alpha: reg.alpha, gamma: reg.gamma, eta: reg.eta, contrast: contrast(reg) }
-}

@@ -202,7 +202,7 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
 /// sequence too short for the window stops the run now, not after its last epoch.
 fn check_eval_splits(cfg: &Config, ds: &Dataset, observer: &mut dyn Observer) -> Result<()> {
     let on_bad = if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error };
-    let depth = cfg.lsm.data_depth();
+    let depth = cfg.lsm_depth();
     let mut splits = vec![Split::Test];
     if cfg.eval.every > 0 && ds.split(Split::Val).next().is_some() {
         splits.insert(0, Split::Val);
@@ -267,7 +267,7 @@ pub struct Trainer<'a> {
 impl<'a> Trainer<'a> {
     /// Builds the network, the optimiser and the sampler of `cfg` over the training split.
     pub fn new(cfg: &'a Config, ds: &'a Dataset, device: &Device) -> Result<Self> {
-        let depth = cfg.lsm.data_depth();
+        let depth = cfg.lsm_depth();
         let on_bad = if cfg.data.skip_bad { OnBadInput::Skip } else { OnBadInput::Error };
         let (segments, _) = segments(ds, Split::Train, depth, on_bad)?;
         if cfg.train.batch_size > segments.len() {

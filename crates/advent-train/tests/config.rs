@@ -222,3 +222,17 @@ fn the_example_config_names_every_key_and_is_the_quick_preset() {
     got.sort();
     assert_eq!(got, want);
 }
+
+#[test]
+fn the_sections_defaults_are_the_libraries_defaults() {
+    // Written once, in the library crates: a section that drifted from them fails here.
+    let c = Config::default();
+    assert_eq!(c.lsm_config(), Some(advent_lsm::LsmConfig::default()));
+    assert_eq!(c.lsm_depth(), advent_lsm::LsmConfig::default().depth);
+    assert_eq!(c.unfold_config(), advent_unfold::UnfoldConfig::default());
+    assert_eq!(c.vrs_config(), advent_unfold::VrsConfig::default());
+    assert_eq!(c.synth_config(), advent_data::synth::SynthConfig::default());
+    let mut off = c.clone();
+    off.lsm.enabled = false;
+    assert_eq!((off.lsm_config(), off.lsm_depth()), (None, 0), "LSM off: depth 0 everywhere");
+}
