@@ -183,7 +183,8 @@ fn run_to_end(cli: &Path, args: impl Iterator<Item = String>, dir: &Path) -> Res
 fn checkpoint_step(dir: &Path) -> Option<u64> {
     let bytes = std::fs::read(dir.join("checkpoint.safetensors")).ok()?;
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
-    let state: advent_train::checkpoint::LoopState = serde_json::from_str(header.metadata().as_ref()?.get("loop")?).ok()?;
+    let state: advent_train::checkpoint::LoopState =
+        serde_json::from_str(header.metadata().as_ref()?.get("loop")?).ok()?;
     Some(state.step)
 }
 

@@ -21,7 +21,7 @@ use serde::Deserialize;
 use crate::classes::{APOLLO, APOLLO_IDS};
 use crate::dataset::{Dataset, Frame, LabelFormat, Layout, LoadOptions, Split};
 use crate::error::{DataError, Result};
-use crate::open::{drop_frames, finish, list_dir, Listed, Parts, Problems};
+use crate::loader::{drop_frames, finish, list_dir, Listed, Parts, Problems};
 
 /// Folder of the colour images in a road folder.
 pub const COLOR_DIR: &str = "ColorImage";
@@ -185,7 +185,7 @@ pub fn open(root: &Path, opts: &LoadOptions) -> Result<Dataset> {
 
 /// The sub-folders of `dir`; files there are reported, and no sub-folder at all is an
 /// empty folder.
-fn sub_dirs(dir: &Path, what: &str, problems: &mut Problems) -> Result<Vec<crate::open::Entry>> {
+fn sub_dirs(dir: &Path, what: &str, problems: &mut Problems) -> Result<Vec<crate::loader::Entry>> {
     let mut out = Vec::new();
     for e in list_dir(dir, Some(problems))? {
         if e.is_dir {

@@ -30,8 +30,8 @@ use std::path::{Path, PathBuf};
 use crate::classes::{CARLA, CARLA_0914_TAGS};
 use crate::dataset::{Dataset, Frame, LabelFormat, Layout, LoadOptions, Split};
 use crate::error::{DataError, Result};
+use crate::loader::{drop_frames, finish, list_dir, runs_by_step, Listed, Parts, Problems};
 use crate::manifest::{Manifest, MANIFEST_FILE};
-use crate::open::{drop_frames, finish, list_dir, runs_by_step, Listed, Parts, Problems};
 use crate::weather::{read_weather_file, WEATHER_FILE};
 
 /// Folder of the RGB frames in a sequence.
@@ -134,7 +134,7 @@ fn from_manifest(
     root: &Path,
     manifest_path: &Path,
     manifest: &Manifest,
-    entries: &[crate::open::Entry],
+    entries: &[crate::loader::Entry],
     problems: &mut Problems,
 ) -> Result<Vec<Candidate>> {
     let mut seen = BTreeSet::new();
@@ -160,9 +160,9 @@ fn from_manifest(
     Ok(out)
 }
 
-fn from_folders(entries: &[crate::open::Entry], problems: &mut Problems) -> Result<Vec<Candidate>> {
+fn from_folders(entries: &[crate::loader::Entry], problems: &mut Problems) -> Result<Vec<Candidate>> {
     let is_split =
-        |e: &crate::open::Entry| e.is_dir && SPLIT_DIRS.contains(&e.name.as_str()) && !e.path.join(RGB_DIR).is_dir();
+        |e: &crate::loader::Entry| e.is_dir && SPLIT_DIRS.contains(&e.name.as_str()) && !e.path.join(RGB_DIR).is_dir();
     let mut out = Vec::new();
     if entries.iter().any(is_split) {
         for e in entries.iter().filter(|e| e.is_dir) {

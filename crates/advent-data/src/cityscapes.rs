@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use crate::classes::{CITYSCAPES, CITYSCAPES_IDS};
 use crate::dataset::{Dataset, Frame, LabelFormat, Layout, LoadOptions, Split};
 use crate::error::{DataError, Result};
-use crate::open::{finish, list_dir, runs_by_step, Listed, Parts, Problems};
+use crate::loader::{finish, list_dir, runs_by_step, Listed, Parts, Problems};
 
 /// Folder of the image sequences in the root.
 pub const IMAGE_DIR: &str = "leftImg8bit_sequence";

@@ -215,7 +215,7 @@ pub struct LabelMap {
 fn open_image(path: &Path) -> Result<Vec<u8>> {
     // Opening a FIFO blocks until something writes to it: check before opening.
     if !std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.is_file() {
-        return Err(crate::open::not_regular(path));
+        return Err(crate::loader::not_regular(path));
     }
     std::fs::read(path).map_err(|e| DataError::io(path, e))
 }

@@ -24,6 +24,7 @@ pub mod cityscapes;
 pub mod classes;
 pub mod dataset;
 pub mod error;
+mod loader;
 pub mod manifest;
 mod open;
 /// The seeded generator (the `advent-rng` crate), under its old path.

@@ -334,7 +334,7 @@ const RECORDING_FIELDS: &[(&str, f64, f64)] = &[
 /// [`DataError::Toml`] naming the file and the key.
 pub fn read_weather_file(path: &std::path::Path) -> Result<SequenceWeather> {
     if !std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.is_file() {
-        return Err(crate::open::not_regular(path));
+        return Err(crate::loader::not_regular(path));
     }
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
     parse_weather_file(&text, path)

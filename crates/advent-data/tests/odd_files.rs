@@ -107,13 +107,7 @@ fn good_weather_files_parse_both_forms() {
         other => panic!("a recording's flat table, got {other:?}"),
     }
     // The weather world's own files, drifting ones included, pass the verification pass.
-    let cfg = advent_data::synth::SynthConfig {
-        sequences: 12,
-        frames: 3,
-        height: 32,
-        width: 64,
-        ..Default::default()
-    };
+    let cfg = advent_data::synth::SynthConfig { sequences: 12, frames: 3, height: 32, width: 64, ..Default::default() };
     let world = root.join("ww");
     advent_data::synth::synthesize(&world, &cfg, &|_, _| {}).unwrap();
     let ds = Dataset::open(&world, &opts(OnBadInput::Error)).unwrap();

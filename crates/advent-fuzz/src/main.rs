@@ -57,7 +57,13 @@ fn main() -> anyhow::Result<()> {
     let mut total = 0;
     for t in chosen {
         let r = fuzz(t, budget, args.seed, |r| {
-            eprintln!("{}: {} inputs, {} findings, {:.0} s", r.target, r.iterations, r.findings.len(), r.elapsed.as_secs_f64())
+            eprintln!(
+                "{}: {} inputs, {} findings, {:.0} s",
+                r.target,
+                r.iterations,
+                r.findings.len(),
+                r.elapsed.as_secs_f64()
+            )
         });
         for f in &r.findings {
             let dir = args.out.join(t.name);

@@ -5,7 +5,8 @@
 use advent_data::rng::SplitMix64;
 
 /// Integers that sit on boundaries: zero, one, sign and width limits.
-const INTERESTING: &[u64] = &[0, 1, 2, 0x7f, 0x80, 0xff, 0x100, 0x7fff, 0x8000, 0xffff, 0x1_0000, 0x7fff_ffff, 0xffff_ffff];
+const INTERESTING: &[u64] =
+    &[0, 1, 2, 0x7f, 0x80, 0xff, 0x100, 0x7fff, 0x8000, 0xffff, 0x1_0000, 0x7fff_ffff, 0xffff_ffff];
 
 /// `base` with one to four stacked mutations; `other` is spliced from.
 pub fn mutate(base: &[u8], other: &[u8], dictionary: &[&str], rng: &mut SplitMix64) -> Vec<u8> {

@@ -75,17 +75,95 @@ pub fn by_name(name: &str) -> Option<&'static Target> {
 }
 
 const TOML_TOKENS: &[&str] = &[
-    "[", "]", "[[", "]]", "=", "\"", "'", "\"\"\"", ".", ",", "\n", "#", "{", "}", "inf", "-inf", "nan", "-1", "0",
-    "1e308", "9223372036854775807", "18446744073709551616", "true", "1979-05-27T07:32:00Z", "\\u0000", "\\", "split",
-    "train", "val", "test", "weather", "sequence", "generator", "carla_version", "condition", "parameters", "frame",
-    "drift", "preset", "fog_density", "sun_altitude_angle", "index",
+    "[",
+    "]",
+    "[[",
+    "]]",
+    "=",
+    "\"",
+    "'",
+    "\"\"\"",
+    ".",
+    ",",
+    "\n",
+    "#",
+    "{",
+    "}",
+    "inf",
+    "-inf",
+    "nan",
+    "-1",
+    "0",
+    "1e308",
+    "9223372036854775807",
+    "18446744073709551616",
+    "true",
+    "1979-05-27T07:32:00Z",
+    "\\u0000",
+    "\\",
+    "split",
+    "train",
+    "val",
+    "test",
+    "weather",
+    "sequence",
+    "generator",
+    "carla_version",
+    "condition",
+    "parameters",
+    "frame",
+    "drift",
+    "preset",
+    "fog_density",
+    "sun_altitude_angle",
+    "index",
 ];
 
 const CONFIG_TOKENS: &[&str] = &[
-    "[", "]", "=", "\"", ".", ",", "\n", "inf", "nan", "-1", "0", "1e308", "1e-300", "18446744073709551615", "true",
-    "@set ", "[data]", "[model]", "[lsm]", "[gsm]", "[reg]", "[train]", "[eval]", "[data.synth]", "size", "[64, 128]",
-    "depth", "layers", "anchors_per_class", "width", "epochs", "batch_size", "lr", "kind", "urs", "vrs", "policy",
-    "fi", "root", "skip_bad", "train.epochs=", "lsm.depth=", "data.size=", "reg.layers=",
+    "[",
+    "]",
+    "=",
+    "\"",
+    ".",
+    ",",
+    "\n",
+    "inf",
+    "nan",
+    "-1",
+    "0",
+    "1e308",
+    "1e-300",
+    "18446744073709551615",
+    "true",
+    "@set ",
+    "[data]",
+    "[model]",
+    "[lsm]",
+    "[gsm]",
+    "[reg]",
+    "[train]",
+    "[eval]",
+    "[data.synth]",
+    "size",
+    "[64, 128]",
+    "depth",
+    "layers",
+    "anchors_per_class",
+    "width",
+    "epochs",
+    "batch_size",
+    "lr",
+    "kind",
+    "urs",
+    "vrs",
+    "policy",
+    "fi",
+    "root",
+    "skip_bad",
+    "train.epochs=",
+    "lsm.depth=",
+    "data.size=",
+    "reg.layers=",
 ];
 
 /// The files of a tiny weather world (8 sequences × 2 frames of 32×64, drifting ones
@@ -101,13 +179,8 @@ fn world() -> &'static World {
     static WORLD: OnceLock<World> = OnceLock::new();
     WORLD.get_or_init(|| {
         let dir = tempfile::tempdir().expect("a temporary folder");
-        let cfg = advent_data::synth::SynthConfig {
-            sequences: 8,
-            frames: 2,
-            height: 32,
-            width: 64,
-            ..Default::default()
-        };
+        let cfg =
+            advent_data::synth::SynthConfig { sequences: 8, frames: 2, height: 32, width: 64, ..Default::default() };
         advent_data::synth::synthesize(dir.path(), &cfg, &|_, _| {}).expect("the weather world renders");
         let read = |p: PathBuf| std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         let seqs = ["seq0000", "seq0003", "seq0006", "seq0007"];
@@ -252,7 +325,10 @@ fn run_label(input: &[u8]) -> Result<(), String> {
             Ok(l) => {
                 assert_eq!(l.data.len(), l.width as usize * l.height as usize, "one id a pixel");
                 let n = format.num_classes();
-                assert!(l.data.iter().all(|&id| (id as usize) < n || id == advent_data::IGNORE), "ids in the class map");
+                assert!(
+                    l.data.iter().all(|&id| (id as usize) < n || id == advent_data::IGNORE),
+                    "ids in the class map"
+                );
                 last = Ok(());
             }
             Err(e) if last.is_err() => last = Err(e.to_string()),

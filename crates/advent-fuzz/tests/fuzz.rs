@@ -11,7 +11,12 @@ fn every_target_survives_a_short_seeded_run() {
         assert_eq!(r.iterations, 1500);
         let corpus = (t.corpus)();
         assert!(r.accepted >= 1, "{}: not even the seed corpus parses", t.name);
-        assert!(r.outcomes >= 3, "{}: the mutations never reach past the first check ({} outcomes)", t.name, r.outcomes);
+        assert!(
+            r.outcomes >= 3,
+            "{}: the mutations never reach past the first check ({} outcomes)",
+            t.name,
+            r.outcomes
+        );
         for (i, seed) in corpus.iter().enumerate() {
             assert_eq!(run_one(t, seed), Ok(Ok(())), "{}: corpus entry {i} is refused", t.name);
         }

@@ -191,8 +191,8 @@ mod tests {
         check_bounded(2, &[1 << 63], 1); // 2^63·2 = 2^64: high 1, low 0 ≥ threshold 0
         check_bounded(3, &[1 << 63], 1); // 3·2^63 = 2^64 + 2^63: high 1
         check_bounded(3, &[u64::MAX], 2); // 3·(2^64−1) = 2·2^64 + (2^64−3): high 2
-        // n = 3: threshold = 2^64 mod 3 = 1. x = 0 gives low word 0 < 1: rejected; the next
-        // word 2^62 gives 3·2^62 < 2^64: high 0.
+                                          // n = 3: threshold = 2^64 mod 3 = 1. x = 0 gives low word 0 < 1: rejected; the next
+                                          // word 2^62 gives 3·2^62 < 2^64: high 0.
         check_bounded(3, &[0, 1 << 62], 0);
         // x = 0x5555_5555_5555_5556 (= (2^64+2)/3): 3x = 2^64 + 2, low 2 ≥ 1, high 1.
         check_bounded(3, &[0x5555_5555_5555_5556], 1);

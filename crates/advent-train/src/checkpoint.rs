@@ -200,15 +200,15 @@ pub fn load_bytes(bytes: &[u8], path: &Path, device: &Device) -> Result<Loaded> 
             Some(s) => Ok(Some(s)),
         }
     };
-    let state: LoopState = serde_json::from_str(json("loop")?.expect("required"))
-        .map_err(|e| bad(format!("bad `loop` metadata: {e}")))?;
+    let state: LoopState =
+        serde_json::from_str(json("loop")?.expect("required")).map_err(|e| bad(format!("bad `loop` metadata: {e}")))?;
     let geometry: Option<Geometry> = json("geometry")?
         .map(|g| serde_json::from_str(g).map_err(|e| bad(format!("bad `geometry` metadata: {e}"))))
         .transpose()?;
     let config = json("config")?.cloned().unwrap_or_default();
     if let Some(expected) = json("checksum")? {
-        let st = safetensors::SafeTensors::deserialize(bytes)
-            .map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
+        let st =
+            safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
         let views = st.tensors();
         let actual = checksum(views.iter().map(|(k, v)| (k.as_str(), v)));
         if &actual != expected {

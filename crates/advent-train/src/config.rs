@@ -12,9 +12,9 @@ use std::path::{Path, PathBuf};
 
 use advent_data::synth::SynthConfig;
 use advent_lsm::{Derivative, LsmConfig, Policy};
-use advent_unfold::{ContrastConfig, UnfoldConfig, VrsConfig};
 use advent_metrics::Absent;
 use advent_models::Backbone;
+use advent_unfold::{ContrastConfig, UnfoldConfig, VrsConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -484,7 +484,10 @@ impl Bound {
         for x in values {
             let low = if self.min_inclusive { x >= self.min } else { x > self.min };
             if !(x.is_finite() && low && x <= self.max) {
-                return Err(TrainError::config(self.key, format!("{v} is out of range: {} ({})", self.range(), self.why)));
+                return Err(TrainError::config(
+                    self.key,
+                    format!("{v} is out of range: {} ({})", self.range(), self.why),
+                ));
             }
         }
         Ok(())
@@ -626,8 +629,12 @@ impl Config {
         }
         if self.data.kind == DataKind::WeatherWorld {
             self.synth_config().validate().map_err(|e| match e {
-                advent_data::DataError::Invalid { key, message } if key == "size" => TrainError::config("data.size", message),
-                advent_data::DataError::Invalid { key, message } => TrainError::config(format!("data.synth.{key}"), message),
+                advent_data::DataError::Invalid { key, message } if key == "size" => {
+                    TrainError::config("data.size", message)
+                }
+                advent_data::DataError::Invalid { key, message } => {
+                    TrainError::config(format!("data.synth.{key}"), message)
+                }
                 other => TrainError::config("data.synth", other.to_string()),
             })?;
             let need = self.lsm_depth() + 1;

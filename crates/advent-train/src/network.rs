@@ -151,5 +151,3 @@ impl Network {
 fn ce(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
     Ok(advent_nn::loss::cross_entropy2d(logits, labels, advent_data::IGNORE as u32, None)?)
 }
-
-

@@ -308,7 +308,11 @@ impl<'a> Trainer<'a> {
         let total = cfg.train.epochs.checked_mul(sampler.batches_in_epoch() as u64).ok_or_else(|| {
             TrainError::config(
                 "train.epochs",
-                format!("{} epochs of {} batches overflow the step counter", cfg.train.epochs, sampler.batches_in_epoch()),
+                format!(
+                    "{} epochs of {} batches overflow the step counter",
+                    cfg.train.epochs,
+                    sampler.batches_in_epoch()
+                ),
             )
         })?;
         let schedule = match cfg.train.schedule {

@@ -414,7 +414,11 @@ fn skip_bad_training_skips_exactly_what_data_check_reports() {
     assert_eq!(opened.warnings, check.warnings, "training and data check skip the same files");
     assert_eq!(opened.sequences, check.sequences);
     for w in &check.warnings {
-        assert!(rec.info.iter().any(|m| m.contains(&w.path.display().to_string())), "{} not reported", w.path.display());
+        assert!(
+            rec.info.iter().any(|m| m.contains(&w.path.display().to_string())),
+            "{} not reported",
+            w.path.display()
+        );
     }
 }
 
