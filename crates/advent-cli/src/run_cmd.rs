@@ -3,7 +3,6 @@
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use advent_data::Split;
 use advent_metrics::table::{class_rows, per_class, summary, SummaryRow};
@@ -12,6 +11,8 @@ use advent_train::config::{Config, Preset};
 use advent_train::predict::class_set;
 use advent_train::{EpochLog, EvalLabels, EvalRecord, Observer, RunDir, StepReport};
 use anyhow::{bail, Context, Result};
+
+use crate::progress::Progress;
 
 /// Where a config comes from: a preset, a file over a preset, and `--set` overrides.
 #[derive(clap::Args, Debug, Clone)]
@@ -144,54 +145,59 @@ pub struct ConfigCmdArgs {
     config: ConfigArgs,
 }
 
-/// Progress of long work: a bar on a terminal, plain lines otherwise.
-struct Cli {
+/// What the engine reports, shown on stderr: a [`Progress`] for the weather world's
+/// frames, the training steps and the evaluated frames, and the engine's messages above it.
+struct Console {
     terminal: bool,
-    bar: Option<indicatif::ProgressBar>,
-    last_line: Instant,
-    eval_bar: Option<indicatif::ProgressBar>,
+    synth: Option<Progress>,
+    train: Option<Progress>,
+    eval: Option<Progress>,
 }
 
-impl Cli {
+impl Console {
     fn new() -> Self {
-        Cli { terminal: std::io::stderr().is_terminal(), bar: None, last_line: Instant::now(), eval_bar: None }
+        Console { terminal: std::io::stderr().is_terminal(), synth: None, train: None, eval: None }
     }
 
     fn println(&self, s: &str) {
-        match &self.bar {
-            Some(b) => b.println(s),
+        match self.train.as_ref().or(self.synth.as_ref()) {
+            Some(p) => p.println(s),
             None => eprintln!("{s}"),
+        }
+    }
+
+    /// Removes whatever bar is left.
+    fn finish(&self) {
+        for p in [&self.synth, &self.train, &self.eval].into_iter().flatten() {
+            p.finish();
         }
     }
 }
 
-impl Observer for Cli {
+impl Observer for Console {
     fn info(&mut self, message: &str) {
         self.println(message);
     }
 
     fn synth_progress(&mut self, done: usize, total: usize) {
-        if self.terminal {
-            let b = self.bar.get_or_insert_with(|| bar(total as u64, "frames"));
-            b.set_position(done as u64);
-            if done == total {
-                b.finish_and_clear();
-                self.bar = None;
-            }
-        } else if self.last_line.elapsed().as_secs() >= 5 || done == total {
-            eprintln!("weather world: {done}/{total} frames");
-            self.last_line = Instant::now();
+        let terminal = self.terminal;
+        let p = self
+            .synth
+            .get_or_insert_with(|| Progress::new(total as u64, "frames", terminal).with_prefix("weather world:"));
+        p.update(done as u64, "frames");
+        if done == total {
+            p.finish();
+            self.synth = None;
         }
     }
 
     fn train_start(&mut self, step: u64, total: u64) {
-        if self.terminal {
-            let b = bar(total, "steps");
-            b.set_position(step);
-            self.bar = Some(b);
-        } else {
+        if !self.terminal {
             eprintln!("training: {total} steps, starting at step {step}");
         }
+        let p = Progress::new(total, "steps", self.terminal).with_prefix("step");
+        p.update(step, "");
+        self.train = Some(p);
     }
 
     fn step(&mut self, r: &StepReport) {
@@ -204,17 +210,8 @@ impl Observer for Cli {
             r.lr,
             r.images_per_s
         );
-        match &self.bar {
-            Some(b) => {
-                b.set_position(r.step);
-                b.set_message(msg);
-            }
-            None => {
-                if self.last_line.elapsed().as_secs() >= 10 || r.step == r.total_steps {
-                    eprintln!("step {}/{} {msg}", r.step, r.total_steps);
-                    self.last_line = Instant::now();
-                }
-            }
+        if let Some(p) = &self.train {
+            p.update(r.step, &msg);
         }
     }
 
@@ -238,26 +235,18 @@ impl Observer for Cli {
     }
 
     fn eval_progress(&mut self, split: Split, done: usize, total: usize) {
-        if self.terminal && self.bar.is_none() {
-            let b = self.eval_bar.get_or_insert_with(|| bar(total as u64, "frames"));
-            b.set_message(format!("{split}"));
-            b.set_position(done as u64);
-            if done >= total {
-                b.finish_and_clear();
-                self.eval_bar = None;
-            }
+        // Below a training bar, a second bar would fight it for the line: evaluation during
+        // training shows as the epoch's line instead.
+        if !self.terminal || self.train.is_some() {
+            return;
+        }
+        let p = self.eval.get_or_insert_with(|| Progress::new(total as u64, "frames", true));
+        p.update(done as u64, split.as_str());
+        if done >= total {
+            p.finish();
+            self.eval = None;
         }
     }
-}
-
-fn bar(total: u64, unit: &str) -> indicatif::ProgressBar {
-    let b = indicatif::ProgressBar::new(total);
-    let style = indicatif::ProgressStyle::with_template(&format!(
-        "{{bar:30}} {{pos}}/{{len}} {unit} [{{elapsed_precise}} < {{eta}}] {{msg}}"
-    ))
-    .expect("a valid template");
-    b.set_style(style);
-    b
 }
 
 /// Runs `advent-cli train`.
@@ -273,12 +262,10 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     } else {
         args.config.load()?
     };
-    let mut cli = Cli::new();
-    cli.println(&format!("run folder: {}", out.display()));
-    let outcome = advent_train::train(&cfg, &out, resume, &mut cli);
-    if let Some(b) = &cli.bar {
-        b.finish_and_clear();
-    }
+    let mut console = Console::new();
+    console.println(&format!("run folder: {}", out.display()));
+    let outcome = advent_train::train(&cfg, &out, resume, &mut console);
+    console.finish();
     let outcome = outcome.with_context(|| format!("training into {}", out.display()))?;
     let names = class_names(&cfg);
     for rec in &outcome.evals {
@@ -299,9 +286,10 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
     if labels == EvalLabels::Oracle && !net.has_unfolding() {
         eprintln!("note: this run has no unfolded regularizers; oracle and label-free are the same");
     }
-    let mut cli = Cli::new();
-    let ds = advent_train::data::open_for_run(&cfg, &mut cli)?;
-    let ev = advent_train::evaluate(&net, &ds, &cfg, split, labels, &device, &mut cli)?;
+    let mut console = Console::new();
+    let ds = advent_train::data::open_for_run(&cfg, &mut console)?;
+    let ev = advent_train::evaluate(&net, &ds, &cfg, split, labels, &device, &mut console)?;
+    console.finish();
     for w in &ev.skipped {
         eprintln!("warning: skipped {}: {}", w.path.display(), w.message);
     }
@@ -315,13 +303,13 @@ pub fn eval(args: &EvalArgs) -> Result<()> {
 
 /// Runs `advent-cli predict`.
 pub fn predict(args: &PredictArgs) -> Result<()> {
-    let mut cli = Cli::new();
+    let mut console = Console::new();
     let output = match (args.ids, args.side_by_side) {
         (true, _) => advent_train::predict::Output::Ids,
         (false, true) => advent_train::predict::Output::SideBySide,
         (false, false) => advent_train::predict::Output::Colour,
     };
-    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, output, args.overwrite, &mut cli)?;
+    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, output, args.overwrite, &mut console)?;
     println!("wrote {n} predictions to {}", args.out.display());
     Ok(())
 }
