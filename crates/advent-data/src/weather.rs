@@ -163,11 +163,12 @@ pub fn preset(name: &str) -> Option<WeatherParameters> {
     PRESETS.iter().find(|(n, _)| *n == name).map(|(_, p)| *p)
 }
 
-/// A weather condition by name: one preset, or several joined by `+` (a mixture).
+/// A weather condition by name: one preset, or several joined by `+` (a mixture). Made only
+/// by [`Condition::parse`], so every name in it is a known preset.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Condition {
     /// The preset names, in the order given.
-    pub presets: Vec<String>,
+    presets: Vec<String>,
 }
 
 impl Condition {
@@ -192,6 +193,11 @@ impl Condition {
         let mut it = self.presets.iter().map(|p| preset(p).expect("checked in parse"));
         let first = it.next().expect("a condition has at least one preset");
         it.fold(first, |acc, p| acc.mix(&p))
+    }
+
+    /// The preset names, in the order given.
+    pub fn presets(&self) -> &[String] {
+        &self.presets
     }
 
     /// Whether the condition mixes several presets.

@@ -16,7 +16,7 @@ use advent_models::count;
 use advent_models::{Backbone, DeepLabV3Plus, DeepLabV3PlusConfig, Mode};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::rand_tensor;
+use common::{max_abs_diff, names_and_shapes, rand_tensor, safetensors_metadata, trainable_params};
 
 const CLASSES: usize = 3;
 
@@ -34,35 +34,16 @@ fn build(lsm: Option<LsmConfig>, dtype: DType, dev: &Device) -> Result<(VarMap, 
     Ok((vm, model))
 }
 
-fn names_and_shapes(vm: &VarMap) -> BTreeMap<String, Vec<usize>> {
-    vm.data().lock().expect("VarMap lock").iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect()
-}
-
-fn trainable_params(vm: &VarMap) -> u64 {
-    names_and_shapes(vm)
-        .iter()
-        .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
-        .map(|(_, s)| s.iter().product::<usize>() as u64)
-        .sum()
-}
-
 fn window(len: usize, b: usize, dtype: DType, dev: &Device) -> Result<Vec<Tensor>> {
     (0..len).map(|s| rand_tensor(&[b, 3, 32, 64], 40 + s as u64, dev)?.to_dtype(dtype)).collect()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
-    (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()
 }
 
 /// smp's state_dict names and shapes, from the parity fixture's metadata (made by PyTorch).
 fn smp_state_dict() -> BTreeMap<String, Vec<usize>> {
     let path =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/parity/deeplabv3plus_resnet18.safetensors");
-    let bytes = std::fs::read(&path).expect("parity fixture");
-    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).expect("header JSON");
-    let list = header["__metadata__"]["state_dict"].as_str().expect("state_dict metadata");
-    let list: Vec<(String, Vec<usize>)> = serde_json::from_str(list).expect("state_dict list");
+    let meta = safetensors_metadata(&path);
+    let list: Vec<(String, Vec<usize>)> = serde_json::from_str(&meta["state_dict"]).expect("state_dict list");
     list.into_iter().collect()
 }
 

@@ -10,9 +10,10 @@
 mod common;
 
 use advent_models::{count, Backbone, DeepLabV3Plus, ResNet, ResNetConfig};
+use advent_testkit::trainable_params;
 use candle_core::{DType, Device, Result};
 use candle_nn::{VarBuilder, VarMap};
-use common::{deeplab, trainable_params};
+use common::deeplab;
 
 fn rel_err(got: u64, want: f64) -> f64 {
     (got as f64 - want).abs() / want

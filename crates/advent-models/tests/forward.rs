@@ -7,9 +7,10 @@ mod common;
 use advent_testkit::device_tests;
 
 use advent_models::{Backbone, DeepLabV3Plus, DeepLabV3PlusConfig, ResNet, ResNetConfig};
+use advent_testkit::max_abs_diff;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::{deeplab, max_abs_diff, rand_tensor};
+use common::{deeplab, rand_tensor};
 
 fn build(cfg: &DeepLabV3PlusConfig, dev: &Device) -> Result<(VarMap, DeepLabV3Plus)> {
     let vm = VarMap::new();

@@ -10,9 +10,10 @@ mod common;
 use std::collections::BTreeMap;
 
 use advent_models::{Backbone, DeepLabV3Plus, ResNet, ResNetConfig};
+use advent_testkit::names_and_shapes;
 use candle_core::{DType, Device, Result};
 use candle_nn::{VarBuilder, VarMap};
-use common::{deeplab, names_and_shapes};
+use common::deeplab;
 
 const BN: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
 

@@ -14,20 +14,13 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use advent_models::{Backbone, DeepLabV3Plus};
+use advent_testkit::{max_abs_diff, names_and_shapes, safetensors_metadata};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::{deeplab, max_abs_diff, names_and_shapes};
+use common::deeplab;
 
 fn fixture() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/parity/deeplabv3plus_resnet18.safetensors")
-}
-
-/// The JSON metadata of a safetensors file (`__metadata__` of its header).
-fn metadata(path: &PathBuf) -> BTreeMap<String, String> {
-    let bytes = std::fs::read(path).expect("parity fixture");
-    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).expect("header JSON");
-    serde_json::from_value(header["__metadata__"].clone()).expect("metadata")
 }
 
 fn fnv1a64(name: &str) -> u64 {
@@ -84,7 +77,7 @@ fn filled_model(dtype: DType, dev: &Device) -> Result<(VarMap, DeepLabV3Plus)> {
 /// smp's shapes.
 #[test]
 fn names_and_shapes_are_smps() -> Result<()> {
-    let meta = metadata(&fixture());
+    let meta = safetensors_metadata(&fixture());
     let smp: Vec<(String, Vec<usize>)> = serde_json::from_str(&meta["state_dict"]).expect("state_dict list");
     assert_eq!(smp.len(), 152);
     let smp: BTreeMap<String, Vec<usize>> = smp.into_iter().collect();

@@ -1,6 +1,7 @@
-//! Test helpers shared by the tensor crates (advent-nn, advent-unfold, advent-models):
-//! deterministic inputs, closeness checks, the one finite-difference gradient check that
-//! every op and closed-form gradient goes through, and the per-device test macro. A
+//! Test helpers shared by the tensor crates (advent-nn, advent-unfold, advent-models,
+//! advent-lsm): deterministic inputs, closeness checks, the one finite-difference gradient
+//! check that every op and closed-form gradient goes through, the per-device test macro, a
+//! VarMap's names, shapes and parameter count, and a safetensors fixture's metadata. A
 //! dev-dependency only; nothing here is used outside tests.
 
 pub use candle_core;
@@ -115,4 +116,39 @@ macro_rules! device_tests {
             )*
         }
     };
+}
+
+/// Every VarMap entry with its shape, sorted by name.
+pub fn names_and_shapes(varmap: &candle_nn::VarMap) -> std::collections::BTreeMap<String, Vec<usize>> {
+    let data = varmap.data().lock().expect("VarMap lock");
+    data.iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect()
+}
+
+/// Whether a VarMap entry is a BatchNorm running statistic (a PyTorch buffer, not a parameter).
+pub fn is_buffer(name: &str) -> bool {
+    name.ends_with("running_mean") || name.ends_with("running_var")
+}
+
+/// Trainable parameters in a VarMap (running statistics left out), as PyTorch's
+/// `sum(p.numel() for p in model.parameters())`.
+pub fn trainable_params(varmap: &candle_nn::VarMap) -> u64 {
+    names_and_shapes(varmap)
+        .iter()
+        .filter(|(n, _)| !is_buffer(n))
+        .map(|(_, s)| s.iter().product::<usize>() as u64)
+        .sum()
+}
+
+/// Max |a − b| over two tensors of one shape, in f64.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()
+}
+
+/// The `__metadata__` of a safetensors file (a fixture written by PyTorch keeps its
+/// provenance and lists there); panics naming the file when it cannot be read.
+pub fn safetensors_metadata(path: &std::path::Path) -> std::collections::BTreeMap<String, String> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .unwrap_or_else(|e| panic!("{}: not a safetensors file: {e}", path.display()));
+    header.metadata().clone().unwrap_or_default().into_iter().collect()
 }

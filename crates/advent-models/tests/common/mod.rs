@@ -1,12 +1,10 @@
-//! Shared test helpers: tiny model configurations, deterministic inputs, the VarMap's names
-//! and shapes (the per-device test macro is advent-testkit's).
+//! Shared test helpers of advent-models: tiny model configurations and its deterministic
+//! f32 inputs (the VarMap's names, shapes and counts and the per-device test macro are
+//! advent-testkit's).
 #![allow(dead_code)]
 
-use std::collections::BTreeMap;
-
 use advent_models::{Backbone, DeepLabV3PlusConfig};
-use candle_core::{DType, Device, Result, Tensor};
-use candle_nn::VarMap;
+use candle_core::{Device, Result, Tensor};
 
 /// A DeepLabv3+ configuration.
 pub fn deeplab(backbone: Backbone, in_channels: usize, num_classes: usize, width: f64) -> DeepLabV3PlusConfig {
@@ -24,30 +22,4 @@ pub fn rand_tensor(shape: &[usize], seed: u64, dev: &Device) -> Result<Tensor> {
         })
         .collect();
     Tensor::from_vec(data, shape, dev)
-}
-
-/// Every VarMap entry with its shape, sorted by name.
-pub fn names_and_shapes(varmap: &VarMap) -> BTreeMap<String, Vec<usize>> {
-    let data = varmap.data().lock().expect("VarMap lock");
-    data.iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect()
-}
-
-/// Whether a VarMap entry is a BatchNorm running statistic (a PyTorch buffer, not a parameter).
-pub fn is_buffer(name: &str) -> bool {
-    name.ends_with("running_mean") || name.ends_with("running_var")
-}
-
-/// Trainable parameters in a VarMap (running statistics left out), as PyTorch's
-/// `sum(p.numel() for p in model.parameters())`.
-pub fn trainable_params(varmap: &VarMap) -> u64 {
-    names_and_shapes(varmap)
-        .iter()
-        .filter(|(n, _)| !is_buffer(n))
-        .map(|(_, s)| s.iter().product::<usize>() as u64)
-        .sum()
-}
-
-/// Max |a − b| over two tensors of one shape.
-pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
-    (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()
 }
