@@ -320,5 +320,5 @@ fn one_training_process_per_run_folder() {
     child.wait().unwrap();
     // The kernel released the lock with the process.
     let lock = std::fs::File::options().read(true).write(true).open(cwd.join("runs/busy/.lock")).unwrap();
-    fs4::FileExt::try_lock(&lock).expect("a dead run leaves no lock held");
+    lock.try_lock().expect("a dead run leaves no lock held");
 }

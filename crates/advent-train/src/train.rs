@@ -81,19 +81,18 @@ impl RunDir {
             .truncate(false)
             .open(&path)
             .map_err(|e| TrainError::io(&path, e))?;
-        // fs4's call by name: Rust 1.89+ has an inherent `File::try_lock` of another type.
-        match fs4::FileExt::try_lock(&file) {
+        match file.try_lock() {
             Ok(()) => {
                 file.set_len(0).map_err(|e| TrainError::io(&path, e))?;
                 write!(file, "{}", std::process::id()).map_err(|e| TrainError::io(&path, e))?;
                 Ok(RunLock { _file: file })
             }
-            Err(fs4::TryLockError::WouldBlock) => {
+            Err(std::fs::TryLockError::WouldBlock) => {
                 let holder = std::fs::read_to_string(&path).unwrap_or_default().trim().to_string();
                 let holder = if holder.is_empty() { "unknown".to_string() } else { holder };
                 Err(TrainError::RunLocked { run: self.root.clone(), holder })
             }
-            Err(fs4::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
+            Err(std::fs::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
         }
     }
 
