@@ -1,6 +1,6 @@
 //! The Bhattacharyya regularizer of SPEC §3.1 on the logits: the loss and the closed-form
 //! per-pixel gradient `G_BD`, both compositions of differentiable tensor ops, and the
-//! dispatch of `G_BD` to the fused CPU kernel of [`crate::fused`] where it applies. No
+//! dispatch of `G_BD` to the fused CPU kernel of `crate::cpu::bd` where it applies. No
 //! sampling; ignored pixels (`target == ignore_index`) take no part.
 
 use candle_core::{Result, Tensor};
@@ -70,8 +70,8 @@ pub fn bd_loss(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Result<Te
 /// [`bd_grad_fused`](crate::bd_grad_fused) with its analytic backward, every other device or
 /// dtype the composition of candle ops [`bd_grad_portable`].
 pub fn bd_grad(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Result<Tensor> {
-    if crate::fused::fast(logits) {
-        crate::fused::bd_grad_fused(logits, target, ignore_index)
+    if crate::cpu::fast(logits) {
+        crate::cpu::bd::bd_grad_fused(logits, target, ignore_index)
     } else {
         bd_grad_portable(logits, target, ignore_index)
     }

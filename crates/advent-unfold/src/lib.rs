@@ -2,31 +2,33 @@
 //! Bhattacharyya distance (§3.1) and the inter-class InfoNCE (§3.2) — with their closed-form
 //! per-pixel gradients `G_BD` and `G_con`. Every formula is differentiable, so training can
 //! back-propagate *through* the gradients: a composition of candle's tensor ops on every
-//! device, and on CPU tensors in f32 or f64 fused kernels with analytic backwards for the
-//! hot parts (`G_BD`, [`fused`]; the whole unfolding, one op built on them and on a block
-//! kernel of the InfoNCE attention) — the "portability rule", both paths tested against each
-//! other and finite differences.
+//! device (the portable reference), and on CPU tensors in f32 or f64 fused kernels with
+//! analytic backwards for the hot parts (`G_BD`; the whole unfolding, one op built on the
+//! `G_BD` kernels and on a block kernel of the InfoNCE attention) — the "portability rule",
+//! both paths tested against each other and finite differences.
 //!
 //! On top of them, [`Unfolding`] is the K-layer unfolding of §3.3 (paper Algorithm 1, eq. 4)
 //! with its learnable `(α_k, γ_k, η_k)`, and [`vrs_penalty`] the vanilla-regularizer
-//! ablation. This crate knows nothing of data, models or training (it depends on no other
-//! crate of the workspace, so it can be used on its own): it takes logits `(B, C, H, W)`
-//! (f32 or f64) and labels `(B, H, W)` (u32) and returns tensors.
+//! ablation. This crate knows nothing of data, models or training (of the workspace it
+//! depends only on the dependency-free `advent-rng`, so it can be used on its own): it takes
+//! logits `(B, C, H, W)` (f32 or f64) and labels `(B, H, W)` (u32) and returns tensors.
 //!
-//! Modules: [`bd`] (§3.1), [`fused`] (the fused CPU kernels of `G_BD` and its backward),
-//! [`contrast`] (§3.2), [`unfold`] (§3.3 and VRs); everything public is re-exported here.
+//! Where each equation lives: the portable reference is in `src/bd.rs` (§3.1, the BD loss
+//! and `G_BD`), `src/contrast.rs` (§3.2, the anchor sampling, the InfoNCE loss and `G_con`)
+//! and `src/unfold.rs` (§3.3, the unfolding module, its layers in candle ops, and the VRs),
+//! and the CPU kernels in `src/cpu/`: `bd.rs` (the fused `G_BD` and its backward), `nce.rs`
+//! (the InfoNCE attention over a layer's anchors) and `op.rs` (all K layers as one op), on
+//! top of `simd.rs` and `mm.rs`. The public modules are [`bd`], [`contrast`] and
+//! [`unfold`]; everything public is re-exported here.
 
 pub mod bd;
 pub mod contrast;
-pub mod fused;
-mod mm;
-mod nce;
+mod cpu;
 pub mod unfold;
-mod whole;
 
 pub use bd::{bd_grad, bd_grad_portable, bd_loss};
 pub use contrast::{info_nce_grad, info_nce_loss, sample_anchors, ContrastConfig, ImageAnchors};
-pub use fused::bd_grad_fused;
+pub use cpu::bd::bd_grad_fused;
 pub use unfold::{layer_seed, vrs_penalty, RegLabels, UnfoldConfig, Unfolding, VrsConfig};
 
 use candle_core::{DType, Result, Tensor};

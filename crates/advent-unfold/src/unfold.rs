@@ -7,13 +7,12 @@
 //! class buckets of the labels computed once per call, the anchors of the whole batch
 //! gathered in one pass over the raw logits (the softmax is taken at the anchors only), and
 //! `G_con` added straight into the layer's output. On CPU tensors in f32 or f64 all K layers
-//! are one op (`crate::whole`) with a hand-written backward that runs the upstream gradient
-//! back through the layers in one buffer: the kernels of [`crate::fused`] for
-//! `x − ηα G_BD(x)`, the block kernel of `crate::nce` for the InfoNCE attention (the small
-//! products of `crate::mm` for the similarities, one host pass for both masked softmaxes),
-//! and host loops for the
-//! anchors' softmax and `G_con`. One op matters because candle's backward makes a zeroed
-//! tensor and an addition for every full-size node. Elsewhere
+//! are one op (`crate::cpu::op`) with a hand-written backward that runs the upstream gradient
+//! back through the layers in one buffer: the kernels of `crate::cpu::bd` for
+//! `x − ηα G_BD(x)`, the block kernel of `crate::cpu::nce` for the InfoNCE attention (the
+//! small products of `crate::cpu::mm` for the similarities, one host pass for both masked
+//! softmaxes), and host loops for the anchors' softmax and `G_con`. One op matters because
+//! candle's backward makes a zeroed tensor and an addition for every full-size node. Elsewhere
 //! ([`Unfolding::forward_portable`]) everything is candle ops, layer by layer: one softmax
 //! per layer for `G_BD`, the anchors gathered with `index_select` and scattered with
 //! `index_add`, and the `U_a` softmaxes done per class block rather than on the full
@@ -34,9 +33,10 @@ use candle_nn::{Init, VarBuilder};
 use advent_rng::splitmix64;
 
 use crate::contrast::{bucket_by_class, draw_anchors, ClassPixels, ImageAnchors};
-use crate::fused::{fast, BdLabels};
-use crate::nce::ImageRuns;
-use crate::whole::{Buffers, LayerAnchors, UnfoldOp};
+use crate::cpu::bd::BdLabels;
+use crate::cpu::fast;
+use crate::cpu::nce::ImageRuns;
+use crate::cpu::op::{Buffers, LayerAnchors, UnfoldOp};
 use crate::{bd_loss, check_inputs, check_logits, info_nce_loss, softmax_dim1, softmax_rows, spread_c, ContrastConfig};
 use crate::{BC_FLOOR, NEG_BIG, PX_FLOOR};
 
@@ -193,7 +193,7 @@ impl Unfolding {
         (x0 + x)?.reshape(logits.shape())
     }
 
-    /// All K layers as the one CPU op of `crate::whole`, on `x0` (B, C, P).
+    /// All K layers as the one CPU op of `crate::cpu::op`, on `x0` (B, C, P).
     fn run_fused(&self, x0: &Tensor, prep: &Prepared, bd_labels: &Arc<BdLabels>, seed: u64) -> Result<Tensor> {
         let (b, c, p) = x0.dims3()?;
         let dt = x0.dtype();
@@ -324,7 +324,7 @@ fn layer(
 ) -> Result<Tensor> {
     let (b, c, p) = x.dims3()?;
     let BdPath::Portable { mask, n_safe, sqrt_py } = &prep.bd else {
-        candle_core::bail!("Unfolding: the fused path runs as one op (crate::whole), not layer by layer")
+        candle_core::bail!("Unfolding: the fused path runs as one op (crate::cpu::op), not layer by layer")
     };
     let anchors = draw_anchors(&prep.buckets, ccfg.anchors_per_class, seed);
     let plan = AnchorPlan::new(&anchors, b, c, p)?;

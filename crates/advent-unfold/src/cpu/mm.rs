@@ -1,4 +1,4 @@
-//! The one small matrix product of the InfoNCE attention blocks ([`crate::nce`]): `out = L·R`
+//! The one small matrix product of the InfoNCE attention blocks ([`super::nce`]): `out = L·R`
 //! for a left operand read through strides (so that a transposed operand needs no copy of
 //! its own) and a row-major right operand, single-threaded (the blocks themselves run in
 //! parallel).
@@ -15,9 +15,8 @@
 //! [`pulp::WithSimd`] kernel (AVX-512 or AVX2 where there is one); nothing in its loops is a
 //! closure (`array::from_fn`'s was called out of line, measured).
 
+use candle_core::WithDType;
 use pulp::Simd;
-
-use crate::fused::Real;
 
 /// Rows of a register block with AVX-512 (32 vector registers: 16 accumulators, two panel
 /// vectors and a broadcast), and with narrower vectors (AVX2 has 16 registers: 8
@@ -57,8 +56,7 @@ impl<'a, T> Strided<'a, T> {
 /// [`NR_WIDE`] rows (with 16-lane vectors; [`NR_NARROW`] otherwise) by two vectors of columns
 /// in registers, fused multiply-adds, the left operand's elements broadcast from where they
 /// are. Whole blocks of a row-major or transposed left operand run without bounds checks in
-/// the inner loop (measured: four compare-and-branch pairs to eight multiply-adds made the
-/// 4-row version of this loop issue-bound at about a third of the machine's rate).
+/// the inner loop, which bounds checks made issue-bound (docs/BENCHMARKS.md).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn lin_comb_f32<S: Simd>(
@@ -201,66 +199,8 @@ fn block_any<S: Simd, const NR: usize>(
     acc
 }
 
-/// `Σ_i a_i b_i` over the common length, in f32 with the vector registers of `simd` (two
-/// accumulators). The same reduction written with running-sum arrays was left scalar by
-/// LLVM, with a compare and a branch per element when it selected.
-#[inline(always)]
-pub(crate) fn dot_f32<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
-    let n = a.len().min(b.len());
-    let ((ah, at), (bh, bt)) = (S::as_simd_f32s(&a[..n]), S::as_simd_f32s(&b[..n]));
-    let (mut s0, mut s1) = (simd.splat_f32s(0.0), simd.splat_f32s(0.0));
-    for (x, y) in ah.chunks_exact(2).zip(bh.chunks_exact(2)) {
-        s0 = simd.mul_add_f32s(x[0], y[0], s0);
-        s1 = simd.mul_add_f32s(x[1], y[1], s1);
-    }
-    if ah.len() % 2 == 1 {
-        s0 = simd.mul_add_f32s(ah[ah.len() - 1], bh[bh.len() - 1], s0);
-    }
-    let mut s = simd.reduce_sum_f32s(simd.add_f32s(s0, s1));
-    for (&x, &y) in at.iter().zip(bt) {
-        s += x * y;
-    }
-    s
-}
-
-/// `Σ_i a_i`, in f32 with the vector registers of `simd`.
-#[inline(always)]
-pub(crate) fn sum_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
-    let (ah, at) = S::as_simd_f32s(a);
-    let (mut s0, mut s1) = (simd.splat_f32s(0.0), simd.splat_f32s(0.0));
-    for x in ah.chunks_exact(2) {
-        s0 = simd.add_f32s(x[0], s0);
-        s1 = simd.add_f32s(x[1], s1);
-    }
-    if ah.len() % 2 == 1 {
-        s0 = simd.add_f32s(ah[ah.len() - 1], s0);
-    }
-    let mut s = simd.reduce_sum_f32s(simd.add_f32s(s0, s1));
-    for &x in at {
-        s += x;
-    }
-    s
-}
-
-/// `max_i a_i` (−∞ for an empty slice), in f32 with the vector registers of `simd`.
-#[inline(always)]
-pub(crate) fn max_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
-    let (ah, at) = S::as_simd_f32s(a);
-    let mut m = simd.splat_f32s(f32::NEG_INFINITY);
-    for &x in ah {
-        m = simd.max_f32s(m, x);
-    }
-    let mut out = simd.reduce_max_f32s(m);
-    for &x in at {
-        if x > out {
-            out = x;
-        }
-    }
-    out
-}
-
 /// [`lin_comb_f32`] for any float type, in plain loops (f64 is used by the tests only).
-pub(crate) fn lin_comb_plain<T: Real>(
+pub(crate) fn lin_comb_plain<T: WithDType>(
     (rows, inner, n): (usize, usize, usize),
     lhs: Strided<'_, T>,
     rhs: &[T],
@@ -286,36 +226,35 @@ pub(crate) fn lin_comb_plain<T: Real>(
 
 #[cfg(test)]
 mod tests {
-    use super::{Strided, NR_WIDE as NR};
-    use crate::fused::Real;
+    use super::{lin_comb_f32, lin_comb_plain, Strided, NR_WIDE as NR};
 
     const NC: usize = 32;
 
-    /// `T::lin_comb` under the machine's best vector extension, as the kernels call it.
-    fn lin_comb<T: Real>(
+    /// [`lin_comb_f32`] under the machine's best vector extension, as the kernels call it.
+    fn lin_comb32(
         shape: (usize, usize, usize),
-        lhs: Strided<'_, T>,
-        rhs: &[T],
-        out: &mut [T],
-        scale: T,
+        lhs: Strided<'_, f32>,
+        rhs: &[f32],
+        out: &mut [f32],
+        scale: f32,
         acc: bool,
     ) {
-        struct Run<'a, T> {
+        struct Run<'a> {
             shape: (usize, usize, usize),
-            lhs: Strided<'a, T>,
-            rhs: &'a [T],
-            out: &'a mut [T],
-            scale: T,
+            lhs: Strided<'a, f32>,
+            rhs: &'a [f32],
+            out: &'a mut [f32],
+            scale: f32,
             acc: bool,
         }
-        impl<T: Real> pulp::WithSimd for Run<'_, T> {
+        impl pulp::WithSimd for Run<'_> {
             type Output = ();
             #[inline(always)]
             fn with_simd<S: pulp::Simd>(self, simd: S) {
-                T::lin_comb(simd, self.shape, self.lhs, self.rhs, self.out, self.scale, self.acc);
+                lin_comb_f32(simd, self.shape, self.lhs, self.rhs, self.out, self.scale, self.acc);
             }
         }
-        crate::fused::vectorized(Run { shape, lhs, rhs, out, scale, acc });
+        pulp::Arch::new().dispatch(Run { shape, lhs, rhs, out, scale, acc });
     }
 
     /// Against a plain triple loop in f64, on shapes with and without partial blocks, with an
@@ -344,14 +283,14 @@ mod tests {
             };
             for acc in [false, true] {
                 let mut got = prior.clone();
-                lin_comb((rows, inner, n), Strided::cols(&lt, rows), &rhs, &mut got, 2.0, acc);
+                lin_comb_plain((rows, inner, n), Strided::cols(&lt, rows), &rhs, &mut got, 2.0, acc);
                 // f32, the left operand read row-major and transposed.
                 let to32 = |v: &[f64]| -> Vec<f32> { v.iter().map(|&x| x as f32).collect() };
                 let (l32, lt32, r32) = (to32(&lhs), to32(&lt), to32(&rhs));
                 let mut got32 = to32(&prior);
-                lin_comb((rows, inner, n), Strided::rows(&l32, inner), &r32, &mut got32, 2.0, acc);
+                lin_comb32((rows, inner, n), Strided::rows(&l32, inner), &r32, &mut got32, 2.0, acc);
                 let mut got32t = to32(&prior);
-                lin_comb((rows, inner, n), Strided::cols(&lt32, rows), &r32, &mut got32t, 2.0, acc);
+                lin_comb32((rows, inner, n), Strided::cols(&lt32, rows), &r32, &mut got32t, 2.0, acc);
                 for i in 0..rows {
                     for j in 0..n {
                         let w = want(i, j, acc);
@@ -369,31 +308,6 @@ mod tests {
                     }
                 }
             }
-        }
-    }
-
-    /// The f32 reductions against f64 loops, for lengths with and without a partial vector,
-    /// and on empty input.
-    #[test]
-    fn reductions() {
-        struct Run<'a>(&'a [f32], &'a [f32]);
-        impl pulp::WithSimd for Run<'_> {
-            type Output = (f32, f32, f32);
-            #[inline(always)]
-            fn with_simd<S: pulp::Simd>(self, simd: S) -> (f32, f32, f32) {
-                (super::dot_f32(simd, self.0, self.1), super::sum_f32(simd, self.0), super::max_f32(simd, self.0))
-            }
-        }
-        for n in [0, 1, 7, 16, 17, 32, 33, 50, 129] {
-            let a: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0).collect();
-            let b: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0).collect();
-            let (dot, sum, max) = crate::fused::vectorized(Run(&a, &b));
-            let want_dot: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
-            let want_sum: f64 = a.iter().map(|&x| x as f64).sum();
-            let want_max = a.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            assert!((dot as f64 - want_dot).abs() <= 1e-4 * (1.0 + want_dot.abs()), "dot, n = {n}");
-            assert!((sum as f64 - want_sum).abs() <= 1e-4 * (1.0 + want_sum.abs()), "sum, n = {n}");
-            assert_eq!(max, want_max, "max, n = {n}");
         }
     }
 }

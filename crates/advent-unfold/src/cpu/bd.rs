@@ -4,7 +4,7 @@
 //! per-pixel update, `bd_forward`), where the composition of candle ops of
 //! [`crate::bd::bd_grad_portable`] makes a dozen full-size passes, and its backward
 //! (`bd_backward`) is two more, in place on the upstream gradient. The unfolding's one op
-//! (`crate::whole`) calls the same kernels for the step `x − σ G_BD(x)` of each layer and its
+//! ([`super::op`]) calls the same kernels for the step `x − σ G_BD(x)` of each layer and its
 //! vector-Jacobian product; the forward kernel also adds the anchors' InfoNCE step at a few
 //! pixels (`PixelAdds`) and sums the softmax of its own output for the next layer, so a
 //! layer is one pass over the logits; in the backward, a layer's second pass and the first
@@ -12,15 +12,7 @@
 //! upstream gradient is read once a layer. The softmax is never stored: each pass recomputes
 //! it for its tile, which costs less than writing 24 MB and reading it back.
 //!
-//! Every per-tile loop runs under pulp's run-time dispatch (`vectorized`), so that it is
-//! compiled for AVX-512 or AVX2 where the machine has them. The elementwise loops vectorise
-//! as plain Rust; the reductions (sums over a tile's pixels against a 0/1 float mask) are
-//! written with pulp's SIMD types (`Real::vdot`), because LLVM left the plain versions
-//! scalar (an in-order float sum; a select on `bool`s or on a float compare became a branch
-//! per element: measured in `perf annotate`). The kernels use plain `for` loops: a closure
-//! handed to an iterator adapter (`.map(..).collect()`) is compiled as a function of its
-//! own, without the vector extension (measured: SSE2 code in the middle of the AVX-512
-//! kernel).
+//! Every per-tile loop is a [`vectorized`] kernel, under the rules of [`super::simd`].
 //!
 //! The kernels run only for CPU tensors in f32 or f64; [`crate::bd_grad`] sends every other
 //! device to the portable composition (the "portability rule"), and the tests check both
@@ -53,176 +45,13 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::mm::Strided;
+use super::simd::{vectorized, Real};
+use super::{fast, same_dtype, slice};
 use crate::{check_inputs, BC_FLOOR, PX_FLOOR};
 
 /// Pixels per tile: 23 channel rows of 1024 f32 are 94 KiB, which stay in L2 between the
 /// passes over a tile.
 const TILE: usize = 1024;
-
-/// Whether `t` takes the fused CPU kernels (a CPU tensor in f32 or f64).
-pub(crate) fn fast(t: &Tensor) -> bool {
-    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
-}
-
-/// The float element types of the kernels.
-pub(crate) trait Real: WithDType {
-    const NEG_INFINITY: Self;
-    /// `exp`: [`exp_f32`] in f32, to be called from a [`vectorized`] kernel only.
-    /// (Arguments up to 88: the softmaxes' `x − max`.)
-    fn exp_(self) -> Self;
-    /// `exp` of an argument known to lie in [−87.33, 88] (not NaN): [`exp_f32_in_range`] in f32,
-    /// under the same rule.
-    fn exp_in_range(self) -> Self;
-    /// The valid-pixel mask of `lab` as 1 or 0 in this type, (B·P).
-    fn mask(lab: &BdLabels) -> &[Self];
-    /// `Σ a_i b_i`, `Σ a_i` and `max a_i` (−∞ when empty) with the vector registers of `simd`.
-    fn vdot<S: pulp::Simd>(simd: S, a: &[Self], b: &[Self]) -> Self;
-    fn vsum<S: pulp::Simd>(simd: S, a: &[Self]) -> Self;
-    fn vmax<S: pulp::Simd>(simd: S, a: &[Self]) -> Self;
-    /// The product `out = lhs · rhs` of [`crate::mm`] with the vector registers of `simd`.
-    fn lin_comb<S: pulp::Simd>(
-        simd: S,
-        shape: (usize, usize, usize),
-        lhs: Strided<'_, Self>,
-        rhs: &[Self],
-        out: &mut [Self],
-        scale: Self,
-        accumulate: bool,
-    );
-}
-
-impl Real for f32 {
-    const NEG_INFINITY: Self = f32::NEG_INFINITY;
-    #[inline(always)]
-    fn exp_(self) -> Self {
-        exp_f32(self)
-    }
-    #[inline(always)]
-    fn exp_in_range(self) -> Self {
-        exp_f32_in_range(self)
-    }
-    fn mask(lab: &BdLabels) -> &[Self] {
-        &lab.mask32
-    }
-    #[inline(always)]
-    fn vdot<S: pulp::Simd>(simd: S, a: &[Self], b: &[Self]) -> Self {
-        crate::mm::dot_f32(simd, a, b)
-    }
-    #[inline(always)]
-    fn vsum<S: pulp::Simd>(simd: S, a: &[Self]) -> Self {
-        crate::mm::sum_f32(simd, a)
-    }
-    #[inline(always)]
-    fn vmax<S: pulp::Simd>(simd: S, a: &[Self]) -> Self {
-        crate::mm::max_f32(simd, a)
-    }
-    #[inline(always)]
-    fn lin_comb<S: pulp::Simd>(
-        simd: S,
-        shape: (usize, usize, usize),
-        lhs: Strided<'_, Self>,
-        rhs: &[Self],
-        out: &mut [Self],
-        scale: Self,
-        accumulate: bool,
-    ) {
-        crate::mm::lin_comb_f32(simd, shape, lhs, rhs, out, scale, accumulate);
-    }
-}
-
-/// `exp` in f32 without a libm call, so that loops over it vectorise: `2^n · p(r)` with
-/// `n = round(x · log2 e)`, `r = x − n ln 2` in two parts (Cody–Waite) and a degree-7
-/// polynomial `p` (the Cephes `expf` coefficients, the last rounded to f32's 0.5; within
-/// about 1 ulp of `f32::exp` over the normal range). For the softmaxes' `x − max`: arguments
-/// up to 88 (above that the result is meaningless: no caller passes a positive one);
-/// arguments below −87.33 give about 1.2e-38 instead of a subnormal or 0 (the softmax terms
-/// it feeds are then negligible against the max term, which is 1); NaN stays NaN. The
-/// steps are fused multiply-adds (`mul_add`): one instruction each inside the kernels, which
-/// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
-/// call it from a [`vectorized`] kernel only. (Written as separate multiplies and adds, which
-/// Rust does not fuse, the unfolding's forward and backward took about 10% longer.)
-#[inline(always)]
-pub(crate) fn exp_f32(x: f32) -> f32 {
-    let y = exp_f32_in_range(x.max(-87.33));
-    if x.is_nan() {
-        x
-    } else {
-        y
-    }
-}
-
-/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp, no check.
-/// Outside that range the result is meaningless. The same vectorisation rule applies.
-#[inline(always)]
-pub(crate) fn exp_f32_in_range(x: f32) -> f32 {
-    exp_reduced(x, exp_exponent(x))
-}
-
-/// 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
-const EXP_MAGIC: f32 = 12_582_912.0;
-
-/// `round(x / ln 2)`, as a float.
-#[inline(always)]
-fn exp_exponent(x: f32) -> f32 {
-    x.mul_add(std::f32::consts::LOG2_E, EXP_MAGIC) - EXP_MAGIC
-}
-
-/// `2^n · exp(x − n ln 2)` for an integer `n ∈ [−126, 127]` near `x / ln 2`: the two-part
-/// reduction, the polynomial and the exponent bits of [`exp_f32`].
-#[inline(always)]
-fn exp_reduced(x: f32, n: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
-    let p = 1.987_569_1e-4_f32;
-    let p = p.mul_add(r, 1.398_199_9e-3);
-    let p = p.mul_add(r, 8.333_452e-3);
-    let p = p.mul_add(r, 4.166_579_6e-2);
-    let p = p.mul_add(r, 1.666_666_5e-1);
-    let p = p.mul_add(r, 5e-1);
-    let y = p.mul_add(r * r, r) + 1.0;
-    // 2^n as a float's exponent bits, read from the low mantissa bits of n + MAGIC (no
-    // float-to-int conversion, which would not vectorise).
-    let bits = (((n + EXP_MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
-    y * f32::from_bits(bits as u32)
-}
-
-impl Real for f64 {
-    const NEG_INFINITY: Self = f64::NEG_INFINITY;
-    #[inline(always)]
-    fn exp_(self) -> Self {
-        self.exp()
-    }
-    #[inline(always)]
-    fn exp_in_range(self) -> Self {
-        self.exp()
-    }
-    fn mask(lab: &BdLabels) -> &[Self] {
-        &lab.mask64
-    }
-    fn vdot<S: pulp::Simd>(_: S, a: &[Self], b: &[Self]) -> Self {
-        a.iter().zip(b).fold(0.0, |s, (x, y)| s + x * y)
-    }
-    fn vsum<S: pulp::Simd>(_: S, a: &[Self]) -> Self {
-        a.iter().sum()
-    }
-    fn vmax<S: pulp::Simd>(_: S, a: &[Self]) -> Self {
-        a.iter().fold(f64::NEG_INFINITY, |m, &x| if x > m { x } else { m })
-    }
-    #[inline(always)]
-    fn lin_comb<S: pulp::Simd>(
-        _: S,
-        shape: (usize, usize, usize),
-        lhs: Strided<'_, Self>,
-        rhs: &[Self],
-        out: &mut [Self],
-        scale: Self,
-        accumulate: bool,
-    ) {
-        crate::mm::lin_comb_plain(shape, lhs, rhs, out, scale, accumulate);
-    }
-}
 
 /// The labels the Bhattacharyya gradient sees, held on the host, with what the kernels
 /// derive from them once: the valid mask, `N_b` and `sqrt(P_Y^b(c))`. A label that is not
@@ -304,14 +133,6 @@ impl BdLabels {
     }
 }
 
-/// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
-pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => bail!("{what}: input is not contiguous"),
-    }
-}
-
 /// A tile: `(image, first pixel, length)`.
 type Pos = (usize, usize, usize);
 
@@ -350,18 +171,7 @@ fn rows_of<T>(d: &[T], (img, start, len): Pos, c: usize, p: usize) -> Vec<&[T]> 
 
 /// The valid-pixel mask of a tile as 1 or 0 in the data's dtype.
 fn mask_of<T: Real>(lab: &BdLabels, (img, start, len): Pos) -> &[T] {
-    &T::mask(lab)[img * lab.p + start..img * lab.p + start + len]
-}
-
-/// Runs a tile's work, a [`pulp::WithSimd`], compiled for the best vector extension of the
-/// machine (AVX-512 or AVX2 where there is one; this crate itself compiles for baseline
-/// x86-64, SSE2). Every kernel below is a struct whose `with_simd` is `#[inline(always)]`, so
-/// that its body, and everything it calls with `#[inline(always)]`, is compiled into pulp's
-/// `#[target_feature]` functions. A closure is not inlined there (measured: it stayed a call
-/// into SSE2 code), which is why the kernels are not closures.
-#[inline(always)]
-pub(crate) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
-    pulp::Arch::new().dispatch(kernel)
+    &T::pick(&lab.mask32, &lab.mask64)[img * lab.p + start..img * lab.p + start + len]
 }
 
 /// `Σ_i m_i a_i` for the 0/1 mask `m`, in the data's dtype with the vector registers of
@@ -1027,14 +837,6 @@ impl BdVjp {
         Ok(d)
     }
 }
-
-pub(crate) fn same_dtype(a: &CpuStorage, b: &CpuStorage, what: &str) -> Result<()> {
-    if a.dtype() != b.dtype() {
-        bail!("{what}: dtype {:?} differs from the logits' {:?}", b.dtype(), a.dtype());
-    }
-    Ok(())
-}
-
 impl CustomOp2 for BdVjp {
     fn name(&self) -> &'static str {
         "advent-bd-grad-vjp"
@@ -1071,27 +873,4 @@ pub fn bd_grad_fused(logits: &Tensor, target: &Tensor, ignore_index: u32) -> Res
         bail!("{what}: needs CPU logits in f32 or f64, got {:?} on {:?}", logits.dtype(), logits.device().location());
     }
     bd_grad_with(logits, &Arc::new(labels))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{exp_f32, exp_f32_in_range};
-
-    /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
-    #[test]
-    fn exp_f32_accuracy() {
-        let mut worst = [0f64; 2];
-        for i in 0..=200_000 {
-            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
-            let want = (x as f32 as f64).exp();
-            for (w, got) in worst.iter_mut().zip([exp_f32(x as f32), exp_f32_in_range(x as f32)]) {
-                *w = w.max((got as f64 - want).abs() / want);
-            }
-        }
-        assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "relative errors {worst:?}");
-        assert_eq!(exp_f32(0.0), 1.0);
-        assert!(exp_f32(-1000.0) < 2e-38 && exp_f32(-1000.0) >= 0.0);
-        assert!(exp_f32(f32::NAN).is_nan());
-        assert_eq!(exp_f32(f32::NEG_INFINITY), exp_f32(-87.33));
-    }
 }

@@ -9,14 +9,14 @@
 //! buffer.
 //!
 //! Per layer k, forward: at the anchors of the layer's input, their logits `z` gathered, the
-//! embeddings `e = softmax(z)`, the attention `y = Σ w^B e − Σ w^A e` of [`crate::nce`],
+//! embeddings `e = softmax(z)`, the attention `y = Σ w^B e − Σ w^A e` of [`super::nce`],
 //! `h = y / τ`, `g = e ⊙ (h − e·h)` (0 for anchors without a loss); then one pass of
-//! [`crate::fused`]'s forward kernel over the logits writes the step `x − η_k α_k G_BD`, adds
+//! [`super::bd`]'s forward kernel over the logits writes the step `x − η_k α_k G_BD`, adds
 //! `−η_k γ_k g` at the anchors, and sums the softmax of the result for the next layer's `G_BD`
 //! (the last layer adds `x⁽⁰⁾` instead). Backward with `d` the gradient of the layer's output:
 //! at the anchors, with `q = Σ_c dg_c e_c`, `∂e = dg ⊙ (h − e·h) − q h`, `∂h = e ⊙ (dg − q)`,
 //! the attention's own backward for `∂h / τ`, and the softmax's `e ⊙ (∂e − e·∂e)`; then
-//! [`crate::fused`]'s VJP turns `d` in place into the gradient of the layer's input and adds
+//! [`super::bd`]'s VJP turns `d` in place into the gradient of the layer's input and adds
 //! the anchors' part (its second pass on each tile runs together with the next layer's
 //! first). The scalars get `−Σ d ⊙ G_BD` and `−Σ d_anchors ⊙ g`.
 //!
@@ -33,12 +33,12 @@ use std::sync::{Arc, Mutex};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType};
 
-use crate::fused::{
-    bd_forward_into, class_sums, same_dtype, slice, tile_lists, vectorized, BackwardOpts, BdBackward, BdLabels,
-    ForwardOpts, PixelAdds, Real,
-};
-use crate::nce::{backward_all, forward_all, ImageRuns};
 use rayon::prelude::*;
+
+use super::bd::{bd_forward_into, class_sums, tile_lists, BackwardOpts, BdBackward, BdLabels, ForwardOpts, PixelAdds};
+use super::nce::{backward_all, forward_all, ImageRuns};
+use super::simd::{vectorized, Real};
+use super::{same_dtype, slice};
 
 /// One layer's anchors: flat indices into the logits, anchor-major (N·C), their images and
 /// class groups, and which anchors have a loss.

@@ -5,7 +5,7 @@
 //!
 //! The work runs in blocks of [`ROWS`] anchors of one image, all blocks of all images in
 //! parallel, the way flash attention tiles its rows: per block the similarities
-//! `S = E_blk Eᵀ/τ` and the products with `E` are small matrix products ([`crate::mm`],
+//! `S = E_blk Eᵀ/τ` and the products with `E` are small matrix products ([`super::mm`],
 //! on host slices: candle's matmul cost more in set-up and zero-filling than in arithmetic
 //! on these shapes), and both masked softmaxes are one host pass over the block's rows,
 //! which writes `w^B − w^A` into one (rows, n) matrix (anchors are grouped by class, so `U_a`
@@ -30,8 +30,8 @@
 
 use rayon::prelude::*;
 
-use crate::fused::{vectorized, Real};
-use crate::mm::Strided;
+use super::mm::Strided;
+use super::simd::{vectorized, Real};
 
 /// One image's anchors: global rows `start..start + n`, class groups `(first, len)` local to
 /// the image, and which anchors have a loss.
@@ -448,7 +448,7 @@ mod tests {
     use std::sync::{Arc, Mutex};
 
     use super::{backward_all, bounded_shifts, forward_all, ImageRuns};
-    use crate::fused::Real;
+    use crate::cpu::simd::Real;
     use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, WithDType};
     /// The kernels as one differentiable op, for the tests: hands the precomputed forward
     /// result to the graph of `e`, with [`backward_all`] as its backward.

@@ -1,0 +1,46 @@
+//! The CPU side of the portability rule: the kernels that CPU tensors in f32 or f64 take
+//! ([`fast`]) instead of the compositions of candle ops in [`crate::bd`] and
+//! [`crate::unfold`], which every other device runs; the tests hold the two paths to each
+//! other and to finite differences.
+//!
+//! - [`bd`]: the fused kernels of `G_BD` (§3.1) and of its vector-Jacobian product, behind
+//!   [`crate::bd_grad`] and inside every layer of the unfolding;
+//! - [`nce`]: the InfoNCE attention over a layer's anchors (§3.2) in blocks, with its backward;
+//! - [`op`]: the whole K-layer unfolding (§3.3) as one custom op, built on the two above;
+//! - [`simd`]: [`simd::Real`], the f32 `exp`, the f32 reductions and pulp's run-time
+//!   dispatch, with the vectorisation rules every kernel here follows;
+//! - [`mm`]: the small matrix product of the attention blocks.
+//!
+//! Imports run one way: `op` uses `bd` and `nce`; `bd` and `nce` use `simd` (and `nce` the
+//! product of `mm`); `simd` uses `mm`; `mm` uses nothing of this crate. This module holds the
+//! helpers they share.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor, WithDType};
+
+pub(crate) mod bd;
+mod mm;
+pub(crate) mod nce;
+pub(crate) mod op;
+mod simd;
+
+/// Whether `t` takes the CPU kernels (a CPU tensor in f32 or f64).
+pub(crate) fn fast(t: &Tensor) -> bool {
+    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
+}
+
+/// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
+pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
+        None => bail!("{what}: input is not contiguous"),
+    }
+}
+
+/// Fails unless the second operand of a two-input op has the logits' dtype.
+pub(crate) fn same_dtype(a: &CpuStorage, b: &CpuStorage, what: &str) -> Result<()> {
+    if a.dtype() != b.dtype() {
+        bail!("{what}: dtype {:?} differs from the logits' {:?}", b.dtype(), a.dtype());
+    }
+    Ok(())
+}

@@ -1,0 +1,297 @@
+//! The SIMD toolbox of the CPU kernels: [`Real`], the float types (f32, f64) with the
+//! vector routines each kernel calls (`exp`, reductions, the attention's product), the f32
+//! `exp` without a libm call ([`exp_f32`]), the f32 reductions written with pulp's SIMD types,
+//! and [`vectorized`], pulp's run-time dispatch. It knows nothing of the kernels above it;
+//! only the product of [`super::mm`] sits below it.
+//!
+//! The rules every kernel of [`crate::cpu`] follows. Every per-tile (or per-block) loop runs
+//! under pulp's run-time dispatch ([`vectorized`]), so that it is compiled for AVX-512 or
+//! AVX2 where the machine has them. The elementwise loops vectorise as plain Rust; the
+//! reductions (sums over a tile's pixels against a 0/1 float mask) are written with pulp's
+//! SIMD types ([`Real::vdot`]), because LLVM left the plain versions scalar (an in-order
+//! float sum; a select on `bool`s or on a float compare became a branch per element: measured
+//! in `perf annotate`). The kernels use plain `for` loops: a closure handed to an iterator
+//! adapter (`.map(..).collect()`) is compiled as a function of its own, without the vector
+//! extension (measured: SSE2 code in the middle of the AVX-512 kernel). f64, which only the
+//! tests use, keeps plain loops.
+
+use candle_core::WithDType;
+use pulp::Simd;
+
+use super::mm::{lin_comb_f32, lin_comb_plain, Strided};
+
+/// The float element types of the kernels.
+pub(crate) trait Real: WithDType {
+    const NEG_INFINITY: Self;
+    /// `exp`: [`exp_f32`] in f32, to be called from a [`vectorized`] kernel only.
+    /// (Arguments up to 88: the softmaxes' `x − max`.)
+    fn exp_(self) -> Self;
+    /// `exp` of an argument known to lie in [−87.33, 88] (not NaN): [`exp_f32_in_range`] in f32,
+    /// under the same rule.
+    fn exp_in_range(self) -> Self;
+    /// Of two slices, the one in this type (for data the kernels keep in both, as the mask).
+    fn pick<'a>(f32s: &'a [f32], f64s: &'a [f64]) -> &'a [Self];
+    /// `Σ a_i b_i`, `Σ a_i` and `max a_i` (−∞ when empty) with the vector registers of `simd`.
+    fn vdot<S: pulp::Simd>(simd: S, a: &[Self], b: &[Self]) -> Self;
+    fn vsum<S: pulp::Simd>(simd: S, a: &[Self]) -> Self;
+    fn vmax<S: pulp::Simd>(simd: S, a: &[Self]) -> Self;
+    /// The product `out = lhs · rhs` of [`super::mm`] with the vector registers of `simd`.
+    fn lin_comb<S: pulp::Simd>(
+        simd: S,
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, Self>,
+        rhs: &[Self],
+        out: &mut [Self],
+        scale: Self,
+        accumulate: bool,
+    );
+}
+
+impl Real for f32 {
+    const NEG_INFINITY: Self = f32::NEG_INFINITY;
+    #[inline(always)]
+    fn exp_(self) -> Self {
+        exp_f32(self)
+    }
+    #[inline(always)]
+    fn exp_in_range(self) -> Self {
+        exp_f32_in_range(self)
+    }
+    fn pick<'a>(f32s: &'a [f32], _: &'a [f64]) -> &'a [Self] {
+        f32s
+    }
+    #[inline(always)]
+    fn vdot<S: pulp::Simd>(simd: S, a: &[Self], b: &[Self]) -> Self {
+        dot_f32(simd, a, b)
+    }
+    #[inline(always)]
+    fn vsum<S: pulp::Simd>(simd: S, a: &[Self]) -> Self {
+        sum_f32(simd, a)
+    }
+    #[inline(always)]
+    fn vmax<S: pulp::Simd>(simd: S, a: &[Self]) -> Self {
+        max_f32(simd, a)
+    }
+    #[inline(always)]
+    fn lin_comb<S: pulp::Simd>(
+        simd: S,
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, Self>,
+        rhs: &[Self],
+        out: &mut [Self],
+        scale: Self,
+        accumulate: bool,
+    ) {
+        lin_comb_f32(simd, shape, lhs, rhs, out, scale, accumulate);
+    }
+}
+
+/// `exp` in f32 without a libm call, so that loops over it vectorise: `2^n · p(r)` with
+/// `n = round(x · log2 e)`, `r = x − n ln 2` in two parts (Cody–Waite) and a degree-7
+/// polynomial `p` (the Cephes `expf` coefficients, the last rounded to f32's 0.5; within
+/// about 1 ulp of `f32::exp` over the normal range). For the softmaxes' `x − max`: arguments
+/// up to 88 (above that the result is meaningless: no caller passes a positive one);
+/// arguments below −87.33 give about 1.2e-38 instead of a subnormal or 0 (the softmax terms
+/// it feeds are then negligible against the max term, which is 1); NaN stays NaN. The
+/// steps are fused multiply-adds (`mul_add`): one instruction each inside the kernels, which
+/// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
+/// call it from a [`vectorized`] kernel only. (Rust does not fuse separate multiplies and
+/// adds; what fusing them gained is in docs/BENCHMARKS.md.)
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    let y = exp_f32_in_range(x.max(-87.33));
+    if x.is_nan() {
+        x
+    } else {
+        y
+    }
+}
+
+/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp, no check.
+/// Outside that range the result is meaningless. The same vectorisation rule applies.
+#[inline(always)]
+pub(crate) fn exp_f32_in_range(x: f32) -> f32 {
+    exp_reduced(x, exp_exponent(x))
+}
+
+/// 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
+const EXP_MAGIC: f32 = 12_582_912.0;
+
+/// `round(x / ln 2)`, as a float.
+#[inline(always)]
+fn exp_exponent(x: f32) -> f32 {
+    x.mul_add(std::f32::consts::LOG2_E, EXP_MAGIC) - EXP_MAGIC
+}
+
+/// `2^n · exp(x − n ln 2)` for an integer `n ∈ [−126, 127]` near `x / ln 2`: the two-part
+/// reduction, the polynomial and the exponent bits of [`exp_f32`].
+#[inline(always)]
+fn exp_reduced(x: f32, n: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
+    let p = 1.987_569_1e-4_f32;
+    let p = p.mul_add(r, 1.398_199_9e-3);
+    let p = p.mul_add(r, 8.333_452e-3);
+    let p = p.mul_add(r, 4.166_579_6e-2);
+    let p = p.mul_add(r, 1.666_666_5e-1);
+    let p = p.mul_add(r, 5e-1);
+    let y = p.mul_add(r * r, r) + 1.0;
+    // 2^n as a float's exponent bits, read from the low mantissa bits of n + MAGIC (no
+    // float-to-int conversion, which would not vectorise).
+    let bits = (((n + EXP_MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
+    y * f32::from_bits(bits as u32)
+}
+
+impl Real for f64 {
+    const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    #[inline(always)]
+    fn exp_(self) -> Self {
+        self.exp()
+    }
+    #[inline(always)]
+    fn exp_in_range(self) -> Self {
+        self.exp()
+    }
+    fn pick<'a>(_: &'a [f32], f64s: &'a [f64]) -> &'a [Self] {
+        f64s
+    }
+    fn vdot<S: pulp::Simd>(_: S, a: &[Self], b: &[Self]) -> Self {
+        a.iter().zip(b).fold(0.0, |s, (x, y)| s + x * y)
+    }
+    fn vsum<S: pulp::Simd>(_: S, a: &[Self]) -> Self {
+        a.iter().sum()
+    }
+    fn vmax<S: pulp::Simd>(_: S, a: &[Self]) -> Self {
+        a.iter().fold(f64::NEG_INFINITY, |m, &x| if x > m { x } else { m })
+    }
+    #[inline(always)]
+    fn lin_comb<S: pulp::Simd>(
+        _: S,
+        shape: (usize, usize, usize),
+        lhs: Strided<'_, Self>,
+        rhs: &[Self],
+        out: &mut [Self],
+        scale: Self,
+        accumulate: bool,
+    ) {
+        lin_comb_plain(shape, lhs, rhs, out, scale, accumulate);
+    }
+}
+
+/// Runs a tile's work, a [`pulp::WithSimd`], compiled for the best vector extension of the
+/// machine (AVX-512 or AVX2 where there is one; this crate itself compiles for baseline
+/// x86-64, SSE2). Every kernel is a struct whose `with_simd` is `#[inline(always)]`, so
+/// that its body, and everything it calls with `#[inline(always)]`, is compiled into pulp's
+/// `#[target_feature]` functions. A closure is not inlined there (measured: it stayed a call
+/// into SSE2 code), which is why the kernels are not closures.
+#[inline(always)]
+pub(crate) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
+    pulp::Arch::new().dispatch(kernel)
+}
+
+/// `Σ_i a_i b_i` over the common length, in f32 with the vector registers of `simd` (two
+/// accumulators). The same reduction written with running-sum arrays was left scalar by
+/// LLVM, with a compare and a branch per element when it selected.
+#[inline(always)]
+pub(crate) fn dot_f32<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let ((ah, at), (bh, bt)) = (S::as_simd_f32s(&a[..n]), S::as_simd_f32s(&b[..n]));
+    let (mut s0, mut s1) = (simd.splat_f32s(0.0), simd.splat_f32s(0.0));
+    for (x, y) in ah.chunks_exact(2).zip(bh.chunks_exact(2)) {
+        s0 = simd.mul_add_f32s(x[0], y[0], s0);
+        s1 = simd.mul_add_f32s(x[1], y[1], s1);
+    }
+    if ah.len() % 2 == 1 {
+        s0 = simd.mul_add_f32s(ah[ah.len() - 1], bh[bh.len() - 1], s0);
+    }
+    let mut s = simd.reduce_sum_f32s(simd.add_f32s(s0, s1));
+    for (&x, &y) in at.iter().zip(bt) {
+        s += x * y;
+    }
+    s
+}
+
+/// `Σ_i a_i`, in f32 with the vector registers of `simd`.
+#[inline(always)]
+pub(crate) fn sum_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
+    let (ah, at) = S::as_simd_f32s(a);
+    let (mut s0, mut s1) = (simd.splat_f32s(0.0), simd.splat_f32s(0.0));
+    for x in ah.chunks_exact(2) {
+        s0 = simd.add_f32s(x[0], s0);
+        s1 = simd.add_f32s(x[1], s1);
+    }
+    if ah.len() % 2 == 1 {
+        s0 = simd.add_f32s(ah[ah.len() - 1], s0);
+    }
+    let mut s = simd.reduce_sum_f32s(simd.add_f32s(s0, s1));
+    for &x in at {
+        s += x;
+    }
+    s
+}
+
+/// `max_i a_i` (−∞ for an empty slice), in f32 with the vector registers of `simd`.
+#[inline(always)]
+pub(crate) fn max_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
+    let (ah, at) = S::as_simd_f32s(a);
+    let mut m = simd.splat_f32s(f32::NEG_INFINITY);
+    for &x in ah {
+        m = simd.max_f32s(m, x);
+    }
+    let mut out = simd.reduce_max_f32s(m);
+    for &x in at {
+        if x > out {
+            out = x;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{exp_f32, exp_f32_in_range};
+
+    /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
+    #[test]
+    fn exp_f32_accuracy() {
+        let mut worst = [0f64; 2];
+        for i in 0..=200_000 {
+            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
+            let want = (x as f32 as f64).exp();
+            for (w, got) in worst.iter_mut().zip([exp_f32(x as f32), exp_f32_in_range(x as f32)]) {
+                *w = w.max((got as f64 - want).abs() / want);
+            }
+        }
+        assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "relative errors {worst:?}");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert!(exp_f32(-1000.0) < 2e-38 && exp_f32(-1000.0) >= 0.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert_eq!(exp_f32(f32::NEG_INFINITY), exp_f32(-87.33));
+    }
+
+    /// The f32 reductions against f64 loops, for lengths with and without a partial vector,
+    /// and on empty input.
+    #[test]
+    fn reductions() {
+        struct Run<'a>(&'a [f32], &'a [f32]);
+        impl pulp::WithSimd for Run<'_> {
+            type Output = (f32, f32, f32);
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, simd: S) -> (f32, f32, f32) {
+                (super::dot_f32(simd, self.0, self.1), super::sum_f32(simd, self.0), super::max_f32(simd, self.0))
+            }
+        }
+        for n in [0, 1, 7, 16, 17, 32, 33, 50, 129] {
+            let a: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0).collect();
+            let b: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0).collect();
+            let (dot, sum, max) = super::vectorized(Run(&a, &b));
+            let want_dot: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let want_sum: f64 = a.iter().map(|&x| x as f64).sum();
+            let want_max = a.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            assert!((dot as f64 - want_dot).abs() <= 1e-4 * (1.0 + want_dot.abs()), "dot, n = {n}");
+            assert!((sum as f64 - want_sum).abs() <= 1e-4 * (1.0 + want_sum.abs()), "sum, n = {n}");
+            assert_eq!(max, want_max, "max, n = {n}");
+        }
+    }
+}
