@@ -14,10 +14,10 @@
 //! candle's `relu` and addition ([`relu_portable`], [`add_relu_portable`]), the same values.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{fast, slice_of};
+use crate::cpu::{fast, slice};
 
 /// Elements per rayon task: large enough that hand-offs cost nothing next to the pass.
 const CHUNK: usize = 1 << 15;
@@ -65,55 +65,17 @@ pub(crate) fn relu_grad(grad: &Tensor, y: &Tensor) -> Result<Tensor> {
     grad.contiguous()?.apply_op2_no_bwd(&y.contiguous()?, &ReluGrad)
 }
 
-fn relu_run<T: WithDType>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-    let x = slice_of::<T>(s, l)?;
-    // An indexed collect writes straight into the new vector, with no zeroing pass first.
-    let out: Vec<T> = x.par_iter().with_min_len(CHUNK).map(|&v| if v <= T::zero() { T::zero() } else { v }).collect();
-    Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
-}
-
-fn add_relu_run<T: WithDType>(
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<(CpuStorage, Shape)> {
-    let (a, b) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
-    if a.len() != b.len() {
-        bail!("add_relu: {} and {} elements", a.len(), b.len())
-    }
-    let out: Vec<T> = a
-        .par_iter()
-        .zip(b)
-        .with_min_len(CHUNK)
-        .map(|(&u, &v)| {
-            let s = u + v;
-            if s <= T::zero() {
-                T::zero()
-            } else {
-                s
-            }
-        })
-        .collect();
-    Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
-}
-
-fn relu_grad_run<T: WithDType>(
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<(CpuStorage, Shape)> {
-    let (g, y) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
-    if g.len() != y.len() {
-        bail!("relu backward: gradient of {} elements for an output of {}", g.len(), y.len())
-    }
-    let out: Vec<T> =
-        g.par_iter().zip(y).with_min_len(CHUNK).map(|(&gv, &yv)| if yv > T::zero() { gv } else { T::zero() }).collect();
-    Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
-}
-
 struct Relu;
+
+impl Relu {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice::<T>(s, l)?;
+        // An indexed collect writes straight into the new vector, with no zeroing pass first.
+        let out: Vec<T> =
+            x.par_iter().with_min_len(CHUNK).map(|&v| if v <= T::zero() { T::zero() } else { v }).collect();
+        Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
+    }
+}
 
 impl CustomOp1 for Relu {
     fn name(&self) -> &'static str {
@@ -121,7 +83,7 @@ impl CustomOp1 for Relu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s.dtype(), "relu", relu_run::<T>(s, l))
+        float_dispatch!(s.dtype(), "relu", |T| self.run::<T>(s, l))
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -130,6 +92,35 @@ impl CustomOp1 for Relu {
 }
 
 struct AddRelu;
+
+impl AddRelu {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        if a.len() != b.len() {
+            bail!("add_relu: {} and {} elements", a.len(), b.len())
+        }
+        let out: Vec<T> = a
+            .par_iter()
+            .zip(b)
+            .with_min_len(CHUNK)
+            .map(|(&u, &v)| {
+                let s = u + v;
+                if s <= T::zero() {
+                    T::zero()
+                } else {
+                    s
+                }
+            })
+            .collect();
+        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+    }
+}
 
 impl CustomOp2 for AddRelu {
     fn name(&self) -> &'static str {
@@ -140,7 +131,7 @@ impl CustomOp2 for AddRelu {
         if s1.dtype() != s2.dtype() {
             bail!("add_relu: dtypes {:?} and {:?} differ", s1.dtype(), s2.dtype())
         }
-        float_dispatch!(s1.dtype(), "add_relu", add_relu_run::<T>(s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "add_relu", |T| self.run::<T>(s1, l1, s2, l2))
     }
 
     fn bwd(&self, a: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
@@ -154,6 +145,28 @@ impl CustomOp2 for AddRelu {
 
 struct ReluGrad;
 
+impl ReluGrad {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, y) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        if g.len() != y.len() {
+            bail!("relu backward: gradient of {} elements for an output of {}", g.len(), y.len())
+        }
+        let out: Vec<T> = g
+            .par_iter()
+            .zip(y)
+            .with_min_len(CHUNK)
+            .map(|(&gv, &yv)| if yv > T::zero() { gv } else { T::zero() })
+            .collect();
+        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+    }
+}
+
 impl CustomOp2 for ReluGrad {
     fn name(&self) -> &'static str {
         "advent-relu-grad"
@@ -163,6 +176,6 @@ impl CustomOp2 for ReluGrad {
         if s1.dtype() != s2.dtype() {
             bail!("relu backward: dtypes {:?} and {:?} differ", s1.dtype(), s2.dtype())
         }
-        float_dispatch!(s1.dtype(), "relu backward", relu_grad_run::<T>(s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "relu backward", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }

@@ -23,8 +23,10 @@
 //! both differentiable there.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
+
+use crate::cpu::slice;
 
 /// Stride, padding and dilation of a convolution (the same along both axes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -145,13 +147,6 @@ fn fast(x: &Tensor, w: &Tensor) -> bool {
     crate::cpu::fast(x) && x.dtype() == w.dtype()
 }
 
-fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => bail!("advent-nn conv kernel: input is not contiguous"),
-    }
-}
-
 /// Dense 2-D convolution, `x` (B, C, H, W) with `weight` (Cout, C, kh, kw) → (B, Cout, Ho, Wo),
 /// PyTorch's `F.conv2d(x, weight, None, stride, padding, dilation, groups=1)`. On CPU
 /// (f32/f64) its backward runs through gemm and leaves out the input gradient when `x`
@@ -254,7 +249,7 @@ impl CustomOp2 for Conv2dGemm {
     fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
         let y = self.y.lock().map_err(|_| candle_core::Error::Msg("conv2d: poisoned lock".into()))?.take();
         let Some(y) = y else { bail!("conv2d: the forward result was already taken") };
-        float_dispatch!(y.dtype(), "conv2d", take_out::<T>(&y))
+        float_dispatch!(y.dtype(), "conv2d", |T| take_out::<T>(&y))
     }
 
     fn bwd(
@@ -333,12 +328,8 @@ impl CustomOp1 for Im2Col {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s.dtype(), "im2col", run_im2col::<T>(self, s, l))
+        float_dispatch!(s.dtype(), "im2col", |T| self.run::<T>(s, l))
     }
-}
-
-fn run_im2col<T: WithDType>(op: &Im2Col, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-    op.run::<T>(s, l)
 }
 
 /// Columns with the images side by side (C·kh·kw, B·Ho·Wo) → the input gradient
@@ -378,12 +369,8 @@ impl CustomOp1 for Col2Im {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s.dtype(), "col2im", run_col2im::<T>(self, s, l))
+        float_dispatch!(s.dtype(), "col2im", |T| self.run::<T>(s, l))
     }
-}
-
-fn run_col2im<T: WithDType>(op: &Col2Im, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-    op.run::<T>(s, l)
 }
 
 /// Depthwise 2-D convolution, `x` (B, C, H, W) with `weight` (C, 1, kh, kw) → (B, C, Ho, Wo),
@@ -466,23 +453,13 @@ impl Depthwise {
     }
 }
 
-fn run_depthwise<T: WithDType>(
-    op: &Depthwise,
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<(CpuStorage, Shape)> {
-    op.run::<T>(s1, l1, s2, l2)
-}
-
 impl CustomOp2 for Depthwise {
     fn name(&self) -> &'static str {
         "advent-depthwise-conv2d"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s1.dtype(), "depthwise_conv2d", run_depthwise::<T>(self, s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "depthwise_conv2d", |T| self.run::<T>(s1, l1, s2, l2))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
@@ -530,23 +507,13 @@ impl DepthwiseInputGrad {
     }
 }
 
-fn run_dw_input<T: WithDType>(
-    op: &DepthwiseInputGrad,
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<(CpuStorage, Shape)> {
-    op.run::<T>(s1, l1, s2, l2)
-}
-
 impl CustomOp2 for DepthwiseInputGrad {
     fn name(&self) -> &'static str {
         "advent-depthwise-conv2d-input-grad"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s1.dtype(), "depthwise_conv2d backward", run_dw_input::<T>(self, s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "depthwise_conv2d backward", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }
 
@@ -598,22 +565,12 @@ impl DepthwiseWeightGrad {
     }
 }
 
-fn run_dw_weight<T: WithDType>(
-    op: &DepthwiseWeightGrad,
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> Result<(CpuStorage, Shape)> {
-    op.run::<T>(s1, l1, s2, l2)
-}
-
 impl CustomOp2 for DepthwiseWeightGrad {
     fn name(&self) -> &'static str {
         "advent-depthwise-conv2d-weight-grad"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s1.dtype(), "depthwise_conv2d backward", run_dw_weight::<T>(self, s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "depthwise_conv2d backward", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }

@@ -5,6 +5,11 @@
 //! tests check both paths against finite differences. Kernels parallelise over planes or
 //! images with rayon and reduce in a fixed order, so results do not depend on the thread
 //! count. This module holds no public API.
+//!
+//! It also holds what every CPU kernel of the crate (here and in `act`, `conv`, `norm`,
+//! `optim`) is written with: [`fast`], [`slice`] and [`slice_mut`] for a storage's data,
+//! [`dims4`] and the float trait [`Real`]. A kernel is an op struct with an inherent generic
+//! `run`, and its candle op's `cpu_fwd` is one `float_dispatch!` line (the crate root).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
@@ -16,24 +21,65 @@ pub(crate) fn fast(t: &Tensor) -> bool {
 }
 
 /// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
-fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
         None => bail!("advent-nn CPU kernel: input is not contiguous"),
     }
 }
 
-/// [`slice`] for the other modules' kernels.
-pub(crate) fn slice_of<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    slice(s, l)
+/// [`slice`] of a storage updated in place.
+pub(crate) fn slice_mut<'a, T: Real>(s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [T]> {
+    let dtype = s.dtype();
+    let (Some((a, b)), Some(v)) = (l.contiguous_offsets(), T::storage_mut(s)) else {
+        bail!("advent-nn CPU kernel: a {dtype:?} storage updated in place as {:?}, or not contiguous", T::DTYPE)
+    };
+    Ok(&mut v[a..b])
 }
 
-/// [`dims4`] for the other modules' kernels.
-pub(crate) fn dims4_of(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
-    dims4(l, op)
+/// The float element types of the kernels, with what they need beyond `WithDType`.
+pub(crate) trait Real: WithDType {
+    const NEG_INFINITY: Self;
+    fn exp_(self) -> Self;
+    fn sqrt_(self) -> Self;
+    /// The data of `s` if it holds this type.
+    fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
 }
 
-fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
+impl Real for f32 {
+    const NEG_INFINITY: Self = f32::NEG_INFINITY;
+    fn exp_(self) -> Self {
+        self.exp()
+    }
+    fn sqrt_(self) -> Self {
+        self.sqrt()
+    }
+    fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
+        match s {
+            CpuStorage::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+impl Real for f64 {
+    const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    fn exp_(self) -> Self {
+        self.exp()
+    }
+    fn sqrt_(self) -> Self {
+        self.sqrt()
+    }
+    fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
+        match s {
+            CpuStorage::F64(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+/// The dimensions of a (B, C, H, W) layout; `op` names the kernel in the error.
+pub(crate) fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
     match *l.dims() {
         [b, c, h, w] => Ok((b, c, h, w)),
         ref d => bail!("{op}: expected (B, C, H, W), got {d:?}"),
@@ -100,11 +146,7 @@ impl CustomOp1 for MaxPoolIndices {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("max_pool2d CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "max_pool2d", |T| self.run::<T>(s, l))
     }
 }
 
@@ -144,11 +186,7 @@ impl CustomOp1 for AvgPool {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("avg_pool2d CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "avg_pool2d", |T| self.run::<T>(s, l))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -195,11 +233,7 @@ impl CustomOp1 for AvgPoolBackward {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("avg_pool2d backward CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "avg_pool2d backward", |T| self.run::<T>(s, l))
     }
 }
 
@@ -239,11 +273,7 @@ impl CustomOp1 for UpsampleNearest {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("upsample_nearest CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "upsample_nearest", |T| self.run::<T>(s, l))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -288,11 +318,7 @@ impl CustomOp1 for NearestBackward {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("upsample_nearest backward CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "upsample_nearest backward", |T| self.run::<T>(s, l))
     }
 }
 
@@ -303,26 +329,6 @@ impl CustomOp1 for NearestBackward {
 pub(crate) struct CrossEntropy {
     pub ignore: u32,
     pub weights: Option<Vec<f64>>,
-}
-
-/// The float element types the kernels with transcendental functions run on.
-pub(crate) trait Real: WithDType {
-    const NEG_INFINITY: Self;
-    fn exp_(self) -> Self;
-}
-
-impl Real for f32 {
-    const NEG_INFINITY: Self = f32::NEG_INFINITY;
-    fn exp_(self) -> Self {
-        self.exp()
-    }
-}
-
-impl Real for f64 {
-    const NEG_INFINITY: Self = f64::NEG_INFINITY;
-    fn exp_(self) -> Self {
-        self.exp()
-    }
 }
 
 impl CrossEntropy {
@@ -397,11 +403,7 @@ impl CustomOp2 for CrossEntropy {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s1.dtype() {
-            DType::F32 => self.run::<f32>(s1, l1, s2, l2),
-            DType::F64 => self.run::<f64>(s1, l1, s2, l2),
-            d => bail!("cross_entropy2d CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "cross_entropy2d", |T| self.run::<T>(s1, l1, s2, l2))
     }
 
     fn bwd(
@@ -481,11 +483,7 @@ impl CustomOp2 for CrossEntropyGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s1.dtype() {
-            DType::F32 => self.run::<f32>(s1, l1, s2, l2),
-            DType::F64 => self.run::<f64>(s1, l1, s2, l2),
-            d => bail!("cross_entropy2d backward CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "cross_entropy2d backward", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }
 
@@ -534,11 +532,7 @@ impl CustomOp1 for Bilinear {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("resize_bilinear CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "resize_bilinear", |T| self.run::<T>(s, l))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -592,10 +586,6 @@ impl CustomOp1 for BilinearBackward {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("resize_bilinear backward CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "resize_bilinear backward", |T| self.run::<T>(s, l))
     }
 }

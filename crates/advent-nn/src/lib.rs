@@ -4,20 +4,33 @@
 //! Adam/AdamW with parameter groups and a saved state, and convolutions with a gemm backward
 //! and a real depthwise kernel. Every op exists as a composition of candle's own
 //! differentiable ops (the `*_portable` functions), which is what non-CPU devices run; where
-//! that is slow on CPU, a custom op with its own backward (module `cpu`, and `conv`) takes
-//! over for CPU tensors in f32/f64. Both paths have finite-difference gradient tests in
-//! `tests/`. ReLU, the residual `relu(a + b)` and BatchNorm followed by ReLU are single
-//! passes with a one-pass backward (`act`, `norm`), because candle's ReLU backward alone is
-//! five passes over the activations. Dropout draws its mask on the host from a seed (`dropout`), so that training is
-//! reproducible. This crate knows nothing of models, data or the training loop.
+//! that is slow on CPU, a custom op with its own backward (modules `cpu`, `act`, `conv`,
+//! `norm`, `optim`) takes over for CPU tensors in f32/f64, each kernel written the same way
+//! (a generic `run` behind one `float_dispatch!` line, below). Both paths have
+//! finite-difference gradient tests in `tests/`. ReLU, the residual `relu(a + b)` and
+//! BatchNorm followed by ReLU are single passes with a one-pass backward (`act`, `norm`),
+//! because candle's ReLU backward alone is five passes over the activations. Dropout draws its
+//! mask on the host from a seed (`dropout`), so that training is reproducible. This crate
+//! knows nothing of models, data or the training loop.
 
-/// `match dtype { F32 => f::<f32>(..), F64 => f::<f64>(..), other => error }` for the CPU kernels.
+/// The dtype dispatch of every CPU kernel: `$body` with `$t` standing for f32 or f64, as
+/// `$dtype` says; any other dtype is an error naming the kernel. A kernel is an op struct with
+/// an inherent `fn run<T: Real>(&self, ..)` (or `WithDType`) over its storages, and its
+/// `cpu_fwd` is one line, e.g. `float_dispatch!(s.dtype(), "relu", |T| self.run::<T>(s, l))`.
+/// (A macro because a closure cannot be generic; candle's `CustomOp` traits are foreign, so a
+/// blanket impl over a kernel trait is not allowed.)
 macro_rules! float_dispatch {
-    ($dtype:expr, $name:expr, $f:ident :: <T> ( $($arg:expr),* )) => {
+    ($dtype:expr, $name:expr, |$t:ident| $body:expr) => {
         match $dtype {
-            DType::F32 => $f::<f32>($($arg),*),
-            DType::F64 => $f::<f64>($($arg),*),
-            d => bail!("{} CPU kernel: unsupported dtype {d:?}", $name),
+            candle_core::DType::F32 => {
+                type $t = f32;
+                $body
+            }
+            candle_core::DType::F64 => {
+                type $t = f64;
+                $body
+            }
+            d => candle_core::bail!("{} CPU kernel: unsupported dtype {d:?}", $name),
         }
     };
 }

@@ -15,11 +15,13 @@
 //! do not depend on the thread count.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, Var, WithDType,
+};
 use candle_nn::{Init, ModuleT, VarBuilder};
 use rayon::prelude::*;
 
-use crate::cpu::{dims4_of, fast, slice_of};
+use crate::cpu::{dims4, fast, slice};
 
 /// PyTorch's default `eps`.
 pub const EPS: f64 = 1e-5;
@@ -173,32 +175,34 @@ impl ModuleT for BatchNorm2d {
 /// accumulation, two passes per channel). No gradient.
 struct ChannelStats;
 
+impl ChannelStats {
+    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "batch_norm")?;
+        let x = slice::<T>(s, l)?;
+        let plane = h * w;
+        let n = (b * plane) as f64;
+        let stats: Vec<(f64, f64)> = (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                let planes = || (0..b).map(move |bi| &x[(bi * c + ch) * plane..(bi * c + ch + 1) * plane]);
+                let mean = planes().map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>()).sum::<f64>() / n;
+                let var = planes().map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>()).sum::<f64>() / n;
+                (mean, var)
+            })
+            .collect();
+        let mut out: Vec<T> = stats.iter().map(|s| T::from_f64(s.0)).collect();
+        out.extend(stats.iter().map(|s| T::from_f64(s.1)));
+        Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
+    }
+}
+
 impl CustomOp1 for ChannelStats {
     fn name(&self) -> &'static str {
         "advent-bn-stats"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn run<T: candle_core::WithDType>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-            let (b, c, h, w) = dims4_of(l, "batch_norm")?;
-            let x = slice_of::<T>(s, l)?;
-            let plane = h * w;
-            let n = (b * plane) as f64;
-            let stats: Vec<(f64, f64)> = (0..c)
-                .into_par_iter()
-                .map(|ch| {
-                    let planes = || (0..b).map(move |bi| &x[(bi * c + ch) * plane..(bi * c + ch + 1) * plane]);
-                    let mean = planes().map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>()).sum::<f64>() / n;
-                    let var =
-                        planes().map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>()).sum::<f64>() / n;
-                    (mean, var)
-                })
-                .collect();
-            let mut out: Vec<T> = stats.iter().map(|s| T::from_f64(s.0)).collect();
-            out.extend(stats.iter().map(|s| T::from_f64(s.1)));
-            Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
-        }
-        float_dispatch!(s.dtype(), "batch_norm", run::<T>(s, l))
+        float_dispatch!(s.dtype(), "batch_norm", |T| self.run::<T>(s, l))
     }
 }
 
@@ -209,6 +213,40 @@ struct BnApply {
     invstd: Vec<f64>,
     train: bool,
     relu: bool,
+}
+
+impl BnApply {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c, h, w) = dims4(l1, "batch_norm")?;
+        let (x, wt, bs) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?);
+        let plane = h * w;
+        let mut out = vec![T::zero(); x.len()];
+        out.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(i, (o, xp))| {
+            let ch = i % c;
+            let scale = self.invstd[ch] * wt[ch].to_f64();
+            let shift = bs[ch].to_f64() - self.mean[ch] * scale;
+            if self.relu {
+                // `<=` keeps a NaN as NaN, as PyTorch's ReLU does.
+                for (o, v) in o.iter_mut().zip(xp) {
+                    let y = v.to_f64() * scale + shift;
+                    *o = T::from_f64(if y <= 0.0 { 0.0 } else { y });
+                }
+            } else {
+                for (o, v) in o.iter_mut().zip(xp) {
+                    *o = T::from_f64(v.to_f64() * scale + shift);
+                }
+            }
+        });
+        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+    }
 }
 
 impl CustomOp3 for BnApply {
@@ -225,38 +263,7 @@ impl CustomOp3 for BnApply {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: candle_core::WithDType>(
-            op: &BnApply,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-            s3: &CpuStorage,
-            l3: &Layout,
-        ) -> Result<(CpuStorage, Shape)> {
-            let (_, c, h, w) = dims4_of(l1, "batch_norm")?;
-            let (x, wt, bs) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?, slice_of::<T>(s3, l3)?);
-            let plane = h * w;
-            let mut out = vec![T::zero(); x.len()];
-            out.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(i, (o, xp))| {
-                let ch = i % c;
-                let scale = op.invstd[ch] * wt[ch].to_f64();
-                let shift = bs[ch].to_f64() - op.mean[ch] * scale;
-                if op.relu {
-                    // `<=` keeps a NaN as NaN, as PyTorch's ReLU does.
-                    for (o, v) in o.iter_mut().zip(xp) {
-                        let y = v.to_f64() * scale + shift;
-                        *o = T::from_f64(if y <= 0.0 { 0.0 } else { y });
-                    }
-                } else {
-                    for (o, v) in o.iter_mut().zip(xp) {
-                        *o = T::from_f64(v.to_f64() * scale + shift);
-                    }
-                }
-            });
-            Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
-        }
-        float_dispatch!(s1.dtype(), "batch_norm", run::<T>(self, s1, l1, s2, l2, s3, l3))
+        float_dispatch!(s1.dtype(), "batch_norm", |T| self.run::<T>(s1, l1, s2, l2, s3, l3))
     }
 
     fn bwd(
@@ -301,43 +308,46 @@ struct BnSums {
     invstd: Vec<f64>,
 }
 
+impl BnSums {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l1, "batch_norm backward")?;
+        let (x, g) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let plane = h * w;
+        let sums: Vec<(f64, f64)> = (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                let (m, is) = (self.mean[ch], self.invstd[ch]);
+                let (mut sg, mut sgx) = (0.0, 0.0);
+                for bi in 0..b {
+                    let r = (bi * c + ch) * plane..(bi * c + ch + 1) * plane;
+                    for (xv, gv) in x[r.clone()].iter().zip(&g[r]) {
+                        let gv = gv.to_f64();
+                        sg += gv;
+                        sgx += gv * (xv.to_f64() - m) * is;
+                    }
+                }
+                (sg, sgx)
+            })
+            .collect();
+        let mut out: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
+        out.extend(sums.iter().map(|s| T::from_f64(s.1)));
+        Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
+    }
+}
+
 impl CustomOp2 for BnSums {
     fn name(&self) -> &'static str {
         "advent-bn-sums"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn run<T: candle_core::WithDType>(
-            op: &BnSums,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> Result<(CpuStorage, Shape)> {
-            let (b, c, h, w) = dims4_of(l1, "batch_norm backward")?;
-            let (x, g) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
-            let plane = h * w;
-            let sums: Vec<(f64, f64)> = (0..c)
-                .into_par_iter()
-                .map(|ch| {
-                    let (m, is) = (op.mean[ch], op.invstd[ch]);
-                    let (mut sg, mut sgx) = (0.0, 0.0);
-                    for bi in 0..b {
-                        let r = (bi * c + ch) * plane..(bi * c + ch + 1) * plane;
-                        for (xv, gv) in x[r.clone()].iter().zip(&g[r]) {
-                            let gv = gv.to_f64();
-                            sg += gv;
-                            sgx += gv * (xv.to_f64() - m) * is;
-                        }
-                    }
-                    (sg, sgx)
-                })
-                .collect();
-            let mut out: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
-            out.extend(sums.iter().map(|s| T::from_f64(s.1)));
-            Ok((T::to_cpu_storage_owned(out), Shape::from((2, c))))
-        }
-        float_dispatch!(s1.dtype(), "batch_norm", run::<T>(self, s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "batch_norm", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }
 
@@ -348,36 +358,39 @@ struct BnGradInput {
     coef: Vec<[f64; 3]>,
 }
 
+impl BnGradInput {
+    fn run<T: WithDType>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c, h, w) = dims4(l1, "batch_norm backward")?;
+        let (x, g) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let plane = h * w;
+        let mut out = vec![T::zero(); x.len()];
+        out.par_chunks_mut(plane).zip(x.par_chunks(plane).zip(g.par_chunks(plane))).enumerate().for_each(
+            |(i, (o, (xp, gp)))| {
+                let ch = i % c;
+                let [k, a, s] = self.coef[ch];
+                let (m, is) = (self.mean[ch], self.invstd[ch]);
+                for ((o, xv), gv) in o.iter_mut().zip(xp).zip(gp) {
+                    let xhat = (xv.to_f64() - m) * is;
+                    *o = T::from_f64(k * (gv.to_f64() - a - xhat * s));
+                }
+            },
+        );
+        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+    }
+}
+
 impl CustomOp2 for BnGradInput {
     fn name(&self) -> &'static str {
         "advent-bn-grad-input"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn run<T: candle_core::WithDType>(
-            op: &BnGradInput,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> Result<(CpuStorage, Shape)> {
-            let (_, c, h, w) = dims4_of(l1, "batch_norm backward")?;
-            let (x, g) = (slice_of::<T>(s1, l1)?, slice_of::<T>(s2, l2)?);
-            let plane = h * w;
-            let mut out = vec![T::zero(); x.len()];
-            out.par_chunks_mut(plane).zip(x.par_chunks(plane).zip(g.par_chunks(plane))).enumerate().for_each(
-                |(i, (o, (xp, gp)))| {
-                    let ch = i % c;
-                    let [k, a, s] = op.coef[ch];
-                    let (m, is) = (op.mean[ch], op.invstd[ch]);
-                    for ((o, xv), gv) in o.iter_mut().zip(xp).zip(gp) {
-                        let xhat = (xv.to_f64() - m) * is;
-                        *o = T::from_f64(k * (gv.to_f64() - a - xhat * s));
-                    }
-                },
-            );
-            Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
-        }
-        float_dispatch!(s1.dtype(), "batch_norm", run::<T>(self, s1, l1, s2, l2))
+        float_dispatch!(s1.dtype(), "batch_norm", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }

@@ -13,9 +13,11 @@ use std::path::Path;
 
 use candle_core::backend::BackendStorage;
 use candle_core::backprop::GradStore;
-use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Tensor, Var, WithDType};
+use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Tensor, Var};
 use candle_nn::VarMap;
 use rayon::prelude::*;
+
+use crate::cpu::{slice, slice_mut, Real};
 
 /// Variables that share a weight decay and a learning-rate multiplier.
 #[derive(Clone, Debug)]
@@ -402,61 +404,9 @@ fn portable_update(slot: &mut Slot, grad: &Tensor, c: &Coef) -> Result<()> {
 /// Elements per rayon task of the in-place kernels.
 const CHUNK: usize = 1 << 15;
 
-/// The contiguous elements of a CPU storage under `l`.
-fn host<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),
-        None => bail!("Adam {what}: an operand is not contiguous"),
-    }
-}
-
-/// f32 and f64, with what the in-place update needs.
-trait Real: WithDType {
-    fn sqrt_(self) -> Self;
-}
-
-impl Real for f32 {
-    fn sqrt_(self) -> Self {
-        self.sqrt()
-    }
-}
-
-impl Real for f64 {
-    fn sqrt_(self) -> Self {
-        self.sqrt()
-    }
-}
-
 /// An elementwise update `d ← f(d, a, b)` of a chunk, with its constants in `T`.
 trait Elementwise3: Sync {
     fn apply<T: Real>(&self, d: &mut [T], a: &[T], b: &[T]);
-}
-
-/// Runs `k` over matching chunks of a mutable f32 or f64 storage and two read-only ones of
-/// the same dtype and length, in parallel.
-fn in_place<K: Elementwise3>(
-    k: &K,
-    dst: &mut CpuStorage,
-    dl: &Layout,
-    (s2, l2): (&CpuStorage, &Layout),
-    (s3, l3): (&CpuStorage, &Layout),
-    what: &str,
-) -> Result<()> {
-    fn go<T: Real, K: Elementwise3>(k: &K, d: &mut [T], a: &[T], b: &[T], what: &str) -> Result<()> {
-        if a.len() != d.len() || b.len() != d.len() {
-            bail!("Adam {what}: operands of {}, {} and {} elements", d.len(), a.len(), b.len())
-        }
-        d.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(d, (a, b))| {
-            k.apply(d, a, b);
-        });
-        Ok(())
-    }
-    let Some((lo, hi)) = dl.contiguous_offsets() else { bail!("Adam {what}: the updated tensor is not contiguous") };
-    match dst {
-        CpuStorage::F32(v) => go(k, &mut v[lo..hi], host::<f32>(s2, l2, what)?, host::<f32>(s3, l3, what)?, what),
-        CpuStorage::F64(v) => go(k, &mut v[lo..hi], host::<f64>(s2, l2, what)?, host::<f64>(s3, l3, what)?, what),
-        other => bail!("Adam {what}: unsupported dtype {:?}", other.dtype()),
-    }
 }
 
 /// `m ← β1·m + (1−β1)·g'` (or, `second`, `v ← β2·v + (1−β2)·g'²`) in place, with
@@ -501,6 +451,27 @@ struct InPlace<K> {
     name: &'static str,
 }
 
+impl<K: Elementwise3> InPlace<K> {
+    /// Runs the kernel over matching chunks of the updated storage and the two read-only
+    /// ones (the same dtype and length), in parallel.
+    fn run<T: Real>(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        (s2, l2): (&CpuStorage, &Layout),
+        (s3, l3): (&CpuStorage, &Layout),
+    ) -> Result<()> {
+        let (d, a, b) = (slice_mut::<T>(s1, l1)?, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?);
+        if a.len() != d.len() || b.len() != d.len() {
+            bail!("Adam {}: operands of {}, {} and {} elements", self.name, d.len(), a.len(), b.len())
+        }
+        d.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(d, (a, b))| {
+            self.kernel.apply(d, a, b);
+        });
+        Ok(())
+    }
+}
+
 impl<K: Elementwise3> InplaceOp3 for InPlace<K> {
     fn name(&self) -> &'static str {
         self.name
@@ -515,6 +486,6 @@ impl<K: Elementwise3> InplaceOp3 for InPlace<K> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<()> {
-        in_place(&self.kernel, s1, l1, (s2, l2), (s3, l3), self.name)
+        float_dispatch!(s1.dtype(), self.name, |T| self.run::<T>(s1, l1, (s2, l2), (s3, l3)))
     }
 }
