@@ -42,7 +42,7 @@
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::simd::{vectorized, Real};
@@ -803,11 +803,7 @@ impl CustomOp1 for BdGradOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        match s.dtype() {
-            DType::F32 => self.run::<f32>(s, l),
-            DType::F64 => self.run::<f64>(s, l),
-            d => bail!("bd_grad_fused CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s.dtype(), "bd_grad_fused", |T| self.run::<T>(s, l))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -824,7 +820,7 @@ struct BdVjp {
 }
 
 impl BdVjp {
-    fn run<T: Real>(&self, x: (&CpuStorage, &Layout), u: (&CpuStorage, &Layout)) -> Result<Vec<T>> {
+    fn run<T: Real>(&self, x: (&CpuStorage, &Layout), u: (&CpuStorage, &Layout)) -> Result<(CpuStorage, Shape)> {
         let what = "bd_grad_fused backward";
         self.labels.check(x.1, what)?;
         if x.1.dims() != u.1.dims() {
@@ -834,9 +830,10 @@ impl BdVjp {
         let sums = take_sums(&self.cache).unwrap_or_else(|| class_sums(xs, &self.labels));
         let mut d = us.to_vec();
         bd_backward(xs, &mut d, &self.labels, &sums, BackwardOpts::default());
-        Ok(d)
+        Ok((T::to_cpu_storage_owned(d), x.1.shape().clone()))
     }
 }
+
 impl CustomOp2 for BdVjp {
     fn name(&self) -> &'static str {
         "advent-bd-grad-vjp"
@@ -844,11 +841,7 @@ impl CustomOp2 for BdVjp {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         same_dtype(s1, s2, "bd_grad_fused backward")?;
-        match s1.dtype() {
-            DType::F32 => Ok((f32::to_cpu_storage_owned(self.run::<f32>((s1, l1), (s2, l2))?), l1.shape().clone())),
-            DType::F64 => Ok((f64::to_cpu_storage_owned(self.run::<f64>((s1, l1), (s2, l2))?), l1.shape().clone())),
-            d => bail!("bd_grad_fused backward CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "bd_grad_fused backward", |T| self.run::<T>((s1, l1), (s2, l2)))
     }
 }
 

@@ -14,9 +14,34 @@
 //! Imports run one way: `op` uses `bd` and `nce`; `bd` and `nce` use `simd` (and `nce` the
 //! product of `mm`); `simd` uses `mm`; `mm` uses nothing of this crate. This module holds the
 //! helpers they share.
+//!
+//! Every kernel is written the same way (as in advent-nn): an op struct with an inherent
+//! `fn run<T: Real>(&self, ..)` over its storages, and a `CustomOp` impl whose `cpu_fwd` (and
+//! a backward that reads host data) is one [`float_dispatch!`] line.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor, WithDType};
+
+/// The dtype dispatch of every CPU kernel: `$body` with `$t` standing for f32 or f64, as
+/// `$dtype` says; any other dtype is an error naming the kernel, e.g.
+/// `float_dispatch!(s.dtype(), "bd_grad_fused", |T| self.run::<T>(s, l))`. (A macro because a
+/// closure cannot be generic; candle's `CustomOp` traits are foreign, so a blanket impl over a
+/// kernel trait is not allowed. advent-nn has the same macro: this crate does not depend on it.)
+macro_rules! float_dispatch {
+    ($dtype:expr, $name:expr, |$t:ident| $body:expr) => {
+        match $dtype {
+            candle_core::DType::F32 => {
+                type $t = f32;
+                $body
+            }
+            candle_core::DType::F64 => {
+                type $t = f64;
+                $body
+            }
+            d => candle_core::bail!("{} CPU kernel: unsupported dtype {d:?}", $name),
+        }
+    };
+}
 
 pub(crate) mod bd;
 mod mm;

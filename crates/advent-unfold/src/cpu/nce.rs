@@ -471,11 +471,7 @@ mod tests {
             let y =
                 self.out.lock().map_err(|_| candle_core::Error::Msg("InfoNCE attend: poisoned lock".into()))?.take();
             let Some(y) = y else { bail!("InfoNCE attend: the forward result was already taken") };
-            match y.dtype() {
-                DType::F32 => take_out::<f32>(&y),
-                DType::F64 => take_out::<f64>(&y),
-                d => bail!("InfoNCE attend CPU kernel: unsupported dtype {d:?}"),
-            }
+            float_dispatch!(y.dtype(), "InfoNCE attend", |T| take_out::<T>(&y))
         }
 
         fn bwd(&self, e: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -484,11 +480,9 @@ mod tests {
                 let (ev, gv) = (e.flatten_all()?.to_vec1::<T>()?, grad.flatten_all()?.to_vec1::<T>()?);
                 Tensor::from_vec(backward_all(&ev, &gv, c, images, tau), e.shape(), e.device())
             }
-            Ok(Some(match e.dtype() {
-                DType::F32 => go::<f32>(e, grad, &self.images, self.tau)?,
-                DType::F64 => go::<f64>(e, grad, &self.images, self.tau)?,
-                d => bail!("InfoNCE attend backward: unsupported dtype {d:?}"),
-            }))
+            let g =
+                float_dispatch!(e.dtype(), "InfoNCE attend backward", |T| go::<T>(e, grad, &self.images, self.tau))?;
+            Ok(Some(g))
         }
     }
 
@@ -500,11 +494,7 @@ mod tests {
             let ev = e.flatten_all()?.to_vec1::<T>()?;
             Tensor::from_vec(forward_all(&ev, e.dim(1)?, images, tau), e.shape(), e.device())
         }
-        let y = match e.dtype() {
-            DType::F32 => go::<f32>(e, images, tau)?,
-            DType::F64 => go::<f64>(e, images, tau)?,
-            d => bail!("InfoNCE attend: unsupported dtype {d:?}"),
-        };
+        let y = float_dispatch!(e.dtype(), "InfoNCE attend", |T| go::<T>(e, images, tau))?;
         e.apply_op1(NceAttach { out: Mutex::new(Some(y)), images: Arc::new(images.to_vec()), tau })
     }
 

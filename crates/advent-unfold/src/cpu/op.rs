@@ -400,28 +400,41 @@ fn cpu_slice<'a, T: WithDType>(storage: &'a Storage, l: &Layout) -> Result<&'a [
     }
 }
 
+impl UnfoldOp {
+    /// The forward on the logits `x` (B, C, P) and the steps `s` (K, 2), as storages.
+    fn run<T: Real>(&self, x: (&CpuStorage, &Layout), s: (&CpuStorage, &Layout)) -> Result<(CpuStorage, Shape)> {
+        self.labels.check(x.1, "Unfolding op")?;
+        let steps = steps::<T>(s.0, s.1, self.layers.len())?;
+        let out = self.forward::<T>(slice::<T>(x.0, x.1, "Unfolding op")?, &steps)?;
+        Ok((T::to_cpu_storage_owned(out), x.1.shape().clone()))
+    }
+
+    /// The backward on the op's arguments and the upstream gradient, as tensors.
+    fn run_backward<T: Real>(
+        &self,
+        x: &Tensor,
+        steps: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let s = host::<T>(steps)?;
+        let grad = grad.contiguous()?;
+        let (storage, layout) = x.storage_and_layout();
+        let (gstorage, glayout) = grad.storage_and_layout();
+        let (dx, ds) =
+            self.backward::<T>(cpu_slice::<T>(&storage, layout)?, cpu_slice::<T>(&gstorage, glayout)?, &s)?;
+        drop((storage, gstorage));
+        Ok((Some(Tensor::from_vec(dx, x.shape(), x.device())?), Some(Tensor::from_vec(ds, steps.shape(), x.device())?)))
+    }
+}
+
 impl CustomOp2 for UnfoldOp {
     fn name(&self) -> &'static str {
         "advent-unfolding"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn go<T: Real>(
-            op: &UnfoldOp,
-            x: (&CpuStorage, &Layout),
-            s: (&CpuStorage, &Layout),
-        ) -> Result<(CpuStorage, Shape)> {
-            op.labels.check(x.1, "Unfolding op")?;
-            let steps = steps::<T>(s.0, s.1, op.layers.len())?;
-            let out = op.forward::<T>(slice::<T>(x.0, x.1, "Unfolding op")?, &steps)?;
-            Ok((T::to_cpu_storage_owned(out), x.1.shape().clone()))
-        }
         same_dtype(s1, s2, "Unfolding op")?;
-        match s1.dtype() {
-            DType::F32 => go::<f32>(self, (s1, l1), (s2, l2)),
-            DType::F64 => go::<f64>(self, (s1, l1), (s2, l2)),
-            d => bail!("Unfolding op CPU kernel: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(s1.dtype(), "Unfolding op", |T| self.run::<T>((s1, l1), (s2, l2)))
     }
 
     fn bwd(
@@ -431,28 +444,6 @@ impl CustomOp2 for UnfoldOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        fn go<T: Real>(
-            op: &UnfoldOp,
-            x: &Tensor,
-            steps: &Tensor,
-            grad: &Tensor,
-        ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-            let s = host::<T>(steps)?;
-            let grad = grad.contiguous()?;
-            let (storage, layout) = x.storage_and_layout();
-            let (gstorage, glayout) = grad.storage_and_layout();
-            let (dx, ds) =
-                op.backward::<T>(cpu_slice::<T>(&storage, layout)?, cpu_slice::<T>(&gstorage, glayout)?, &s)?;
-            drop((storage, gstorage));
-            Ok((
-                Some(Tensor::from_vec(dx, x.shape(), x.device())?),
-                Some(Tensor::from_vec(ds, steps.shape(), x.device())?),
-            ))
-        }
-        match x.dtype() {
-            DType::F32 => go::<f32>(self, x, steps, grad),
-            DType::F64 => go::<f64>(self, x, steps, grad),
-            d => bail!("Unfolding op backward: unsupported dtype {d:?}"),
-        }
+        float_dispatch!(x.dtype(), "Unfolding op backward", |T| self.run_backward::<T>(x, steps, grad))
     }
 }
