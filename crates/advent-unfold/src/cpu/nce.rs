@@ -5,7 +5,7 @@
 //!
 //! The work runs in blocks of [`ROWS`] anchors of one image, all blocks of all images in
 //! parallel, the way flash attention tiles its rows: per block the similarities
-//! `S = E_blk Eᵀ/τ` and the products with `E` are small matrix products ([`crate::mm`],
+//! `S = E_blk Eᵀ/τ` and the products with `E` are small matrix products ([`super::mm`],
 //! on host slices: candle's matmul cost more in set-up and zero-filling than in arithmetic
 //! on these shapes), and both masked softmaxes are one host pass over the block's rows,
 //! which writes `w^B − w^A` into one (rows, n) matrix (anchors are grouped by class, so `U_a`
@@ -30,8 +30,8 @@
 
 use rayon::prelude::*;
 
-use crate::fused::{vectorized, Real};
-use crate::mm::Strided;
+use super::mm::Strided;
+use super::simd::{vectorized, Real};
 
 /// One image's anchors: global rows `start..start + n`, class groups `(first, len)` local to
 /// the image, and which anchors have a loss.
@@ -448,7 +448,7 @@ mod tests {
     use std::sync::{Arc, Mutex};
 
     use super::{backward_all, bounded_shifts, forward_all, ImageRuns};
-    use crate::fused::Real;
+    use crate::cpu::simd::Real;
     use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, WithDType};
     /// The kernels as one differentiable op, for the tests: hands the precomputed forward
     /// result to the graph of `e`, with [`backward_all`] as its backward.
@@ -471,11 +471,7 @@ mod tests {
             let y =
                 self.out.lock().map_err(|_| candle_core::Error::Msg("InfoNCE attend: poisoned lock".into()))?.take();
             let Some(y) = y else { bail!("InfoNCE attend: the forward result was already taken") };
-            match y.dtype() {
-                DType::F32 => take_out::<f32>(&y),
-                DType::F64 => take_out::<f64>(&y),
-                d => bail!("InfoNCE attend CPU kernel: unsupported dtype {d:?}"),
-            }
+            float_dispatch!(y.dtype(), "InfoNCE attend", |T| take_out::<T>(&y))
         }
 
         fn bwd(&self, e: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -484,11 +480,9 @@ mod tests {
                 let (ev, gv) = (e.flatten_all()?.to_vec1::<T>()?, grad.flatten_all()?.to_vec1::<T>()?);
                 Tensor::from_vec(backward_all(&ev, &gv, c, images, tau), e.shape(), e.device())
             }
-            Ok(Some(match e.dtype() {
-                DType::F32 => go::<f32>(e, grad, &self.images, self.tau)?,
-                DType::F64 => go::<f64>(e, grad, &self.images, self.tau)?,
-                d => bail!("InfoNCE attend backward: unsupported dtype {d:?}"),
-            }))
+            let g =
+                float_dispatch!(e.dtype(), "InfoNCE attend backward", |T| go::<T>(e, grad, &self.images, self.tau))?;
+            Ok(Some(g))
         }
     }
 
@@ -500,11 +494,7 @@ mod tests {
             let ev = e.flatten_all()?.to_vec1::<T>()?;
             Tensor::from_vec(forward_all(&ev, e.dim(1)?, images, tau), e.shape(), e.device())
         }
-        let y = match e.dtype() {
-            DType::F32 => go::<f32>(e, images, tau)?,
-            DType::F64 => go::<f64>(e, images, tau)?,
-            d => bail!("InfoNCE attend: unsupported dtype {d:?}"),
-        };
+        let y = float_dispatch!(e.dtype(), "InfoNCE attend", |T| go::<T>(e, images, tau))?;
         e.apply_op1(NceAttach { out: Mutex::new(Some(y)), images: Arc::new(images.to_vec()), tau })
     }
 
