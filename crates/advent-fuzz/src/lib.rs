@@ -17,8 +17,10 @@
 pub mod mutate;
 pub mod targets;
 
+use std::cell::Cell;
 use std::collections::HashSet;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Once;
 use std::time::{Duration, Instant};
 
 use advent_data::rng::SplitMix64;
@@ -86,6 +88,25 @@ pub struct Report {
     pub findings: Vec<Finding>,
 }
 
+thread_local! {
+    /// Set while this thread fuzzes: its panics are findings, not messages for stderr.
+    static FUZZING: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Installs, once, a panic hook that stays silent on a thread that is fuzzing and hands
+/// every other panic to the hook that was there before (a failing test keeps its message).
+fn silence_fuzzing_threads() {
+    static HOOK: Once = Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !FUZZING.with(Cell::get) {
+                previous(info)
+            }
+        }));
+    });
+}
+
 /// Runs `input` through `target`, catching a panic: `Ok(outcome)` or `Err(panic message)`.
 pub fn run_one(target: &Target, input: &[u8]) -> Result<Result<(), String>, String> {
     catch_unwind(AssertUnwindSafe(|| (target.run)(input))).map_err(|payload| {
@@ -106,8 +127,8 @@ fn signature(outcome: &Result<(), String>) -> String {
 }
 
 /// Fuzzes `target` for `budget`, every choice drawn from `seed`. Panics are caught (their
-/// default message to stderr is silenced for the run), recorded with their input, and the
-/// run goes on.
+/// message to stderr is silenced on this thread for the run), recorded with their input,
+/// and the run goes on.
 pub fn fuzz(target: &Target, budget: Budget, seed: u64, mut progress: impl FnMut(&Report)) -> Report {
     let corpus = (target.corpus)();
     assert!(!corpus.is_empty(), "target {} has an empty corpus", target.name);
@@ -124,8 +145,8 @@ pub fn fuzz(target: &Target, budget: Budget, seed: u64, mut progress: impl FnMut
         slowest: Duration::ZERO,
         findings: Vec::new(),
     };
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
+    silence_fuzzing_threads();
+    FUZZING.with(|f| f.set(true));
     let mut last_progress = Instant::now();
     loop {
         let done = match budget {
@@ -192,7 +213,7 @@ pub fn fuzz(target: &Target, budget: Budget, seed: u64, mut progress: impl FnMut
             last_progress = Instant::now();
         }
     }
-    std::panic::set_hook(hook);
+    FUZZING.with(|f| f.set(false));
     report.outcomes = seen.len();
     report.elapsed = start.elapsed();
     report

@@ -445,7 +445,7 @@ impl<'a> Trainer<'a> {
                     images_per_s,
                 });
                 let every = self.cfg.train.checkpoint_every;
-                if every > 0 && self.state.step % every == 0 && self.state.batch < batches {
+                if every > 0 && self.state.step.is_multiple_of(every) && self.state.batch < batches {
                     self.save(dir)?;
                 }
             }
@@ -465,7 +465,7 @@ impl<'a> Trainer<'a> {
             };
             let every = self.cfg.eval.every;
             let last = e + 1 == self.cfg.train.epochs;
-            if every > 0 && ((e + 1) % every == 0 || last) && self.ds.split(Split::Val).next().is_some() {
+            if every > 0 && ((e + 1).is_multiple_of(every) || last) && self.ds.split(Split::Val).next().is_some() {
                 let ev = evaluate(
                     &self.net,
                     self.ds,
