@@ -91,6 +91,22 @@ impl CustomOp1 for Relu {
     }
 }
 
+/// `f(a_i, b_i)` over two CPU operands of one length, in parallel, shaped as the first;
+/// `mismatch(len_a, len_b)` is the error when the lengths differ.
+fn zip_map<T: WithDType>(
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    mismatch: impl FnOnce(usize, usize) -> String,
+    f: impl Fn(T, T) -> T + Sync + Send,
+) -> Result<(CpuStorage, Shape)> {
+    let (a, b) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+    if a.len() != b.len() {
+        bail!("{}", mismatch(a.len(), b.len()))
+    }
+    let out: Vec<T> = a.par_iter().zip(b).with_min_len(CHUNK).map(|(&u, &v)| f(u, v)).collect();
+    Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+}
+
 struct AddRelu;
 
 impl AddRelu {
@@ -101,24 +117,15 @@ impl AddRelu {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
-        if a.len() != b.len() {
-            bail!("add_relu: {} and {} elements", a.len(), b.len())
-        }
-        let out: Vec<T> = a
-            .par_iter()
-            .zip(b)
-            .with_min_len(CHUNK)
-            .map(|(&u, &v)| {
-                let s = u + v;
-                if s <= T::zero() {
-                    T::zero()
-                } else {
-                    s
-                }
-            })
-            .collect();
-        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+        let mismatch = |a, b| format!("add_relu: {a} and {b} elements");
+        zip_map::<T>((s1, l1), (s2, l2), mismatch, |u, v| {
+            let s = u + v;
+            if s <= T::zero() {
+                T::zero()
+            } else {
+                s
+            }
+        })
     }
 }
 
@@ -153,17 +160,8 @@ impl ReluGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (g, y) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
-        if g.len() != y.len() {
-            bail!("relu backward: gradient of {} elements for an output of {}", g.len(), y.len())
-        }
-        let out: Vec<T> = g
-            .par_iter()
-            .zip(y)
-            .with_min_len(CHUNK)
-            .map(|(&gv, &yv)| if yv > T::zero() { gv } else { T::zero() })
-            .collect();
-        Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
+        let mismatch = |g, y| format!("relu backward: gradient of {g} elements for an output of {y}");
+        zip_map::<T>((s1, l1), (s2, l2), mismatch, |gv, yv| if yv > T::zero() { gv } else { T::zero() })
     }
 }
 
