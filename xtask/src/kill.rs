@@ -14,6 +14,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use advent_data::rng::SplitMix64;
+use advent_train::checkpoint::LoopState;
 use anyhow::{bail, Context, Result};
 
 /// What the harness does.
@@ -157,10 +158,15 @@ fn prepare(out: &Path) -> Result<()> {
     Ok(())
 }
 
+/// `advent-cli train ARGS --out DIR --resume-or-start`.
+fn train_command(cli: &Path, args: impl Iterator<Item = String>, dir: &Path) -> Command {
+    let mut c = Command::new(cli);
+    c.args(args).args(["--out".as_ref(), dir.as_os_str(), "--resume-or-start".as_ref()]);
+    c
+}
+
 fn spawn(cli: &Path, args: impl Iterator<Item = String>, dir: &Path) -> Result<std::process::Child> {
-    Command::new(cli)
-        .args(args)
-        .args(["--out".as_ref(), dir.as_os_str(), "--resume-or-start".as_ref()])
+    train_command(cli, args, dir)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -168,24 +174,27 @@ fn spawn(cli: &Path, args: impl Iterator<Item = String>, dir: &Path) -> Result<s
 }
 
 fn run_to_end(cli: &Path, args: impl Iterator<Item = String>, dir: &Path) -> Result<()> {
-    let out = Command::new(cli)
-        .args(args)
-        .args(["--out".as_ref(), dir.as_os_str(), "--resume-or-start".as_ref()])
-        .output()
-        .with_context(|| format!("starting {}", cli.display()))?;
+    let out = train_command(cli, args, dir).output().with_context(|| format!("starting {}", cli.display()))?;
     if !out.status.success() {
         bail!("training into {} failed:\n{}", dir.display(), String::from_utf8_lossy(&out.stderr));
     }
     Ok(())
 }
 
+/// The loop position in a checkpoint's metadata (`None` when it has none); an error when
+/// the header or the position does not parse.
+fn loop_state(bytes: &[u8]) -> Result<Option<LoopState>> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)?;
+    match header.metadata().as_ref().and_then(|m| m.get("loop")) {
+        Some(s) => Ok(Some(serde_json::from_str(s)?)),
+        None => Ok(None),
+    }
+}
+
 /// The step of the run's checkpoint, if it has a readable one.
 fn checkpoint_step(dir: &Path) -> Option<u64> {
     let bytes = std::fs::read(dir.join("checkpoint.safetensors")).ok()?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
-    let state: advent_train::checkpoint::LoopState =
-        serde_json::from_str(header.metadata().as_ref()?.get("loop")?).ok()?;
-    Some(state.step)
+    Some(loop_state(&bytes).ok()??.step)
 }
 
 /// The first difference between two finished run folders, `None` when they match.
@@ -205,18 +214,10 @@ pub fn compare_runs(a: &Path, b: &Path) -> Result<Option<String>> {
             return Ok(Some(format!("tensor `{name}` differs")));
         }
     }
-    let meta = |bytes: &[u8]| -> Result<Option<String>> {
-        let (_, h) = safetensors::SafeTensors::read_metadata(bytes)?;
-        Ok(h.metadata().as_ref().and_then(|m| m.get("loop").cloned()))
-    };
-    let (la, lb) = (meta(&ca)?, meta(&cb)?);
-    let strip = |s: Option<String>| -> Result<Option<advent_train::checkpoint::LoopState>> {
-        Ok(match s {
-            Some(s) => Some(advent_train::checkpoint::LoopState { seconds: 0.0, ..serde_json::from_str(&s)? }),
-            None => None,
-        })
-    };
-    if strip(la)? != strip(lb)? {
+    // Wall-clock seconds aside.
+    let position =
+        |bytes: &[u8]| -> Result<Option<LoopState>> { Ok(loop_state(bytes)?.map(|l| LoopState { seconds: 0.0, ..l })) };
+    if position(&ca)? != position(&cb)? {
         return Ok(Some("the loop positions differ".to_string()));
     }
     let logs = |p: &Path| -> Result<Vec<advent_train::EpochLog>> {

@@ -21,6 +21,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use advent_nn::optim::Adam;
+use candle_core::safetensors::Load;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use safetensors::tensor::View;
@@ -206,10 +207,10 @@ pub fn load_bytes(bytes: &[u8], path: &Path, device: &Device) -> Result<Loaded> 
         .map(|g| serde_json::from_str(g).map_err(|e| bad(format!("bad `geometry` metadata: {e}"))))
         .transpose()?;
     let config = json("config")?.cloned().unwrap_or_default();
+    // The tensors are parsed once: checksummed, then loaded onto the device.
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
+    let views = st.tensors();
     if let Some(expected) = json("checksum")? {
-        let st =
-            safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
-        let views = st.tensors();
         let actual = checksum(views.iter().map(|(k, v)| (k.as_str(), v)));
         if &actual != expected {
             return Err(bad(format!(
@@ -218,7 +219,10 @@ pub fn load_bytes(bytes: &[u8], path: &Path, device: &Device) -> Result<Loaded> 
             )));
         }
     }
-    let all = candle_core::safetensors::load_buffer(bytes, device)
+    let all = views
+        .iter()
+        .map(|(k, v)| Ok((k.clone(), v.load(device)?)))
+        .collect::<candle_core::Result<Vec<(String, Tensor)>>>()
         .map_err(|e| bad(format!("cannot read its tensors: {e}")))?;
     let (mut model, mut optim) = (HashMap::new(), HashMap::new());
     for (k, t) in all {

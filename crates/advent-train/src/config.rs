@@ -618,8 +618,9 @@ impl Config {
     /// data, and epochs × batches past a step counter, are checked once the data is open.)
     pub fn validate(&self) -> Result<()> {
         let bad = |key: &str, msg: String| Err(TrainError::config(key, msg));
+        let keys = self.flatten();
         for b in BOUNDS {
-            if let Some(v) = self.flatten().get(b.key) {
+            if let Some(v) = keys.get(b.key) {
                 b.check(v)?;
             }
         }
