@@ -367,39 +367,12 @@ pub const CITYSCAPES_IDS_OTHER: [u8; 4] = [21, 11, 255, 17];
 ///
 /// Train labels are stripes of [`CITYSCAPES_IDS_TRAIN`], the others of [`CITYSCAPES_IDS_OTHER`].
 pub fn cityscapes(root: &Path) -> io::Result<()> {
+    let snippet = |split, city, seq, frames, annotated, ids| CityscapesSeq { split, city, seq, frames, annotated, ids };
     let snippets = [
-        CityscapesSeq {
-            split: "train",
-            city: "aachen",
-            seq: 0,
-            frames: 0..=29,
-            annotated: 19,
-            ids: &CITYSCAPES_IDS_TRAIN,
-        },
-        CityscapesSeq {
-            split: "train",
-            city: "aachen",
-            seq: 1,
-            frames: 15..=19,
-            annotated: 19,
-            ids: &CITYSCAPES_IDS_TRAIN,
-        },
-        CityscapesSeq {
-            split: "val",
-            city: "frankfurt",
-            seq: 0,
-            frames: 290..=294,
-            annotated: 294,
-            ids: &CITYSCAPES_IDS_OTHER,
-        },
-        CityscapesSeq {
-            split: "test",
-            city: "berlin",
-            seq: 0,
-            frames: 15..=19,
-            annotated: 19,
-            ids: &CITYSCAPES_IDS_OTHER,
-        },
+        snippet("train", "aachen", 0, 0..=29, 19, &CITYSCAPES_IDS_TRAIN[..]),
+        snippet("train", "aachen", 1, 15..=19, 19, &CITYSCAPES_IDS_TRAIN),
+        snippet("val", "frankfurt", 0, 290..=294, 294, &CITYSCAPES_IDS_OTHER),
+        snippet("test", "berlin", 0, 15..=19, 19, &CITYSCAPES_IDS_OTHER),
     ];
     for s in &snippets {
         write_cityscapes(root, s)?;

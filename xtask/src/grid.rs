@@ -101,6 +101,11 @@ pub struct Row {
     pub paper: [(f64, f64); 4],
 }
 
+/// A [`Row`] from its label, its overrides and the paper's cells.
+const fn row(label: &'static str, sets: &'static [&'static str], paper: [(f64, f64); 4]) -> Row {
+    Row { label, sets, paper }
+}
+
 /// A claim the paper's text makes about a table, tested on our runs by mIoU.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Claim {
@@ -152,26 +157,10 @@ pub fn ablation_tables() -> Vec<Table> {
             varies: "`lsm.depth`",
             paper_ref: "Table \"LSM_depth_comp\" and Fig. \"LSM_depth_comp\"",
             rows: vec![
-                Row {
-                    label: "Depth-1",
-                    sets: &["lsm.depth=1"],
-                    paper: [(41.52, 0.77), (57.83, 0.92), (46.90, 0.67), (49.96, 0.78)],
-                },
-                Row {
-                    label: "Depth-2",
-                    sets: &["lsm.depth=2"],
-                    paper: [(41.29, 0.80), (57.43, 0.60), (46.68, 0.84), (49.76, 0.80)],
-                },
-                Row {
-                    label: "Depth-3",
-                    sets: &["lsm.depth=3"],
-                    paper: [(41.58, 0.78), (57.52, 0.85), (47.08, 0.72), (50.09, 0.75)],
-                },
-                Row {
-                    label: "Depth-4",
-                    sets: &["lsm.depth=4"],
-                    paper: [(41.81, 0.88), (56.78, 0.70), (46.23, 0.81), (49.13, 0.84)],
-                },
+                row("Depth-1", &["lsm.depth=1"], [(41.52, 0.77), (57.83, 0.92), (46.90, 0.67), (49.96, 0.78)]),
+                row("Depth-2", &["lsm.depth=2"], [(41.29, 0.80), (57.43, 0.60), (46.68, 0.84), (49.76, 0.80)]),
+                row("Depth-3", &["lsm.depth=3"], [(41.58, 0.78), (57.52, 0.85), (47.08, 0.72), (50.09, 0.75)]),
+                row("Depth-4", &["lsm.depth=4"], [(41.81, 0.88), (56.78, 0.70), (46.23, 0.81), (49.13, 0.84)]),
             ],
             claims: vec![(Claim::Best { a: 2 }, "LSM depth 3 is best")],
             oracle: false,
@@ -184,16 +173,8 @@ pub fn ablation_tables() -> Vec<Table> {
             varies: "`lsm.policy`",
             paper_ref: "Table \"CE_FI_perf\"",
             rows: vec![
-                Row {
-                    label: "CE",
-                    sets: &["lsm.policy=ce"],
-                    paper: [(42.75, 0.92), (60.26, 0.66), (48.32, 0.80), (51.29, 0.88)],
-                },
-                Row {
-                    label: "FI",
-                    sets: &["lsm.policy=fi"],
-                    paper: [(43.57, 0.84), (60.29, 0.67), (49.18, 0.73), (52.04, 0.87)],
-                },
+                row("CE", &["lsm.policy=ce"], [(42.75, 0.92), (60.26, 0.66), (48.32, 0.80), (51.29, 0.88)]),
+                row("FI", &["lsm.policy=fi"], [(43.57, 0.84), (60.29, 0.67), (49.18, 0.73), (52.04, 0.87)]),
             ],
             claims: vec![(Claim::Beats { a: 1, b: 0 }, "FI beats CE")],
             oracle: false,
@@ -206,16 +187,8 @@ pub fn ablation_tables() -> Vec<Table> {
             varies: "`gsm.enabled`",
             paper_ref: "Table \"GSM_comp\" and Fig. \"GSM_comp\"",
             rows: vec![
-                Row {
-                    label: "GSM off",
-                    sets: &["gsm.enabled=false"],
-                    paper: [(27.12, 1.84), (46.81, 1.76), (32.96, 1.69), (35.36, 1.94)],
-                },
-                Row {
-                    label: "GSM on",
-                    sets: &["gsm.enabled=true"],
-                    paper: [(41.52, 0.77), (57.83, 0.92), (46.90, 0.67), (49.96, 0.78)],
-                },
+                row("GSM off", &["gsm.enabled=false"], [(27.12, 1.84), (46.81, 1.76), (32.96, 1.69), (35.36, 1.94)]),
+                row("GSM on", &["gsm.enabled=true"], [(41.52, 0.77), (57.83, 0.92), (46.90, 0.67), (49.96, 0.78)]),
             ],
             claims: vec![(Claim::Beats { a: 1, b: 0 }, "GSM helps")],
             oracle: false,
@@ -228,26 +201,18 @@ pub fn ablation_tables() -> Vec<Table> {
             varies: "`reg.kind` and `reg.layers`",
             paper_ref: "Table \"regularizer_comp\" and Fig. \"regularizer_comp\"",
             rows: vec![
-                Row {
-                    label: "CE",
-                    sets: &["reg.kind=none"],
-                    paper: [(26.77, 0.77), (38.35, 0.78), (31.09, 0.64), (32.54, 0.87)],
-                },
-                Row {
-                    label: "VRs",
-                    sets: &["reg.kind=vrs"],
-                    paper: [(31.49, 0.34), (50.23, 0.89), (35.56, 0.40), (37.84, 0.43)],
-                },
-                Row {
-                    label: "URs (2)",
-                    sets: &["reg.kind=urs", "reg.layers=2"],
-                    paper: [(52.13, 2.94), (68.06, 1.21), (53.96, 2.86), (58.02, 2.57)],
-                },
-                Row {
-                    label: "URs (5)",
-                    sets: &["reg.kind=urs", "reg.layers=5"],
-                    paper: [(59.35, 0.57), (81.38, 2.22), (60.76, 0.49), (65.28, 0.55)],
-                },
+                row("CE", &["reg.kind=none"], [(26.77, 0.77), (38.35, 0.78), (31.09, 0.64), (32.54, 0.87)]),
+                row("VRs", &["reg.kind=vrs"], [(31.49, 0.34), (50.23, 0.89), (35.56, 0.40), (37.84, 0.43)]),
+                row(
+                    "URs (2)",
+                    &["reg.kind=urs", "reg.layers=2"],
+                    [(52.13, 2.94), (68.06, 1.21), (53.96, 2.86), (58.02, 2.57)],
+                ),
+                row(
+                    "URs (5)",
+                    &["reg.kind=urs", "reg.layers=5"],
+                    [(59.35, 0.57), (81.38, 2.22), (60.76, 0.49), (65.28, 0.55)],
+                ),
             ],
             claims: vec![
                 (Claim::Beats { a: 3, b: 2 }, "URs (5) beat URs (2)"),

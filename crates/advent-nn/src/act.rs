@@ -17,7 +17,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{fast, slice};
+use crate::cpu::{fast, slice, CpuOut};
 
 /// Elements per rayon task: large enough that hand-offs cost nothing next to the pass.
 const CHUNK: usize = 1 << 15;
@@ -110,13 +110,7 @@ fn zip_map<T: WithDType>(
 struct AddRelu;
 
 impl AddRelu {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let mismatch = |a, b| format!("add_relu: {a} and {b} elements");
         zip_map::<T>((s1, l1), (s2, l2), mismatch, |u, v| {
             let s = u + v;
@@ -153,13 +147,7 @@ impl CustomOp2 for AddRelu {
 struct ReluGrad;
 
 impl ReluGrad {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let mismatch = |g, y| format!("relu backward: gradient of {g} elements for an output of {y}");
         zip_map::<T>((s1, l1), (s2, l2), mismatch, |gv, yv| if yv > T::zero() { gv } else { T::zero() })
     }

@@ -26,7 +26,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::slice;
+use crate::cpu::{slice, CpuOut};
 
 /// Stride, padding and dilation of a convolution (the same along both axes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -416,38 +416,45 @@ pub fn depthwise_conv2d_portable(x: &Tensor, weight: &Tensor, p: ConvParams) -> 
     sum.ok_or_else(|| candle_core::Error::Msg("depthwise_conv2d: empty kernel".into()))
 }
 
+/// The walk the depthwise forward and its input gradient share: an output of `b·C` planes of
+/// `out_len` cells, each plane `bc` read from plane `bc` of `a` (`a.len() / (b·C)` cells)
+/// and the kernel of channel `bc mod C`; for every output row `oh` and tap `(i, j)` whose
+/// input row `sh` is not padding, `f(out plane, a plane, oh, sh, w[i, j], valid(..))`.
+fn depthwise_walk<T: WithDType>(
+    g: Geom,
+    b: usize,
+    a: &[T],
+    w: &[T],
+    out_len: usize,
+    f: impl Fn(&mut [T], &[T], usize, usize, T, (usize, usize, usize)) + Sync,
+) -> Vec<T> {
+    let (kk, a_len) = (g.kh * g.kw, a.len() / (b * g.c).max(1));
+    let mut out = vec![T::zero(); b * g.c * out_len];
+    out.par_chunks_mut(out_len).enumerate().for_each(|(bc, out)| {
+        let plane = &a[bc * a_len..(bc + 1) * a_len];
+        let wc = &w[(bc % g.c) * kk..(bc % g.c + 1) * kk];
+        for oh in 0..g.ho {
+            for i in 0..g.kh {
+                let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                for j in 0..g.kw {
+                    f(out, plane, oh, sh, wc[i * g.kw + j], valid(g.wo, j, g.p, g.w));
+                }
+            }
+        }
+    });
+    out
+}
+
 /// The depthwise conv on CPU: (x (B, C, H, W), w (C, 1, kh, kw)) → (B, C, Ho, Wo).
 struct Depthwise(Geom);
 
 impl Depthwise {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
-        let b = l1.dims()[0];
-        let x = slice::<T>(s1, l1)?;
-        let w = slice::<T>(s2, l2)?;
-        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let mut out = vec![T::zero(); b * g.c * howo];
-        out.par_chunks_mut(howo).enumerate().for_each(|(bc, out)| {
-            let plane = &x[bc * hw..(bc + 1) * hw];
-            let wc = &w[(bc % g.c) * kk..(bc % g.c + 1) * kk];
-            for oh in 0..g.ho {
-                let dst = &mut out[oh * g.wo..(oh + 1) * g.wo];
-                for i in 0..g.kh {
-                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
-                    let line = &plane[sh * g.w..(sh + 1) * g.w];
-                    for j in 0..g.kw {
-                        let wv = wc[i * g.kw + j];
-                        let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                        read_cells(&mut dst[lo..hi], line, first, g.p.stride, |d, v| *d += wv * v);
-                    }
-                }
-            }
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
+        let (g, b) = (self.0, l1.dims()[0]);
+        let (x, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let out = depthwise_walk(g, b, x, w, g.ho * g.wo, |out, plane, oh, sh, wv, (lo, hi, first)| {
+            let line = &plane[sh * g.w..(sh + 1) * g.w];
+            read_cells(&mut out[oh * g.wo + lo..oh * g.wo + hi], line, first, g.p.stride, |d, v| *d += wv * v);
         });
         Ok((T::to_cpu_storage_owned(out), Shape::from((b, g.c, g.ho, g.wo))))
     }
@@ -474,34 +481,12 @@ impl CustomOp2 for Depthwise {
 struct DepthwiseInputGrad(Geom);
 
 impl DepthwiseInputGrad {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let g = self.0;
-        let b = l1.dims()[0];
-        let dy = slice::<T>(s1, l1)?;
-        let w = slice::<T>(s2, l2)?;
-        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let mut out = vec![T::zero(); b * g.c * hw];
-        out.par_chunks_mut(hw).enumerate().for_each(|(bc, dx)| {
-            let dyp = &dy[bc * howo..(bc + 1) * howo];
-            let wc = &w[(bc % g.c) * kk..(bc % g.c + 1) * kk];
-            for oh in 0..g.ho {
-                let src = &dyp[oh * g.wo..(oh + 1) * g.wo];
-                for i in 0..g.kh {
-                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
-                    let line = &mut dx[sh * g.w..(sh + 1) * g.w];
-                    for j in 0..g.kw {
-                        let wv = wc[i * g.kw + j];
-                        let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                        write_cells(line, first, g.p.stride, &src[lo..hi], |d, v| *d += wv * v);
-                    }
-                }
-            }
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
+        let (g, b) = (self.0, l1.dims()[0]);
+        let (dy, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let out = depthwise_walk(g, b, dy, w, g.h * g.w, |dx, dyp, oh, sh, wv, (lo, hi, first)| {
+            let src = &dyp[oh * g.wo + lo..oh * g.wo + hi];
+            write_cells(&mut dx[sh * g.w..(sh + 1) * g.w], first, g.p.stride, src, |d, v| *d += wv * v);
         });
         Ok((T::to_cpu_storage_owned(out), Shape::from((b, g.c, g.h, g.w))))
     }
@@ -522,13 +507,7 @@ impl CustomOp2 for DepthwiseInputGrad {
 struct DepthwiseWeightGrad(Geom);
 
 impl DepthwiseWeightGrad {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let g = self.0;
         let b = l1.dims()[0];
         let x = slice::<T>(s1, l1)?;

@@ -21,7 +21,7 @@ use candle_core::{
 use candle_nn::{Init, ModuleT, VarBuilder};
 use rayon::prelude::*;
 
-use crate::cpu::{dims4, fast, slice};
+use crate::cpu::{dims4, fast, slice, CpuOut};
 
 /// PyTorch's default `eps`.
 pub const EPS: f64 = 1e-5;
@@ -309,13 +309,7 @@ struct BnSums {
 }
 
 impl BnSums {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let (b, c, h, w) = dims4(l1, "batch_norm backward")?;
         let (x, g) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
         let plane = h * w;
@@ -359,13 +353,7 @@ struct BnGradInput {
 }
 
 impl BnGradInput {
-    fn run<T: WithDType>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn run<T: WithDType>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let (_, c, h, w) = dims4(l1, "batch_norm backward")?;
         let (x, g) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
         let plane = h * w;

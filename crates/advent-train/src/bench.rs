@@ -35,26 +35,10 @@ pub enum BenchLabels {
     Random,
 }
 
-impl BenchLabels {
-    /// `"world"` or `"random"`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::World => "world",
-            Self::Random => "random",
-        }
-    }
-}
-
-impl std::str::FromStr for BenchLabels {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "world" => Ok(Self::World),
-            "random" => Ok(Self::Random),
-            _ => Err(format!("`{s}` is neither `world` nor `random`")),
-        }
-    }
-}
+keywords!(BenchLabels {
+    World => "world",
+    Random => "random",
+});
 
 /// The labels (B, H, W) u32 for `labels` and the mean number of classes present an image.
 fn bench_labels(

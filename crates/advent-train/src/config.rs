@@ -208,26 +208,10 @@ pub enum EvalLabels {
     Oracle,
 }
 
-impl EvalLabels {
-    /// `"label-free"` or `"oracle"`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            EvalLabels::LabelFree => "label-free",
-            EvalLabels::Oracle => "oracle",
-        }
-    }
-}
-
-impl std::str::FromStr for EvalLabels {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "label-free" => Ok(EvalLabels::LabelFree),
-            "oracle" => Ok(EvalLabels::Oracle),
-            _ => Err(format!("`{s}` is neither `label-free` nor `oracle`")),
-        }
-    }
-}
+keywords!(EvalLabels {
+    LabelFree => "label-free",
+    Oracle => "oracle",
+});
 
 /// `reg.*`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

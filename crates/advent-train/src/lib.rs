@@ -16,6 +16,34 @@
 //! # Ok::<(), advent_train::TrainError>(())
 //! ```
 
+/// For a fieldless enum whose every variant has one name (its serde name, kebab-case):
+/// `ALL`, `as_str` and a `FromStr` whose error lists the names, written once.
+macro_rules! keywords {
+    ($ty:ident { $($v:ident => $s:literal),+ $(,)? }) => {
+        impl $ty {
+            /// Every value, in declaration order.
+            pub const ALL: &'static [$ty] = &[$($ty::$v),+];
+
+            /// The name, as a config file or the command line spells it.
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($ty::$v => $s),+
+                }
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> std::result::Result<Self, String> {
+                Self::ALL.iter().copied().find(|v| v.as_str() == s).ok_or_else(|| {
+                    let names: Vec<String> = Self::ALL.iter().map(|v| format!("`{}`", v.as_str())).collect();
+                    format!("`{s}` is not one of {}", names.join(", "))
+                })
+            }
+        }
+    };
+}
+
 pub mod bench;
 pub mod checkpoint;
 pub mod config;

@@ -236,3 +236,20 @@ fn the_sections_defaults_are_the_libraries_defaults() {
     off.lsm.enabled = false;
     assert_eq!((off.lsm_config(), off.lsm_depth()), (None, 0), "LSM off: depth 0 everywhere");
 }
+
+#[test]
+fn keyword_enums_round_trip_and_name_the_choices() {
+    use advent_train::bench::BenchLabels;
+    use advent_train::EvalLabels;
+    for &v in EvalLabels::ALL {
+        assert_eq!(v.as_str().parse::<EvalLabels>(), Ok(v));
+        // The serde name is the same word.
+        assert_eq!(serde_json::to_string(&v).unwrap(), format!("\"{}\"", v.as_str()));
+    }
+    for &v in BenchLabels::ALL {
+        assert_eq!(v.as_str().parse::<BenchLabels>(), Ok(v));
+        assert_eq!(serde_json::to_string(&v).unwrap(), format!("\"{}\"", v.as_str()));
+    }
+    assert_eq!("truth".parse::<EvalLabels>(), Err("`truth` is not one of `label-free`, `oracle`".to_string()));
+    assert_eq!("none".parse::<BenchLabels>(), Err("`none` is not one of `world`, `random`".to_string()));
+}
