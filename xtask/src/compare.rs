@@ -288,7 +288,7 @@ fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image:
         return Ok(None);
     }
     let title = "Predictions on the test split, one row per condition (seed 0, label-free, CARLA palette)";
-    Ok(Some(crate::plot::image_grid(title, &columns, &rows)?))
+    Ok(Some(advent_plot::image_grid(title, &columns, &rows)?))
 }
 
 /// Whether the grid's files are all there already (then neither the data set nor the

@@ -18,7 +18,6 @@
 pub mod compare;
 pub mod grid;
 pub mod kill;
-pub mod plot;
 pub mod report;
 pub mod runs;
 

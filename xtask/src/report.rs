@@ -296,7 +296,7 @@ pub fn write(out: &Path, outputs: &[Output], header: &[String]) -> Result<()> {
         let path = out.join(&o.name);
         let bytes = match &o.body {
             Body::Text(t) => with_header(&o.name, header, t).into_bytes(),
-            Body::Png(img) => crate::plot::encode_png(img, &header.join("\n"))?,
+            Body::Png(img) => advent_plot::encode_png(img, &header.join("\n"))?,
         };
         let tmp = out.join(format!(".{}.tmp", o.name));
         std::fs::write(&tmp, &bytes).with_context(|| format!("writing {}", tmp.display()))?;
@@ -367,7 +367,7 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
     md += &format!("\nFinished runs per row: {}.\n", seeds.join(", "));
     // Validation curves over the seeds, per row: mIoU and mF1; the mIoU ones also say
     // whether training ran long enough.
-    let curves: Vec<(&str, &str, Vec<crate::plot::Series>)> = [
+    let curves: Vec<(&str, &str, Vec<advent_plot::Series>)> = [
         ("mIoU", "miou", (|l: &EpochLog| l.val_miou.flatten()) as fn(&EpochLog) -> Option<f64>),
         ("mF1", "mf1", |l: &EpochLog| l.val_mf1.flatten()),
     ]
@@ -377,7 +377,12 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
             .rows
             .iter()
             .zip(results)
-            .map(|(row, runs)| crate::plot::Series::over_seeds(row.label, runs.iter().map(|r| &r.epochs[..]), get))
+            .map(|(row, runs)| {
+                advent_plot::Series::over_seeds(
+                    row.label,
+                    runs.iter().map(|r| r.epochs.iter().filter_map(move |l| Some((l.epoch, get(l)?)))),
+                )
+            })
             .collect();
         (metric, file, series)
     })
@@ -438,7 +443,7 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
     ];
     for (metric, file, series) in &curves {
         let title = format!("{}: validation {metric} by epoch ({preset}; mean, band ±1 std over seeds)", table.figure);
-        let img = crate::plot::curves(&title, &format!("validation {metric} (%)"), series)?;
+        let img = advent_plot::curves(&title, &format!("validation {metric} (%)"), series, advent_plot::Axis::Percent)?;
         outputs.push(Output { name: format!("{}-val-{file}.png", table.id), body: Body::Png(img) });
     }
     Ok(outputs)
@@ -447,7 +452,7 @@ pub fn table_outputs(table: &Table, results: &[Vec<RunResult>], intro: &str, pre
 /// Whether training ran long enough to compare: each row's change in mean validation mIoU
 /// over the last quarter of its epochs, beside its seed std at the end. `None` without
 /// curves of at least 4 epochs.
-pub fn plateau(series: &[crate::plot::Series]) -> Option<String> {
+pub fn plateau(series: &[advent_plot::Series]) -> Option<String> {
     let parts: Vec<String> = series
         .iter()
         .filter_map(|s| {

@@ -331,12 +331,12 @@ fn plateau_line_reads_the_last_quarter() {
     // 8 epochs, validation 11, 12, ..., 18 with std 0.5: the last quarter is epoch 6 (16)
     // to 8 (18), +2.00; with 3 epochs there is no quarter to speak of.
     let points = (1..=8).map(|e| (e as f64, 10.0 + e as f64, 0.5)).collect();
-    let s = xtask::plot::Series { name: "A".into(), points, seeds: 3 };
+    let s = advent_plot::Series { name: "A".into(), points, seeds: 3 };
     let line = xtask::report::plateau(std::slice::from_ref(&s)).unwrap();
     assert!(line.contains("from epoch 6 to 8") && line.contains("A +2.00 (seed std 0.50)"), "{line}");
-    let short = xtask::plot::Series { name: "B".into(), points: s.points[..3].to_vec(), seeds: 3 };
+    let short = advent_plot::Series { name: "B".into(), points: s.points[..3].to_vec(), seeds: 3 };
     assert!(xtask::report::plateau(&[short]).is_none());
-    let one = xtask::plot::Series { name: "C".into(), points: s.points.clone(), seeds: 1 };
+    let one = advent_plot::Series { name: "C".into(), points: s.points.clone(), seeds: 1 };
     assert!(xtask::report::plateau(&[one]).unwrap().contains("C +2.00 (1 seed)"));
 }
 

@@ -1,16 +1,33 @@
-//! Figures: metric-against-epoch curves (the mean over seeds with a ±1 std band, one line
-//! per row) and the qualitative grid of predictions, drawn with plotters into an RGB
-//! buffer and written as PNG with the header in an iTXt chunk.
+//! The project's figures, one drawing code for `cargo xtask ablate`, `advent-cli plot` and
+//! the `curves.png` a training run keeps: curves against epoch (a mean with a ±1 std band
+//! over seeds, one line per series, a legend), grids of images with titles, class legends
+//! (a swatch and a name per class), tiles of figures, and PNG encoding with a text header.
+//! Drawn with plotters into an RGB buffer.
 //!
 //! The one font is Ubuntu Light from the `epaint_default_fonts` crate, registered with
 //! plotters at first use, so a figure is pixel-identical on any machine (no system fonts).
 
 use std::sync::Once;
 
-use advent_train::EpochLog;
-use anyhow::{anyhow, Result};
 use image::RgbImage;
 use plotters::prelude::*;
+
+/// What can fail drawing or encoding a figure.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    /// plotters failed drawing.
+    #[error("drawing a figure: {0}")]
+    Draw(String),
+    /// An image grid without cells.
+    #[error("{0} has no cells")]
+    NoCells(String),
+    /// PNG encoding failed.
+    #[error("encoding a PNG: {0}")]
+    Png(#[from] png::EncodingError),
+}
+
+/// A result with a [`PlotError`].
+pub type Result<T> = std::result::Result<T, PlotError>;
 
 const FONT: &str = "sans-serif";
 
@@ -47,17 +64,14 @@ pub struct Series {
 }
 
 impl Series {
-    /// The series `name` of the value `get` picks from each epoch of each run's `logs`.
-    pub fn over_seeds<'a>(
-        name: &str,
-        runs: impl Iterator<Item = &'a [EpochLog]>,
-        get: fn(&EpochLog) -> Option<f64>,
-    ) -> Series {
+    /// The series `name` over several runs (seeds), each given as its `(epoch, value)`
+    /// points; non-finite values are left out.
+    pub fn over_seeds<R: IntoIterator<Item = (u64, f64)>>(name: &str, runs: impl IntoIterator<Item = R>) -> Series {
         let mut by_epoch: std::collections::BTreeMap<u64, Vec<f64>> = Default::default();
-        for logs in runs {
-            for l in logs {
-                if let Some(v) = get(l).filter(|v| v.is_finite()) {
-                    by_epoch.entry(l.epoch).or_default().push(v);
+        for run in runs {
+            for (epoch, v) in run {
+                if v.is_finite() {
+                    by_epoch.entry(epoch).or_default().push(v);
                 }
             }
         }
@@ -65,7 +79,7 @@ impl Series {
         let points = by_epoch
             .into_iter()
             .map(|(e, v)| {
-                let m = advent_metrics::MeanStd::of(&v).expect("at least one finite value");
+                let m = advent_metrics::MeanStd::of(&v).expect("at least one finite value an epoch");
                 (e as f64, m.mean, m.std.unwrap_or(0.0))
             })
             .collect();
@@ -76,8 +90,20 @@ impl Series {
 /// Figure size in pixels.
 const SIZE: (u32, u32) = (900, 520);
 
+/// How the y axis of [`curves`] is scaled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Axis {
+    /// Percentages: from 0 at the lowest, padded by at least half a point, one decimal;
+    /// the legend in the lower right (metrics rise).
+    Percent,
+    /// Any values (losses, learned scalars): the data's range padded by 8%, as many
+    /// decimals as its span needs; the legend in the right-hand corner away from where the
+    /// lines end.
+    Auto,
+}
+
 /// A figure of `series` against epoch, titled `title`, the y axis labelled `y_label`.
-pub fn curves(title: &str, y_label: &str, series: &[Series]) -> Result<RgbImage> {
+pub fn curves(title: &str, y_label: &str, series: &[Series], axis: Axis) -> Result<RgbImage> {
     register_font();
     let (w, h) = SIZE;
     let mut buf = vec![255u8; (w * h * 3) as usize];
@@ -89,13 +115,28 @@ pub fn curves(title: &str, y_label: &str, series: &[Series]) -> Result<RgbImage>
         let (lo, hi) =
             pts.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.1 - p.2), hi.max(p.1 + p.2)));
         let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
-        let pad = ((hi - lo) * 0.08).max(0.5);
+        let (y_range, decimals, legend) = match axis {
+            Axis::Percent => {
+                let pad = ((hi - lo) * 0.08).max(0.5);
+                ((lo - pad).max(0.0)..hi + pad, 1, SeriesLabelPosition::LowerRight)
+            }
+            Axis::Auto => {
+                let pad = ((hi - lo) * 0.08).max(lo.abs().max(hi.abs()) * 0.02).max(1e-9);
+                let span = hi - lo + 2.0 * pad;
+                let decimals = (2.0 - span.log10().floor()).clamp(0.0, 6.0) as usize;
+                // The legend in the right-hand corner the lines end farther from.
+                let ends: Vec<f64> = series.iter().filter_map(|s| s.points.last().map(|p| p.1)).collect();
+                let high = ends.iter().sum::<f64>() / ends.len().max(1) as f64 > (lo + hi) / 2.0;
+                let corner = if high { SeriesLabelPosition::LowerRight } else { SeriesLabelPosition::UpperRight };
+                (lo - pad..hi + pad, decimals, corner)
+            }
+        };
         let mut chart = ChartBuilder::on(&root)
             .caption(title, (FONT, 21))
             .margin(14)
             .x_label_area_size(44)
             .y_label_area_size(56)
-            .build_cartesian_2d(0.8..max_epoch + 0.2, (lo - pad).max(0.0)..hi + pad)
+            .build_cartesian_2d(0.8..max_epoch + 0.2, y_range)
             .map_err(draw_err)?;
         chart
             .configure_mesh()
@@ -105,7 +146,7 @@ pub fn curves(title: &str, y_label: &str, series: &[Series]) -> Result<RgbImage>
             .axis_desc_style((FONT, 17))
             .x_labels(max_epoch.min(20.0) as usize + 1)
             .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_label_formatter(&|y| format!("{y:.1}"))
+            .y_label_formatter(&|y| format!("{y:.decimals$}"))
             .draw()
             .map_err(draw_err)?;
         for (i, s) in series.iter().enumerate() {
@@ -124,7 +165,7 @@ pub fn curves(title: &str, y_label: &str, series: &[Series]) -> Result<RgbImage>
         }
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
+            .position(legend)
             .label_font((FONT, 15))
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
@@ -142,7 +183,7 @@ pub fn image_grid(title: &str, columns: &[String], rows: &[(String, Vec<RgbImage
         .first()
         .and_then(|r| r.1.first())
         .map(|i| (i.width(), i.height()))
-        .ok_or_else(|| anyhow!("the prediction grid has no cells"))?;
+        .ok_or_else(|| PlotError::NoCells(format!("the grid `{title}`")))?;
     let (left, top, gap) = (190u32, 64u32, 4u32);
     let w = left + columns.len() as u32 * (cw + gap);
     let h = top + rows.len() as u32 * (ch + gap);
@@ -189,8 +230,47 @@ pub fn image_grid(title: &str, columns: &[String], rows: &[(String, Vec<RgbImage
     Ok(RgbImage::from_raw(w, h, buf).expect("the buffer is w × h × 3"))
 }
 
-fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow!("drawing a figure: {e:?}")
+/// `images` laid out left to right, top to bottom, `columns` a row, on white; each cell as
+/// large as the largest image.
+pub fn tile(images: &[RgbImage], columns: usize) -> Result<RgbImage> {
+    let cw = images.iter().map(RgbImage::width).max().ok_or_else(|| PlotError::NoCells("the tiling".into()))?;
+    let ch = images.iter().map(RgbImage::height).max().unwrap_or(0);
+    let columns = columns.clamp(1, images.len());
+    let rows = images.len().div_ceil(columns);
+    let mut out = RgbImage::from_pixel(cw * columns as u32, ch * rows as u32, image::Rgb([255, 255, 255]));
+    for (i, img) in images.iter().enumerate() {
+        let (x, y) = ((i % columns) as u32 * cw, (i / columns) as u32 * ch);
+        image::imageops::replace(&mut out, img, x as i64, y as i64);
+    }
+    Ok(out)
+}
+
+/// A legend of classes: a swatch of each colour and its name, in rows `width` pixels wide.
+pub fn legend(entries: &[(String, [u8; 3])], width: u32) -> Result<RgbImage> {
+    register_font();
+    let (cell_w, cell_h, swatch) = (170u32, 26u32, 18u32);
+    let per_row = (width / cell_w).max(1) as usize;
+    let rows = entries.len().div_ceil(per_row).max(1) as u32;
+    let (w, h) = (width.max(cell_w), rows * cell_h + 8);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let style = TextStyle::from((FONT, 15)).color(&BLACK);
+        for (i, (name, [r, g, b])) in entries.iter().enumerate() {
+            let x = 6 + (i % per_row) as i32 * cell_w as i32;
+            let y = 4 + (i / per_row) as i32 * cell_h as i32;
+            let corner = (x + swatch as i32, y + swatch as i32);
+            root.draw(&Rectangle::new([(x, y), corner], RGBColor(*r, *g, *b).filled())).map_err(draw_err)?;
+            root.draw(&Rectangle::new([(x, y), corner], BLACK.stroke_width(1))).map_err(draw_err)?;
+            root.draw(&Text::new(name.clone(), (x + swatch as i32 + 6, y + 1), style.clone())).map_err(draw_err)?;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    Ok(RgbImage::from_raw(w, h, buf).expect("the buffer is w × h × 3"))
+}
+
+fn draw_err<E: std::fmt::Debug>(e: E) -> PlotError {
+    PlotError::Draw(format!("{e:?}"))
 }
 
 /// `img` as PNG bytes, with `header` in an iTXt chunk keyed `Description`.
