@@ -1,7 +1,7 @@
 //! `advent-cli`: the command-line front of Advent. A thin layer: it parses arguments,
 //! shows progress and prints results; the work is done by the library crates.
 //!
-//! Subcommands: `train`, `eval`, `predict`, `bench`, `config` (over advent-train), `metrics`
+//! Subcommands: `train`, `eval`, `predict`, `bench`, `config`, `plot` (over advent-train), `metrics`
 //! (score label maps against ground truth), `data synth` (generate the weather world) and
 //! `data check` (validate and summarise any supported data set).
 
@@ -40,6 +40,8 @@ enum Command {
     Bench(run_cmd::BenchArgs),
     /// Print the fully merged config (preset, file, --set).
     Config(run_cmd::ConfigCmdArgs),
+    /// Draw the training curves of runs (loss, validation mIoU and mF1, URs' α, γ, η) as a PNG.
+    Plot(run_cmd::PlotArgs),
     /// Score predicted label maps against ground truth (SPEC §5).
     Metrics(metrics_cmd::MetricsArgs),
 }
@@ -115,6 +117,7 @@ fn main() -> Result<()> {
         Command::Predict(args) => run_cmd::predict(&args),
         Command::Bench(args) => run_cmd::bench(&args),
         Command::Config(args) => run_cmd::config(&args),
+        Command::Plot(args) => run_cmd::plot(&args),
     }
 }
 

@@ -107,9 +107,16 @@ pub struct PredictArgs {
     /// Write into a non-empty --out even when it holds other files (they may be overwritten).
     #[arg(long)]
     overwrite: bool,
-    /// Put each frame to the left of its prediction.
+    /// Put each frame to the left of its prediction, with the ground truth between them
+    /// when the sequence has labels (its `semantic/` folder, or --gt).
     #[arg(long, conflicts_with = "ids")]
     side_by_side: bool,
+    /// The ground-truth labels of the sequence (default: its `semantic/` folder, when it
+    /// has one): each frame's prediction is scored, and the sequence's mIoU printed. A frame
+    /// `NAME` has the label `NAME.png`, `NAME_bin.png` (ApolloScape) or, for Cityscapes'
+    /// `..._leftImg8bit`, `..._gtFine_labelIds.png`.
+    #[arg(long, value_name = "DIR")]
+    gt: Option<PathBuf>,
     /// Write 8-bit grey PNGs of the class ids instead of colours (what `advent-cli metrics`
     /// reads).
     #[arg(long)]
@@ -143,6 +150,18 @@ pub struct BenchArgs {
 pub struct ConfigCmdArgs {
     #[command(flatten)]
     config: ConfigArgs,
+}
+
+/// `advent-cli plot`.
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// A run folder (repeatable: one line a run in every panel).
+    #[arg(long = "run", value_name = "RUN_DIR", required = true)]
+    runs: Vec<PathBuf>,
+    /// The PNG to write. Default: `curves.png` in the run folder for one run, in the
+    /// working directory for several.
+    #[arg(long, value_name = "FILE.png")]
+    out: Option<PathBuf>,
 }
 
 /// What the engine reports, shown on stderr: a [`Progress`] for the weather world's
@@ -309,8 +328,36 @@ pub fn predict(args: &PredictArgs) -> Result<()> {
         (false, true) => advent_train::predict::Output::SideBySide,
         (false, false) => advent_train::predict::Output::Colour,
     };
-    let n = advent_train::predict::predict(&args.run, &args.input, &args.out, output, args.overwrite, &mut console)?;
-    println!("wrote {n} predictions to {}", args.out.display());
+    let truth = args.gt.clone().map_or(advent_train::predict::Truth::Auto, advent_train::predict::Truth::Dir);
+    let p = advent_train::predict::predict(
+        &args.run,
+        &args.input,
+        &args.out,
+        output,
+        args.overwrite,
+        &truth,
+        &mut console,
+    )?;
+    let legend = p.legend.as_ref().map_or(String::new(), |l| format!(", the class legend in {}", l.display()));
+    println!("wrote {} predictions to {}{legend}", p.frames, args.out.display());
+    if let (Some(dir), Some(m)) = (&p.truth, &p.confusion) {
+        let cfg = RunDir::new(&args.run).load_config()?;
+        let report = m.report(cfg.eval.absent);
+        let unscored = p.frames - p.scored;
+        let missing = if unscored > 0 { format!("; {unscored} frames have no label there") } else { String::new() };
+        println!(
+            "\nscored {} frames against {} (label-free, at the model's input size{missing})\n",
+            p.scored,
+            dir.display()
+        );
+        let rows = class_rows(std::slice::from_ref(&report))?;
+        let names = class_names(&cfg);
+        if names.len() == rows.len() {
+            println!("{}", per_class(&rows, &names, Format::Markdown)?);
+        }
+        let row = SummaryRow::from_reports("sequence".to_string(), std::slice::from_ref(&report))?;
+        println!("{}", summary(&[row], Format::Markdown));
+    }
     Ok(())
 }
 
@@ -372,6 +419,36 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
 /// Runs `advent-cli config`.
 pub fn config(args: &ConfigCmdArgs) -> Result<()> {
     print!("{}", args.config.load()?.to_toml());
+    Ok(())
+}
+
+pub fn plot(args: &PlotArgs) -> Result<()> {
+    let mut runs = Vec::new();
+    for run in &args.runs {
+        let dir = RunDir::new(run);
+        let logs = dir.epoch_logs()?;
+        if logs.is_empty() {
+            bail!("{}: no epoch in its metrics.jsonl yet (is it a run folder?)", dir.metrics().display());
+        }
+        runs.push((dir.name(), logs));
+    }
+    // Two runs of one name (`a/quick`, `b/quick`) are told apart by their paths.
+    let names: Vec<&String> = runs.iter().map(|r| &r.0).collect();
+    if (1..names.len()).any(|i| names[..i].contains(&names[i])) {
+        for (r, path) in runs.iter_mut().zip(&args.runs) {
+            r.0 = path.display().to_string();
+        }
+    }
+    let out = match (&args.out, args.runs.as_slice()) {
+        (Some(out), _) => out.clone(),
+        (None, [one]) => RunDir::new(one).curves(),
+        (None, _) => PathBuf::from("curves.png"),
+    };
+    let shown: Vec<String> = args.runs.iter().map(|r| r.display().to_string()).collect();
+    let png = advent_train::curves::png(&runs, &format!("advent training curves of {}", shown.join(", ")))?;
+    advent_train::checkpoint::atomic_write(&out, &png)?;
+    let epochs: usize = runs.iter().map(|r| r.1.len()).sum();
+    println!("wrote {} ({} runs, {epochs} epochs)", out.display(), runs.len());
     Ok(())
 }
 

@@ -71,6 +71,15 @@ fn train_eval_predict_on_a_tiny_world() {
     for f in ["config.toml", "checkpoint.safetensors", "metrics.jsonl", "eval-test.json", "eval-test-oracle.json"] {
         assert!(run.join(f).is_file(), "{f} missing from the run folder");
     }
+    // The curves, redrawn each epoch: loss, mIoU, mF1, and α, γ, η of URs (six 900×520
+    // panels, three a row).
+    let curves = image::open(run.join("curves.png")).unwrap();
+    assert_eq!((curves.width(), curves.height()), (3 * 900, 2 * 520));
+    let o = cli(cwd, &["plot", "--run", "runs/tiny", "--out", "tiny.png"]);
+    assert!(o.status.success() && text(&o).contains("wrote tiny.png (1 runs, 2 epochs)"), "{}", text(&o));
+    assert_eq!(image::open(cwd.join("tiny.png")).unwrap(), curves, "plot draws what train drew");
+    let o = cli(cwd, &["plot", "--run", "data"]);
+    assert!(!o.status.success() && text(&o).contains("metrics.jsonl"), "{}", text(&o));
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
     for key in ["epoch", "train_loss", "lr", "seconds", "val_mIoU", "val_mPre", "val_mRec", "val_mF1", "reg"] {
@@ -103,10 +112,20 @@ fn train_eval_predict_on_a_tiny_world() {
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|e| e == "png"))
         .collect();
-    assert_eq!(written.len(), frames, "one picture per frame");
+    assert_eq!(written.len(), frames + 1, "one picture per frame, and the legend");
     assert!(cwd.join("pred/.advent-predict").is_file(), "the folder is marked as this run's prediction");
-    let img = image::open(&written[0]).unwrap();
-    assert_eq!((img.width(), img.height()), (2 * 64, 32), "frame and prediction side by side at the frame's size");
+    let img = image::open(cwd.join("pred/000000.png")).unwrap().into_rgb8();
+    assert_eq!((img.width(), img.height()), (3 * 64, 32), "frame | ground truth | prediction at the frame's size");
+    // The middle panel is the sequence's own label (CARLA 0.9.13 tags in the red channel) in
+    // the palette; the first is the frame.
+    let label = image::open(seq.join("semantic/000000.png")).unwrap().into_rgb8();
+    let frame = image::open(seq.join("rgb/000000.png")).unwrap().into_rgb8();
+    for (x, y) in [(0, 0), (31, 16), (63, 31)] {
+        assert_eq!(img.get_pixel(64 + x, y).0, advent_data::CARLA.color(label.get_pixel(x, y).0[0]));
+        assert_eq!(img.get_pixel(x, y), frame.get_pixel(x, y));
+    }
+    assert!(text(&o).contains(&format!("scored {frames} frames against")) && text(&o).contains("| sequence |"));
+    assert!(cwd.join("pred/legend.png").is_file(), "the class legend beside the colour predictions");
 
     // Nothing is lost: predicting again into the run's own earlier output is fine; into a
     // folder of other files, or into the frames' own folder, it is refused and the files
@@ -139,6 +158,11 @@ fn train_eval_predict_on_a_tiny_world() {
     // (CARLA tags in the red channel): every frame of the sequence is scored.
     let o = cli(cwd, &["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "ids", "--ids"]);
     assert!(o.status.success(), "{}", text(&o));
+    // The mIoU predict prints for the sequence (frames at the model's size, so both score the
+    // same pixels).
+    let printed = text(&o);
+    let row = printed.lines().find(|l| l.starts_with("| sequence |")).unwrap_or_else(|| panic!("{printed}"));
+    let predict_miou: f64 = row.split('|').nth(2).unwrap().trim().parse().unwrap();
     let gt = seq.join("semantic");
     let json = cwd.join("seq-metrics.json");
     let o = cli(
@@ -158,7 +182,26 @@ fn train_eval_predict_on_a_tiny_world() {
     assert!(o.status.success(), "{}", text(&o));
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["files"].as_u64(), Some(frames as u64), "{v}");
-    assert!(v["mIoU"].is_number(), "{v}");
+    let metrics_miou = v["mIoU"].as_f64().unwrap_or_else(|| panic!("{v}"));
+    assert!((predict_miou - metrics_miou).abs() < 0.006, "predict {predict_miou}, metrics {metrics_miou}");
+    // --gt names the labels; a frame without one is counted, not silently dropped.
+    std::fs::create_dir_all(cwd.join("some-labels")).unwrap();
+    std::fs::copy(gt.join("000000.png"), cwd.join("some-labels/000000.png")).unwrap();
+    let o = cli(
+        cwd,
+        &["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "p2", "--gt", "some-labels"],
+    );
+    let t = text(&o);
+    assert!(
+        t.contains("scored 1 frames against some-labels")
+            && t.contains(&format!("{} frames have no label there", frames - 1)),
+        "{t}"
+    );
+    let o = cli(
+        cwd,
+        &["predict", "--run", "runs/tiny", "--input", seq.to_str().unwrap(), "--out", "p3", "--gt", "nowhere"],
+    );
+    assert!(!o.status.success() && text(&o).contains("nowhere"), "{}", text(&o));
 
     // Resuming a finished run does no more steps and prints the same tables.
     let mut args = vec!["train", "--out", "runs/tiny", "--resume"];
@@ -321,4 +364,63 @@ fn one_training_process_per_run_folder() {
     // The kernel released the lock with the process.
     let lock = std::fs::File::options().read(true).write(true).open(cwd.join("runs/busy/.lock")).unwrap();
     lock.try_lock().expect("a dead run leaves no lock held");
+}
+
+fn init_fixture(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/init").join(name).to_str().unwrap().to_string()
+}
+
+/// `model.init`: a torchvision resnet18 written by `torch.save` loads by name (LSM-CE's
+/// 9-channel stem widened, the head left at its seeded value, both said) and trains; a
+/// checkpoint of ours loads whole; `--resume` refuses another `model.init`; a missing file
+/// is named before any step.
+#[test]
+fn model_init_loads_pytorch_weights_and_our_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let resnet = format!("model.init={}", init_fixture("resnet18_w8.pth"));
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train"];
+        args.extend_from_slice(TINY);
+        args.extend_from_slice(&["--set", "train.epochs=1", "--out", out]);
+        args.extend_from_slice(extra);
+        cli(cwd, &args)
+    };
+    let o = train("runs/a", &["--set", &resnet]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    for want in [
+        "loaded 100 tensors (torchvision ResNet names, put under `encoder.`)",
+        "widened encoder.conv1.weight from 3 to 9 input channels",
+        "left at their initial value: decoder.aspp",
+        "ignored from the file: *.num_batches_tracked (20), fc.bias (1), fc.weight (1)",
+        "epoch 1 done",
+    ] {
+        assert!(t.contains(want), "`{want}` missing from:\n{t}");
+    }
+    assert!(std::fs::read_to_string(cwd.join("runs/a/config.toml")).unwrap().contains("resnet18_w8.pth"));
+
+    // FI: the file's encoder in each of the three backbones.
+    let o = train("runs/fi", &["--set", &resnet, "--set", "lsm.policy=fi"]);
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("copied 200 into the extra encoders"), "{t}");
+
+    // Our own checkpoint: every variable, under the model's own names.
+    let own = format!("model.init={}", cwd.join("runs/a/checkpoint.safetensors").display());
+    let o = train("runs/b", &["--set", &own]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("(the model's own names)") && !t.contains("left at their initial value"), "{t}");
+
+    // Both runs in one figure: a line each.
+    let o = cli(cwd, &["plot", "--run", "runs/a", "--run", "runs/b", "--out", "ab.png"]);
+    assert!(o.status.success() && text(&o).contains("wrote ab.png (2 runs, 2 epochs)"), "{}", text(&o));
+
+    // --resume compares model.init like any key.
+    let o = train("runs/a", &["--resume", "--set", &own]);
+    assert!(!o.status.success() && text(&o).contains("model.init"), "{}", text(&o));
+
+    let o = train("runs/c", &["--set", "model.init=missing/resnet18.pth"]);
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("missing/resnet18.pth") && !t.contains("epoch 1"), "{t}");
 }

@@ -66,6 +66,21 @@ pub fn label_format(carla_version: &str) -> Result<LabelFormat> {
     }
 }
 
+/// The label format of the CARLA data set a sequence folder `seq` belongs to: that of the
+/// first `manifest.toml` in `seq`, its parent or its grandparent (a root's or a split
+/// folder's manifest), or 0.9.13's (the default without a manifest, as [`open`] reads it).
+pub fn label_format_near(seq: &Path) -> Result<LabelFormat> {
+    for dir in seq.ancestors().take(3) {
+        let path = dir.join(MANIFEST_FILE);
+        if path.is_file() {
+            let manifest = Manifest::read(&path)?;
+            return label_format(&manifest.carla_version)
+                .map_err(|e| DataError::layout(&path, format!("carla_version: {e}")));
+        }
+    }
+    Ok(LabelFormat::Direct { classes: CARLA.len() })
+}
+
 /// A folder that should be a sequence.
 struct Candidate {
     name: String,

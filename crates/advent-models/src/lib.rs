@@ -56,6 +56,7 @@
 pub mod count;
 mod deeplab;
 mod layers;
+pub mod pretrained;
 mod resnet;
 
 pub use count::Counts;

@@ -140,11 +140,18 @@ pub struct ModelConfig {
     pub backbone: Backbone,
     /// Width multiplier of the whole network (1.0 is the real one).
     pub width: f64,
+    /// Initial weights, read by name before the first step (not on resume): a torchvision
+    /// ResNet `.pth`, an smp model's `state_dict` (`.pth` or `.safetensors`) or a checkpoint
+    /// of this project (its weights only); see `advent_models::pretrained`. A relative path
+    /// is taken from the working directory. `""` (the default): the seeded initialisation
+    /// alone.
+    #[serde(with = "empty_is_none")]
+    pub init: Option<PathBuf>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { arch: Arch::DeepLabV3Plus, backbone: Backbone::ResNet18, width: 1.0 }
+        ModelConfig { arch: Arch::DeepLabV3Plus, backbone: Backbone::ResNet18, width: 1.0, init: None }
     }
 }
 
@@ -802,6 +809,26 @@ fn apply_set(tree: &mut toml::Table, set: &str) -> Result<String> {
 /// A config tree holding only `value` at the dotted key `parts`.
 fn single_key(parts: &[&str], value: toml::Value) -> toml::Value {
     parts.iter().rev().fold(value, |v, part| toml::Value::Table(toml::Table::from_iter([(part.to_string(), v)])))
+}
+
+/// An optional path as a TOML string, `""` for none (TOML has no null, and `--set` only
+/// sets keys the tree has).
+mod empty_is_none {
+    use std::path::PathBuf;
+
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(p: &Option<PathBuf>, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match p {
+            Some(p) => s.serialize_str(&p.to_string_lossy()),
+            None => s.serialize_str(""),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Option<PathBuf>, D::Error> {
+        let s = String::deserialize(d)?;
+        Ok((!s.is_empty()).then(|| PathBuf::from(s)))
+    }
 }
 
 /// `data.size`: exactly two values (serde's arrays ignore extra ones).

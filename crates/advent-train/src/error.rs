@@ -113,6 +113,15 @@ pub enum TrainError {
     /// A tensor operation failed.
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
+    /// `model.init` could not be applied (the message names the file and the tensor).
+    #[error("model.init: {0}")]
+    Init(Box<advent_models::pretrained::PretrainedError>),
+}
+
+impl From<advent_models::pretrained::PretrainedError> for TrainError {
+    fn from(e: advent_models::pretrained::PretrainedError) -> Self {
+        TrainError::Init(Box::new(e))
+    }
 }
 
 impl TrainError {

@@ -47,6 +47,7 @@ macro_rules! keywords {
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod curves;
 pub mod data;
 mod error;
 pub mod eval;

@@ -5,6 +5,9 @@
 //! evaluation, label-free unless the oracle is asked for by name.
 
 use advent_lsm::LsmModel;
+use std::path::Path;
+
+use advent_models::pretrained::{self, Report};
 use advent_models::Mode;
 use advent_unfold::{RegLabels, Unfolding, VrsConfig};
 use candle_core::{Device, Tensor};
@@ -139,6 +142,23 @@ impl Network {
         self.unfold.is_some()
     }
 
+    /// Sets the variables from the weight file `path` by name (`model.init`): a torchvision
+    /// ResNet or smp file (see `advent_models::pretrained`), or a checkpoint of this project
+    /// (a safetensors file whose `format` metadata is `advent-checkpoint/*`: its `model/*`
+    /// tensors, never its optimiser state). Returns what was loaded and what was not.
+    pub fn init_from(&self, path: &Path) -> Result<Report> {
+        let tensors = match checkpoint_bytes(path)? {
+            Some(bytes) => {
+                let loaded = crate::checkpoint::load_bytes(&bytes, path, &Device::Cpu)?;
+                let mut model: Vec<(String, Tensor)> = loaded.model.into_iter().collect();
+                model.sort_by(|a, b| a.0.cmp(&b.0));
+                model
+            }
+            None => pretrained::read(path)?,
+        };
+        Ok(pretrained::apply(self.vars.varmap(), tensors, path)?)
+    }
+
     /// (α, γ, η) of every unfolding layer (empty without URs).
     pub fn reg_scalars(&self) -> Result<Vec<[f64; 3]>> {
         Ok(match &self.unfold {
@@ -146,6 +166,19 @@ impl Network {
             None => Vec::new(),
         })
     }
+}
+
+/// The bytes of `path` when it is a checkpoint of this project (a safetensors file whose
+/// `format` metadata starts `advent-checkpoint/`), `None` for any other file.
+fn checkpoint_bytes(path: &Path) -> Result<Option<Vec<u8>>> {
+    if path.extension().is_none_or(|e| e != "safetensors") || !path.is_file() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(path).map_err(|e| crate::TrainError::io(path, e))?;
+    let ours = safetensors::SafeTensors::read_metadata(&bytes).ok().is_some_and(|(_, h)| {
+        h.metadata().as_ref().and_then(|m| m.get("format")).is_some_and(|f| f.starts_with("advent-checkpoint/"))
+    });
+    Ok(ours.then_some(bytes))
 }
 
 fn ce(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {

@@ -2,7 +2,8 @@
 //!
 //! A run folder holds `config.toml` (the merged config, written before the first step),
 //! `checkpoint.safetensors` (see [`crate::checkpoint`]), `metrics.jsonl` (one [`EpochLog`]
-//! a line) and, once training ends, `eval-test.json` (and `eval-test-oracle.json` for URs).
+//! a line), `curves.png` (those lines drawn, redrawn after every epoch) and, once training
+//! ends, `eval-test.json` (and `eval-test-oracle.json` for URs).
 //! `--resume` continues from the checkpoint: the loop position names the epoch and the batch
 //! within it, every random choice is a pure function of (seed, epoch, step), so the resumed
 //! run takes exactly the steps the uninterrupted one would have, and ends with its weights.
@@ -111,6 +112,26 @@ impl RunDir {
         Config::from_file(&p)
     }
 
+    /// `curves.png`: the run's training curves ([`crate::curves`]).
+    pub fn curves(&self) -> PathBuf {
+        self.root.join("curves.png")
+    }
+
+    /// The name of the run in a legend: its folder's name.
+    pub fn name(&self) -> String {
+        self.root.file_name().map_or_else(|| self.root.display().to_string(), |n| n.to_string_lossy().into_owned())
+    }
+
+    /// Redraws [`RunDir::curves`] from the epoch logs (atomically).
+    pub fn write_curves(&self) -> Result<()> {
+        let runs = [(self.name(), self.epoch_logs()?)];
+        let header = format!("advent training curves of {}", self.root.display());
+        let path = self.curves();
+        let png = crate::curves::png(&runs, &header)
+            .map_err(|e| TrainError::Output { path: path.clone(), message: e.to_string() })?;
+        checkpoint::atomic_write(&path, &png)
+    }
+
     /// The epoch logs written so far.
     pub fn epoch_logs(&self) -> Result<Vec<EpochLog>> {
         let p = self.metrics();
@@ -163,6 +184,11 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
             bytes as f64 / 1e6
         ));
     }
+    if let Some(init) = cfg.model.init.as_ref().filter(|p| !resume && !p.is_file()) {
+        // Before the run folder is written, so that fixing the path needs no --resume.
+        let message = "no such file".to_string();
+        return Err(advent_models::pretrained::PretrainedError::Read { path: init.clone(), message }.into());
+    }
     prepare(cfg, &dir, resume)?;
     let device = device(cfg.train.device)?;
     let ds = crate::data::open(cfg, observer)?;
@@ -177,6 +203,9 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
             trainer.state.batch,
             trainer.state.step
         ));
+    } else if let Some(init) = &cfg.model.init {
+        let report = trainer.net.init_from(init)?;
+        observer.info(&format!("model.init {}: {}", init.display(), report.summary()));
     }
     truncate_logs(&dir, trainer.state.epoch)?;
     trainer.run(&dir, observer)?;
@@ -482,6 +511,7 @@ impl<'a> Trainer<'a> {
             }
             log.seconds = seconds_before + epoch_start.elapsed().as_secs_f64();
             append_log(dir, &log)?;
+            dir.write_curves()?;
             observer.epoch(&log);
             self.state = LoopState { epoch: e + 1, batch: 0, step: self.state.step, loss_sum: 0.0, seconds: 0.0 };
             self.save(dir)?;
