@@ -4,6 +4,17 @@
 /// What can go wrong when accumulating, combining or rendering metrics.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MetricsError {
+    /// A label too large for the consistency's ring (65535 at most).
+    #[error("label {value} at pixel {index} is above 65535")]
+    LabelTooLarge {
+        /// The value found.
+        value: u32,
+        /// Its flat position.
+        index: usize,
+    },
+    /// A consistency window needs at least two frames.
+    #[error("a video-consistency window needs at least 2 frames, got {0}")]
+    BadWindow(usize),
     /// A confusion matrix needs at least one class and at most 1024.
     #[error("the number of classes must be in 1..=1024, got {0}")]
     BadClassCount(usize),

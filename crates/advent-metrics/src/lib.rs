@@ -7,6 +7,8 @@
 //!   means mIoU/mPre/mRec/mF1, all in percent, under an [`Absent`] convention for the
 //!   undefined (0/0) values; it serialises to JSON with keys `mIoU`, `mPre`, `mRec`, `mF1`,
 //!   `absent` and `per_class` (undefined values as `null`) and reads back.
+//! - [`Consistency`]: the video consistency mVC_k of VSPW over clips of consecutive
+//!   frames, which per-frame scores cannot see.
 //! - [`MeanStd`]: mean ± sample standard deviation over runs (seeds).
 //! - [`table`]: per-class and summary tables, one run or several, as Markdown, LaTeX
 //!   (plain `tabular`) or CSV, with class and row names supplied by the caller.
@@ -27,12 +29,14 @@
 //! prints; the caller turns its tensors into label slices.
 
 mod confusion;
+mod consistency;
 mod error;
 mod scores;
 mod stats;
 pub mod table;
 
 pub use confusion::{ClassCounts, ConfusionMatrix, Label};
+pub use consistency::Consistency;
 pub use error::MetricsError;
 pub use scores::{Absent, ClassScores, Report};
 pub use stats::{MeanStd, Welch};
