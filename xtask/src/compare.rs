@@ -155,6 +155,9 @@ pub fn outputs(
         counts.join(", ")
     );
     md += &summary_best(&ours, "Method", Format::Markdown);
+    md += "\nTemporal consistency, test split (VSPW's mVC_k, k = 8 and 16: of the pixels whose true class stays the same \
+           over k consecutive frames, the share whose predicted class stays the same too; the paper reports none):\n\n";
+    md += &temporal_table(models, results)?;
     md += "\n## The paper's Table \"perf_comp\"\n\nIts numbers, for reference (its data, full-size models, 200 epochs on GPUs). \
            Rows marked † are baselines this project cannot train yet.\n\n";
     let trained = models.iter().map(|(m, _)| (m.name.to_string(), m.paper));
@@ -295,6 +298,182 @@ fn prediction_grid(models: &[(Model, Run)], runs: &Path) -> Result<Option<image:
 /// checkpoints are needed again, as in a clean clone of committed results).
 pub fn grid_complete(models: &[(Model, Run)], runs: &Path) -> bool {
     grid_files(models, runs).is_some_and(|rows| rows.iter().flat_map(|(_, f)| f).all(|p| p.is_file()))
+}
+
+/// The name of the severity sweeps' folder under the runs folder.
+pub const ROBUSTNESS: &str = "robustness";
+
+/// The test drives each sweep re-renders.
+pub const SWEEP_DRIVES: usize = 4;
+
+/// Sweeps every run of every model along each weather axis with `advent-cli robustness`
+/// into `RUNS/robustness/AXIS.json`, unless that file is there (the rendered levels are
+/// cached beside the data, not here).
+pub fn robustness(bin: &Path, per_model: &[Vec<Run>], runs_root: &Path, threads: usize) -> Result<()> {
+    let out = runs_root.join(ROBUSTNESS);
+    for axis in advent_data::sweep::Axis::ALL {
+        if out.join(format!("{}.json", axis.as_str())).is_file() {
+            continue;
+        }
+        eprintln!(
+            "sweeping {} severity over {} runs (advent-cli robustness)",
+            axis.as_str(),
+            per_model.iter().flatten().count()
+        );
+        let mut args = vec!["robustness".to_string()];
+        for r in per_model.iter().flatten() {
+            args.extend(["--run".to_string(), r.dir.display().to_string()]);
+        }
+        args.extend([
+            "--axis".into(),
+            axis.as_str().into(),
+            "--sequences".into(),
+            SWEEP_DRIVES.to_string(),
+            "--out".into(),
+            out.display().to_string(),
+        ]);
+        crate::runs::run_cli(bin, &args, threads, &out.join(format!("{}.log", axis.as_str())), &mut |_| {})?;
+    }
+    Ok(())
+}
+
+/// Evaluates again, with `advent-cli eval`, every run whose `eval-test.json` predates the
+/// temporal consistency (its record has no `temporal`), rewriting that file: the same
+/// scores, now with mVC.
+pub fn reevaluate(bin: &Path, runs: &[Run], threads: usize) -> Result<()> {
+    for run in runs {
+        let Some(r) = report::load(run)? else { continue };
+        if r.test.temporal.is_some() {
+            continue;
+        }
+        eprintln!("evaluating {} again for its temporal consistency", run.dir.display());
+        let path = run.dir.join("eval-test.json");
+        let args: Vec<String> = vec![
+            "eval".into(),
+            "--run".into(),
+            run.dir.display().to_string(),
+            "--ur-labels".into(),
+            "label-free".into(),
+            "--json".into(),
+            path.display().to_string(),
+        ];
+        let log = run.dir.parent().expect("a run folder has a parent").join(format!("seed-{}.eval.log", run.seed));
+        crate::runs::run_cli(bin, &args, threads, &log, &mut |_| {})?;
+    }
+    Ok(())
+}
+
+/// The sweeps' outputs: `robustness.md` (per axis, mIoU and mVC_8 per level, mean ± std over
+/// each model's seeds) and `robustness-AXIS.png` (mIoU against severity, a line and a ±1 std
+/// band a model), from the `RUNS/robustness/AXIS.json` files there are.
+pub fn robustness_outputs(
+    models: &[Model],
+    per_model: &[Vec<Run>],
+    runs_root: &Path,
+    intro: &str,
+) -> Result<Vec<Output>> {
+    use advent_train::robustness::Sweep;
+    let mut md = format!(
+        "# Robustness to weather severity\n\n{intro}\n\nThe same {SWEEP_DRIVES} test drives of the weather world, \
+         re-rendered at each severity level of one axis with everything but the weather fixed (level 0 is ClearNoon on \
+         every axis; the mapping of a level to CARLA's parameters is in advent-data's `sweep` module), each run evaluated \
+         at each level label-free (`advent-cli robustness`). Cells: mean ± sample std over seeds.\n"
+    );
+    let mut out = Vec::new();
+    for axis in advent_data::sweep::Axis::ALL {
+        let path = runs_root.join(ROBUSTNESS).join(format!("{}.json", axis.as_str()));
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        let sweep: Sweep = serde_json::from_str(&text).with_context(|| format!("{} is not a sweep", path.display()))?;
+        // For each model, each level: the values of its seeds.
+        let values = |get: fn(&advent_train::robustness::LevelScore) -> Option<f64>| -> Vec<Vec<Vec<f64>>> {
+            per_model
+                .iter()
+                .map(|runs| {
+                    (0..sweep.levels.len())
+                        .map(|i| {
+                            sweep
+                                .runs
+                                .iter()
+                                .filter(|r| runs.iter().any(|run| same_run(&run.dir, &r.run)))
+                                .filter_map(|r| get(&r.levels[i]))
+                                .collect()
+                        })
+                        .collect()
+                })
+                .collect()
+        };
+        let (miou, mvc) = (values(|s| s.miou), values(|s| s.mvc8));
+        for (what, v) in [("mIoU", &miou), ("mVC8", &mvc)] {
+            md += &format!("\n## {}: test {what}\n\n| level |", axis.as_str());
+            for m in models {
+                md += &format!(" {} |", m.name);
+            }
+            md += &format!("\n|:--|{}\n", "--:|".repeat(models.len()));
+            for (i, level) in sweep.levels.iter().enumerate() {
+                md += &format!("| {level:.2} |");
+                for per_level in v {
+                    let c = if per_level[i].is_empty() { None } else { Some(MeanStd::of(&per_level[i])?) };
+                    md += &format!(" {} |", cell(c));
+                }
+                md += "\n";
+            }
+        }
+        let series: Vec<advent_plot::Series> = models
+            .iter()
+            .zip(&miou)
+            .map(|(m, per_level)| {
+                let mut points = Vec::new();
+                let mut seeds = 0;
+                for (level, v) in sweep.levels.iter().zip(per_level) {
+                    if let Ok(ms) = MeanStd::of(v) {
+                        points.push((*level, ms.mean, ms.std.unwrap_or(0.0)));
+                        seeds = seeds.max(v.len());
+                    }
+                }
+                advent_plot::Series { name: m.name.to_string(), points, seeds }
+            })
+            .collect();
+        let title = format!(
+            "Test mIoU against {} severity (mean, band ±1 std over seeds; the same drives at every level)",
+            axis.as_str()
+        );
+        let x = format!("{} level (0 = ClearNoon)", axis.as_str());
+        let img = advent_plot::lines(&title, &x, "test mIoU (%)", &series, advent_plot::Axis::Percent)?;
+        out.push(Output { name: format!("robustness-{}.png", axis.as_str()), body: Body::Png(img) });
+    }
+    if !out.is_empty() {
+        out.insert(0, Output { name: "robustness.md".into(), body: Body::Text(md) });
+    }
+    Ok(out)
+}
+
+/// Whether two paths name one run folder of a runs root: the same `SLUG/seed-N` (a sweep's
+/// JSON keeps the path it was given, relative to where compare ran).
+fn same_run(a: &Path, b: &Path) -> bool {
+    let tail = |p: &Path| p.components().rev().take(2).map(|c| c.as_os_str().to_owned()).collect::<Vec<_>>();
+    tail(a) == tail(b)
+}
+
+/// The temporal consistency table: mVC_8 and mVC_16 of each model's test evaluations, mean
+/// ± std over seeds (runs whose records predate mVC are left out, and counted).
+pub fn temporal_table(models: &[(Model, Run)], results: &[Vec<RunResult>]) -> Result<String> {
+    let mut md = String::from("| Method | mVC8 | mVC16 | runs |\n|:--|--:|--:|--:|\n");
+    for ((m, _), rs) in models.iter().zip(results) {
+        let with: Vec<_> = rs.iter().filter_map(|r| r.test.temporal).collect();
+        let ms = |get: fn(&advent_train::eval::Temporal) -> Option<f64>| -> Result<Option<MeanStd>> {
+            let v: Vec<f64> = with.iter().filter_map(get).collect();
+            Ok(if v.is_empty() { None } else { Some(MeanStd::of(&v)?) })
+        };
+        md += &format!(
+            "| {} | {} | {} | {} of {} |\n",
+            m.name,
+            cell(ms(|t| t.mvc8)?),
+            cell(ms(|t| t.mvc16)?),
+            with.len(),
+            rs.len()
+        );
+    }
+    Ok(md)
 }
 
 /// `report::load` for each seed of each model's runs.

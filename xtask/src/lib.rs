@@ -268,13 +268,18 @@ pub fn compare_cmd(opts: &GridOptions) -> Result<()> {
                 compare::predict_grid(&bin, run, &rows, threads)?;
             }
         }
+        compare::reevaluate(&bin, &unique, threads)?;
+        if base.data.kind == advent_train::config::DataKind::WeatherWorld {
+            compare::robustness(&bin, &per_model, &opts.runs_root(), threads)?;
+        }
     }
     let data_name = match base.data.kind {
         advent_train::config::DataKind::WeatherWorld => format!("the weather world ({})", base.data.root.display()),
         other => format!("{other:?} ({})", base.data.root.display()),
     };
     let results = compare::results(&per_model)?;
-    let outputs = compare::outputs(&seed0, &results, &opts.runs_root(), &data_name, &opts.intro(&base))?;
+    let mut outputs = compare::outputs(&seed0, &results, &opts.runs_root(), &data_name, &opts.intro(&base))?;
+    outputs.extend(compare::robustness_outputs(&models, &per_model, &opts.runs_root(), &opts.intro(&base))?);
     let grid = opts.out.join("predictions.png");
     if opts.mode == Mode::Check && grid.is_file() && !outputs.iter().any(|o| o.name == "predictions.png") {
         bail!(

@@ -74,6 +74,8 @@ fn finished_run(opts: &GridOptions, row: &[&str], seed: u64, miou: f64) {
         by_weather: BTreeMap::from([("FogNoon".to_string(), report(m - 1.0))]),
         confusion: vec![],
         skipped: vec![],
+        temporal: Some(advent_train::eval::Temporal { mvc8: Some(m + 50.0), mvc16: None }),
+        temporal_by_weather: BTreeMap::new(),
     };
     std::fs::write(run.dir.join("eval-test.json"), serde_json::to_string(&record("label-free", miou)).unwrap())
         .unwrap();

@@ -128,9 +128,17 @@ fn smoke_grid_end_to_end() {
     for f in ["main.md", "main.tex", "main.csv", "complexity.md", "conditions.md", "predictions.png", "compare.json"] {
         assert!(a.join(f).is_file(), "{f} missing");
     }
+    // The severity sweeps: a figure an axis, both models in the table at every level.
+    for axis in ["fog", "rain", "snow", "night", "noise"] {
+        assert!(a.join(format!("robustness-{axis}.png")).is_file(), "robustness-{axis}.png missing");
+    }
+    let rob = std::fs::read_to_string(a.join("robustness.md")).unwrap();
+    assert!(rob.contains("## fog: test mIoU\n\n| level | DeepLabv3+ | Advent |"), "{rob}");
+    assert!(!rob.contains("| 1.00 | — |"), "a model without values at a level: {rob}");
     assert_eq!(mtimes(&a.join("runs")).len(), 6);
     let main = std::fs::read_to_string(a.join("main.md")).unwrap();
     assert!(main.contains("Finished runs: DeepLabv3+ 2, Advent 2."), "{main}");
+    assert!(main.contains("| Method | mVC8 | mVC16 | runs |") && main.contains(" | 2 of 2 |"), "{main}");
     let cx = std::fs::read_to_string(a.join("complexity.md")).unwrap();
     assert!(cx.contains("| Advent | ") && !cx.contains("| Advent | — "), "{cx}");
     let grid = image::open(a.join("predictions.png")).unwrap();

@@ -1,7 +1,8 @@
 //! `advent-cli`: the command-line front of Advent. A thin layer: it parses arguments,
 //! shows progress and prints results; the work is done by the library crates.
 //!
-//! Subcommands: `train`, `eval`, `predict`, `bench`, `config`, `plot` (over advent-train), `metrics`
+//! Subcommands: `train`, `eval`, `predict`, `bench`, `config`, `plot`, `robustness` (over
+//! advent-train), `metrics`
 //! (score label maps against ground truth), `data synth` (generate the weather world) and
 //! `data check` (validate and summarise any supported data set).
 
@@ -42,6 +43,9 @@ enum Command {
     Config(run_cmd::ConfigCmdArgs),
     /// Draw the training curves of runs (loss, validation mIoU and mF1, URs' α, γ, η) as a PNG.
     Plot(run_cmd::PlotArgs),
+    /// Re-render test drives of the weather world at rising severity of one weather axis and
+    /// score runs at each level (table, JSON, figure).
+    Robustness(run_cmd::RobustnessArgs),
     /// Score predicted label maps against ground truth (SPEC §5).
     Metrics(metrics_cmd::MetricsArgs),
 }
@@ -118,6 +122,7 @@ fn main() -> Result<()> {
         Command::Bench(args) => run_cmd::bench(&args),
         Command::Config(args) => run_cmd::config(&args),
         Command::Plot(args) => run_cmd::plot(&args),
+        Command::Robustness(args) => run_cmd::robustness(&args),
     }
 }
 

@@ -164,6 +164,31 @@ pub struct PlotArgs {
     out: Option<PathBuf>,
 }
 
+/// `advent-cli robustness`.
+#[derive(clap::Args, Debug)]
+pub struct RobustnessArgs {
+    /// A run folder trained on the weather world (repeatable: a column and a line a run).
+    #[arg(long = "run", value_name = "RUN_DIR", required = true)]
+    runs: Vec<PathBuf>,
+    /// The weather axis (the mapping of a level to CARLA's parameters is in advent-data's
+    /// `sweep` module and the README).
+    #[arg(long, value_parser = ["fog", "rain", "snow", "night", "noise"])]
+    axis: String,
+    /// Severity levels in 0..=1, comma separated (0 is ClearNoon on every axis).
+    #[arg(long, value_delimiter = ',', default_value = "0,0.2,0.4,0.6,0.8,1")]
+    levels: Vec<f64>,
+    /// Test drives of the world to re-render at each level.
+    #[arg(long, default_value_t = 4)]
+    sequences: usize,
+    /// Where to write `AXIS.json`, `AXIS.md` and `AXIS.png`.
+    #[arg(long, value_name = "DIR", default_value = "robustness")]
+    out: PathBuf,
+    /// Where the rendered levels are kept and reused (default: `robustness/` beside each
+    /// run's `data.root`).
+    #[arg(long, value_name = "DIR")]
+    cache: Option<PathBuf>,
+}
+
 /// What the engine reports, shown on stderr: a [`Progress`] for the weather world's
 /// frames, the training steps and the evaluated frames, and the engine's messages above it.
 struct Console {
@@ -452,13 +477,43 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
     Ok(())
 }
 
+pub fn robustness(args: &RobustnessArgs) -> Result<()> {
+    let axis: advent_data::sweep::Axis = args.axis.parse()?;
+    let mut console = Console::new();
+    let sweep = advent_train::robustness::sweep(
+        &args.runs,
+        axis,
+        &args.levels,
+        args.sequences,
+        args.cache.as_deref(),
+        &mut console,
+    )?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let base = args.out.join(axis.as_str());
+    let md = sweep.markdown();
+    let write = |ext: &str, bytes: &[u8]| advent_train::checkpoint::atomic_write(&base.with_extension(ext), bytes);
+    write("json", (serde_json::to_string_pretty(&sweep)? + "\n").as_bytes())?;
+    write("md", md.as_bytes())?;
+    let header = format!(
+        "advent robustness: {} sweep of {}",
+        axis.as_str(),
+        args.runs.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
+    write("png", &sweep.png(&header)?)?;
+    println!("\n## {} severity, {} test drives a run, label-free\n", axis.as_str(), args.sequences);
+    print!("{md}");
+    println!("wrote {}.json, .md and .png", base.display());
+    Ok(())
+}
+
 fn class_names(cfg: &Config) -> Vec<String> {
     class_set(cfg).classes.iter().map(|c| c.name.to_string()).collect()
 }
 
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    // Atomic: `cargo xtask compare` rewrites a run's own eval-test.json this way.
+    Ok(advent_train::checkpoint::atomic_write(path, text.as_bytes())?)
 }
 
 /// The per-class table, then the means over the split and per weather condition.
@@ -476,5 +531,27 @@ fn print_eval(rec: &EvalRecord, names: &[String]) -> Result<()> {
         summary_rows.push(SummaryRow::from_reports(format!("{weather}{suffix}"), std::slice::from_ref(r))?);
     }
     println!("{}", summary(&summary_rows, Format::Markdown));
+    print_temporal(rec);
     Ok(())
+}
+
+/// The temporal consistency of an evaluation: mVC_8 and mVC_16 over the split and per
+/// condition, or why there is none.
+fn print_temporal(rec: &EvalRecord) {
+    let cell = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.2}"));
+    let all = rec.temporal.unwrap_or_default();
+    if all.mvc8.is_none() {
+        println!(
+            "Temporal consistency (VSPW's mVC): none, no sequence of the split has 8 consecutive labelled frames.\n"
+        );
+        return;
+    }
+    println!("Temporal consistency (VSPW's mVC_k: of the pixels whose true class stays the same over k consecutive");
+    println!("frames, the share whose predicted class stays the same too; mean over sequences):\n");
+    println!("| Condition | mVC8 | mVC16 |\n|:--|--:|--:|");
+    println!("| all | {} | {} |", cell(all.mvc8), cell(all.mvc16));
+    for (weather, t) in &rec.temporal_by_weather {
+        println!("| {weather} | {} | {} |", cell(t.mvc8), cell(t.mvc16));
+    }
+    println!();
 }

@@ -97,6 +97,8 @@ fn train_eval_predict_on_a_tiny_world() {
     }
     let o = cli(cwd, &["eval", "--run", "runs/tiny", "--split", "val"]);
     assert!(o.status.success() && text(&o).contains("## val split"), "{}", text(&o));
+    // Six-frame drives: no 8 consecutive labelled frames, so no mVC, and eval says so.
+    assert!(text(&o).contains("none, no sequence of the split has 8 consecutive labelled frames"), "{}", text(&o));
 
     // Prediction over one sequence, side by side with the frames.
     let world = cwd.join("data/weather-world-smoke");
@@ -423,4 +425,79 @@ fn model_init_loads_pytorch_weights_and_our_checkpoints() {
     let o = train("runs/c", &["--set", "model.init=missing/resnet18.pth"]);
     let t = text(&o);
     assert!(!o.status.success() && t.contains("missing/resnet18.pth") && !t.contains("epoch 1"), "{t}");
+}
+
+/// Temporal consistency and the severity sweep on a tiny world of 9-frame drives: `eval`
+/// reports mVC_8 per condition (none for mVC_16: no 16 consecutive frames), equal to mVC_8
+/// computed here from `predict --ids` over each test drive (a plain model, so prediction and
+/// evaluation see the same windows); `robustness` writes its table, JSON and figure, and its
+/// rendered levels are reused by a second call.
+#[test]
+fn temporal_consistency_and_robustness_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let mut args = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&[
+        "--set",
+        "data.synth.frames=9",
+        "--set",
+        "reg.kind=none",
+        "--set",
+        "train.epochs=1",
+        "--out",
+        "runs/t",
+    ]);
+    let o = cli(cwd, &args);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = cli(cwd, &["eval", "--run", "runs/t", "--json", "ev.json"]);
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("| Condition | mVC8 | mVC16 |"), "{t}");
+    let ev: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(cwd.join("ev.json")).unwrap()).unwrap();
+    assert!(ev["temporal"]["mVC8"].is_number() && ev["temporal"]["mVC16"].is_null(), "{}", ev["temporal"]);
+
+    let world = cwd.join("data/weather-world-smoke");
+    let manifest: toml::Value = toml::from_str(&std::fs::read_to_string(world.join("manifest.toml")).unwrap()).unwrap();
+    let mut checked = 0;
+    for s in manifest["sequence"].as_array().unwrap().iter().filter(|s| s["split"].as_str() == Some("test")) {
+        let (name, weather) = (s["name"].as_str().unwrap(), s["weather"].as_str().unwrap());
+        let out = format!("ids-{name}");
+        let seq = world.join(name);
+        let o = cli(cwd, &["predict", "--run", "runs/t", "--input", seq.to_str().unwrap(), "--out", &out, "--ids"]);
+        assert!(o.status.success(), "{}", text(&o));
+        let mut vc = advent_metrics::Consistency::new(8, 255).unwrap();
+        for f in 0..9 {
+            let pred = image::open(cwd.join(&out).join(format!("{f:06}.png"))).unwrap().into_luma8().into_raw();
+            // CARLA 0.9.13 tags in the red channel are the class ids of the weather world.
+            let gt: Vec<u8> = image::open(seq.join(format!("semantic/{f:06}.png")))
+                .unwrap()
+                .into_rgb8()
+                .pixels()
+                .map(|p| p.0[0])
+                .collect();
+            vc.push(0, f, &pred, &gt).unwrap();
+        }
+        let reported = ev["temporal_by_weather"][weather]["mVC8"].as_f64().unwrap();
+        assert!((vc.value().unwrap() - reported).abs() < 1e-9, "{name}: {:?} against {reported}", vc.value());
+        checked += 1;
+    }
+    assert!(checked > 0);
+
+    let sweep =
+        ["robustness", "--run", "runs/t", "--axis", "fog", "--levels", "0,1", "--sequences", "1", "--out", "rob"];
+    let o = cli(cwd, &sweep);
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("| fog level | t mIoU (mF1) |") && t.contains("rendered 1 drives"), "{t}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cwd.join("rob/fog.json")).unwrap()).unwrap();
+    assert_eq!(j["levels"], serde_json::json!([0.0, 1.0]));
+    assert_eq!(j["runs"][0]["levels"].as_array().unwrap().len(), 2);
+    assert!(j["runs"][0]["levels"][1]["mIoU"].is_number());
+    let png = image::open(cwd.join("rob/fog.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (900, 520));
+    // The rendered levels are kept: a second call renders nothing.
+    let o = cli(cwd, &sweep);
+    assert!(o.status.success() && !text(&o).contains("rendered"), "{}", text(&o));
+    let o = cli(cwd, &["robustness", "--run", "runs/t", "--axis", "fog", "--levels", "1.5"]);
+    assert!(!o.status.success() && text(&o).contains("1.5"), "{}", text(&o));
 }

@@ -29,6 +29,7 @@ pub mod manifest;
 mod open;
 /// The seeded generator (the `advent-rng` crate), under its old path.
 pub use advent_rng as rng;
+pub mod sweep;
 pub mod synth;
 pub mod weather;
 pub mod window;

@@ -128,6 +128,22 @@ fn serde_plain(d: Drift) -> &'static str {
 }
 
 impl SynthConfig {
+    /// The manifest's record of this generator and these arguments, for a folder of
+    /// `sequences` sequences of `weathers`.
+    pub(crate) fn generator_info(&self, sequences: usize, weathers: Vec<String>) -> GeneratorInfo {
+        GeneratorInfo {
+            name: GENERATOR.into(),
+            version: GENERATOR_VERSION,
+            seed: self.seed,
+            sequences,
+            frames: self.frames,
+            height: self.height,
+            width: self.width,
+            fps: self.fps,
+            weathers,
+        }
+    }
+
     /// Checks the arguments; each error names the option.
     pub fn validate(&self) -> Result<()> {
         if self.sequences == 0 {
@@ -230,7 +246,7 @@ impl SynthConfig {
     }
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     let mut f = fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
     f.write_all(bytes).map_err(|e| DataError::io(&tmp, e))?;
@@ -304,17 +320,7 @@ pub fn synthesize(out: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize, usize
     })?;
     let manifest = Manifest {
         carla_version: "0.9.13".into(),
-        generator: Some(GeneratorInfo {
-            name: GENERATOR.into(),
-            version: GENERATOR_VERSION,
-            seed: cfg.seed,
-            sequences: cfg.sequences,
-            frames: cfg.frames,
-            height: cfg.height,
-            width: cfg.width,
-            fps: cfg.fps,
-            weathers: cfg.weathers.clone(),
-        }),
+        generator: Some(cfg.generator_info(cfg.sequences, cfg.weathers.clone())),
         sequences: plan
             .iter()
             .map(|p| ManifestSequence {

@@ -94,7 +94,8 @@ const SIZE: (u32, u32) = (900, 520);
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Axis {
     /// Percentages: from 0 at the lowest, padded by at least half a point, one decimal;
-    /// the legend in the lower right (metrics rise).
+    /// the legend in the lower right against epoch (metrics rise), away from where the
+    /// lines end against any other x.
     Percent,
     /// Any values (losses, learned scalars): the data's range padded by 8%, as many
     /// decimals as its span needs; the legend in the right-hand corner away from where the
@@ -104,6 +105,17 @@ pub enum Axis {
 
 /// A figure of `series` against epoch, titled `title`, the y axis labelled `y_label`.
 pub fn curves(title: &str, y_label: &str, series: &[Series], axis: Axis) -> Result<RgbImage> {
+    chart(title, None, y_label, series, axis)
+}
+
+/// A figure of `series` against any x (a severity level, say), labelled `x_label`: the x
+/// axis spans the points' x values with two decimals (where [`curves`] counts epochs).
+pub fn lines(title: &str, x_label: &str, y_label: &str, series: &[Series], axis: Axis) -> Result<RgbImage> {
+    chart(title, Some(x_label), y_label, series, axis)
+}
+
+/// [`curves`] (`x_label` `None`: epochs from 1) or [`lines`].
+fn chart(title: &str, x_label: Option<&str>, y_label: &str, series: &[Series], axis: Axis) -> Result<RgbImage> {
     register_font();
     let (w, h) = SIZE;
     let mut buf = vec![255u8; (w * h * 3) as usize];
@@ -112,23 +124,32 @@ pub fn curves(title: &str, y_label: &str, series: &[Series], axis: Axis) -> Resu
         root.fill(&WHITE).map_err(draw_err)?;
         let pts = series.iter().flat_map(|s| s.points.iter());
         let max_epoch = pts.clone().map(|p| p.0).fold(1.0, f64::max);
+        let (x_lo, x_hi) = pts.clone().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let x_pad = if x_hi > x_lo { 0.04 * (x_hi - x_lo) } else { 0.5 };
+        let (x_range, x_desc, x_ticks, x_decimals) = match x_label {
+            None => (0.8..max_epoch + 0.2, "epoch", max_epoch.min(20.0) as usize + 1, 0),
+            Some(l) if x_lo.is_finite() => (x_lo - x_pad..x_hi + x_pad, l, 11, 2),
+            Some(l) => (0.0..1.0, l, 11, 2),
+        };
         let (lo, hi) =
             pts.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.1 - p.2), hi.max(p.1 + p.2)));
         let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
+        // The legend in the right-hand corner the lines end farther from.
+        let ends: Vec<f64> = series.iter().filter_map(|s| s.points.last().map(|p| p.1)).collect();
+        let high = ends.iter().sum::<f64>() / ends.len().max(1) as f64 > (lo + hi) / 2.0;
+        let away = if high { SeriesLabelPosition::LowerRight } else { SeriesLabelPosition::UpperRight };
         let (y_range, decimals, legend) = match axis {
             Axis::Percent => {
                 let pad = ((hi - lo) * 0.08).max(0.5);
-                ((lo - pad).max(0.0)..hi + pad, 1, SeriesLabelPosition::LowerRight)
+                // Curves against epoch keep the lower right (metrics rise as training goes on).
+                let corner = if x_label.is_none() { SeriesLabelPosition::LowerRight } else { away };
+                ((lo - pad).max(0.0)..hi + pad, 1, corner)
             }
             Axis::Auto => {
                 let pad = ((hi - lo) * 0.08).max(lo.abs().max(hi.abs()) * 0.02).max(1e-9);
                 let span = hi - lo + 2.0 * pad;
                 let decimals = (2.0 - span.log10().floor()).clamp(0.0, 6.0) as usize;
-                // The legend in the right-hand corner the lines end farther from.
-                let ends: Vec<f64> = series.iter().filter_map(|s| s.points.last().map(|p| p.1)).collect();
-                let high = ends.iter().sum::<f64>() / ends.len().max(1) as f64 > (lo + hi) / 2.0;
-                let corner = if high { SeriesLabelPosition::LowerRight } else { SeriesLabelPosition::UpperRight };
-                (lo - pad..hi + pad, decimals, corner)
+                (lo - pad..hi + pad, decimals, away)
             }
         };
         let mut chart = ChartBuilder::on(&root)
@@ -136,16 +157,16 @@ pub fn curves(title: &str, y_label: &str, series: &[Series], axis: Axis) -> Resu
             .margin(14)
             .x_label_area_size(44)
             .y_label_area_size(56)
-            .build_cartesian_2d(0.8..max_epoch + 0.2, y_range)
+            .build_cartesian_2d(x_range, y_range)
             .map_err(draw_err)?;
         chart
             .configure_mesh()
-            .x_desc("epoch")
+            .x_desc(x_desc)
             .y_desc(y_label)
             .label_style((FONT, 15))
             .axis_desc_style((FONT, 17))
-            .x_labels(max_epoch.min(20.0) as usize + 1)
-            .x_label_formatter(&|x| format!("{x:.0}"))
+            .x_labels(x_ticks)
+            .x_label_formatter(&|x| format!("{x:.x_decimals$}"))
             .y_label_formatter(&|y| format!("{y:.decimals$}"))
             .draw()
             .map_err(draw_err)?;

@@ -7,6 +7,12 @@
 //! than the window is an error, or with `data.skip_bad` left out by name). Labels reach the
 //! network only in oracle mode; label-free evaluation reads them after the forward pass,
 //! for the confusion matrix alone.
+//!
+//! Beside the per-frame scores, the temporal consistency mVC_8 and mVC_16 of VSPW
+//! ([`advent_metrics::Consistency`]) over the runs of consecutive labelled frames of each
+//! sequence: a model whose prediction flickers where the scene does not scores lower. A data
+//! set without 8 consecutive labelled frames (Cityscapes' sequences, one label a snippet)
+//! gets no value, and says so.
 
 use std::collections::btree_map::Entry;
 use std::collections::BTreeMap;
@@ -14,7 +20,7 @@ use std::collections::BTreeMap;
 use advent_data::batch::Batcher;
 use advent_data::window::labelled_frames;
 use advent_data::{Dataset, OnBadInput, Split, Warning};
-use advent_metrics::{Absent, ConfusionMatrix, Report};
+use advent_metrics::{Absent, ConfusionMatrix, Consistency, Report};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +44,25 @@ pub struct Evaluation {
     pub by_weather: BTreeMap<String, ConfusionMatrix>,
     /// Sequences left out (shorter than the LSM window, under `data.skip_bad`).
     pub skipped: Vec<Warning>,
+    /// mVC over [`WINDOWS`] frames, one accumulator a window length, every sequence a clip.
+    pub consistency: Vec<Consistency>,
+    /// The weather condition of each sequence index (the key of `by_weather`).
+    pub weather_of: BTreeMap<usize, String>,
+}
+
+/// The window lengths of the temporal consistency mVC_k reported (VSPW's 8 and 16).
+pub const WINDOWS: [usize; 2] = [8, 16];
+
+/// Temporal consistency of a split or a condition: mVC_8 and mVC_16 in percent (`null`
+/// where no sequence has that many consecutive labelled frames).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Temporal {
+    /// mVC_8.
+    #[serde(rename = "mVC8")]
+    pub mvc8: Option<f64>,
+    /// mVC_16.
+    #[serde(rename = "mVC16")]
+    pub mvc16: Option<f64>,
 }
 
 /// An evaluation as written to a run folder and read by the report tools.
@@ -58,6 +83,12 @@ pub struct EvalRecord {
     /// Sequences left out and why (under `data.skip_bad`; absent when none was).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub skipped: Vec<String>,
+    /// Temporal consistency over the split (`None` in records written before it existed).
+    #[serde(default)]
+    pub temporal: Option<Temporal>,
+    /// Temporal consistency per weather condition.
+    #[serde(default)]
+    pub temporal_by_weather: BTreeMap<String, Temporal>,
 }
 
 impl Evaluation {
@@ -71,7 +102,26 @@ impl Evaluation {
             by_weather: self.by_weather.iter().map(|(k, m)| (k.clone(), m.report(absent))).collect(),
             confusion: self.overall.counts().to_vec(),
             skipped: self.skipped.iter().map(|w| format!("{}: {}", w.path.display(), w.message)).collect(),
+            temporal: Some(self.temporal(None)),
+            temporal_by_weather: self.by_weather.keys().map(|k| (k.clone(), self.temporal(Some(k)))).collect(),
         }
+    }
+
+    /// mVC_8 and mVC_16 over every sequence, or over those of `weather`: the mean of the
+    /// sequences' values.
+    pub fn temporal(&self, weather: Option<&str>) -> Temporal {
+        let value = |c: &Consistency| {
+            let clips: Vec<f64> = c
+                .clip_values()
+                .into_iter()
+                .filter(|(seq, _)| {
+                    weather.is_none_or(|w| self.weather_of.get(&(*seq as usize)).map(String::as_str) == Some(w))
+                })
+                .map(|(_, v)| v)
+                .collect();
+            (!clips.is_empty()).then(|| clips.iter().sum::<f64>() / clips.len() as f64)
+        };
+        Temporal { mvc8: self.consistency.first().and_then(value), mvc16: self.consistency.get(1).and_then(value) }
     }
 }
 
@@ -94,6 +144,9 @@ pub fn evaluate(
     let mut overall = ConfusionMatrix::new(c)?;
     let mut by_weather: BTreeMap<String, ConfusionMatrix> = BTreeMap::new();
     let ignore = advent_data::IGNORE as u32;
+    let mut consistency =
+        WINDOWS.iter().map(|&k| Consistency::new(k, ignore)).collect::<std::result::Result<Vec<_>, _>>()?;
+    let mut weather_of = BTreeMap::new();
     let mut done = 0;
     for chunk in segs.chunks(cfg.eval.batch_size) {
         let batch = batcher.batch(ds, chunk, None, device)?;
@@ -108,7 +161,11 @@ pub fn evaluate(
         for (i, seg) in chunk.iter().enumerate().take(b) {
             let r = i * h * w..(i + 1) * h * w;
             overall.accumulate(&pred[r.clone()], &gt[r.clone()], ignore)?;
+            for c in &mut consistency {
+                c.push(seg.seq as u64, seg.t as u64, &pred[r.clone()], &gt[r.clone()])?;
+            }
             let weather = ds.sequences[seg.seq].weather.clone().unwrap_or_else(|| "unknown".to_string());
+            weather_of.insert(seg.seq, weather.clone());
             let m = match by_weather.entry(weather) {
                 Entry::Occupied(e) => e.into_mut(),
                 Entry::Vacant(e) => e.insert(ConfusionMatrix::new(c)?),
@@ -118,5 +175,5 @@ pub fn evaluate(
         done += chunk.len();
         observer.eval_progress(split, done, segs.len());
     }
-    Ok(Evaluation { split, labels, frames: segs.len(), overall, by_weather, skipped })
+    Ok(Evaluation { split, labels, frames: segs.len(), overall, by_weather, skipped, consistency, weather_of })
 }

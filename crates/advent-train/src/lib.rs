@@ -55,6 +55,7 @@ pub mod init;
 pub mod network;
 pub mod observer;
 pub mod predict;
+pub mod robustness;
 pub mod train;
 
 pub use config::{Config, EvalLabels, Preset, RegKind};

@@ -1,0 +1,205 @@
+//! Severity sweeps of trained runs (`advent-cli robustness`): the same test drives of each
+//! run's weather world re-rendered at every level of one axis (advent-data's `sweep`: fog,
+//! rain, snow, night or sensor noise, everything but the weather fixed), each run evaluated
+//! at each level as `eval` evaluates (label-free, its own LSM window), and the results as
+//! JSON, a Markdown table and a figure of mIoU against severity, one line a run.
+
+use std::path::{Path, PathBuf};
+
+use advent_data::sweep::{self, Axis};
+use advent_data::{Dataset, LoadOptions, Split};
+use advent_plot::Series;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{DataKind, EvalLabels};
+use crate::error::{Result, TrainError};
+use crate::eval::evaluate;
+use crate::observer::Observer;
+use crate::predict::load_run;
+use crate::train::RunDir;
+
+/// One run at one level.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LevelScore {
+    /// The severity, 0..=1.
+    pub level: f64,
+    /// Frames scored.
+    pub frames: usize,
+    /// mIoU in percent.
+    #[serde(rename = "mIoU")]
+    pub miou: Option<f64>,
+    /// mF1 in percent.
+    #[serde(rename = "mF1")]
+    pub mf1: Option<f64>,
+    /// mVC_8 in percent.
+    #[serde(rename = "mVC8")]
+    pub mvc8: Option<f64>,
+    /// mVC_16 in percent.
+    #[serde(rename = "mVC16")]
+    pub mvc16: Option<f64>,
+}
+
+/// One run over the levels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSweep {
+    /// The run's name (its folder's, or its path where two share one).
+    pub name: String,
+    /// The run folder.
+    pub run: PathBuf,
+    /// Its scores, one a level, in the order of the levels.
+    pub levels: Vec<LevelScore>,
+}
+
+/// A sweep of several runs along one axis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sweep {
+    /// `fog`, `rain`, `snow`, `night` or `noise`.
+    pub axis: String,
+    /// The levels.
+    pub levels: Vec<f64>,
+    /// The drives re-rendered (sequence names of the world), per run in order.
+    pub drives: Vec<Vec<String>>,
+    /// What the evaluation's regularizers saw (always label-free).
+    pub labels: String,
+    /// The runs.
+    pub runs: Vec<RunSweep>,
+}
+
+/// Sweeps every run of `runs` along `axis` at `levels` on `sequences` test drives of its
+/// world, rendering into (or reusing) `cache`, or beside each run's `data.root` when `None`.
+pub fn sweep(
+    runs: &[PathBuf],
+    axis: Axis,
+    levels: &[f64],
+    sequences: usize,
+    cache: Option<&Path>,
+    observer: &mut dyn Observer,
+) -> Result<Sweep> {
+    if levels.is_empty() || sequences == 0 {
+        return Err(TrainError::config("robustness", "needs at least one level and one sequence"));
+    }
+    for &l in levels {
+        sweep::weather(axis, l)?;
+    }
+    let mut out = Sweep {
+        axis: axis.as_str().to_string(),
+        levels: levels.to_vec(),
+        drives: Vec::new(),
+        labels: EvalLabels::LabelFree.as_str().to_string(),
+        runs: Vec::new(),
+    };
+    for run in runs {
+        let (cfg, net, device) = load_run(run)?;
+        if cfg.data.kind != DataKind::WeatherWorld {
+            return Err(TrainError::config(
+                "data.kind",
+                format!(
+                    "{}: robustness re-renders the weather world, but this run was trained on {:?} data",
+                    run.display(),
+                    cfg.data.kind
+                ),
+            ));
+        }
+        let synth = cfg.synth_config();
+        let drives = sweep::test_drives(&synth, sequences)?;
+        let plan = synth.plan()?;
+        out.drives.push(drives.iter().map(|&i| plan[i].name.clone()).collect());
+        let cache = cache.map_or_else(|| cfg.data.root.with_file_name("robustness"), Path::to_path_buf);
+        let mut scores = Vec::new();
+        for &level in levels {
+            let dir = sweep::level_dir(&cache, &synth, axis, level);
+            let name = sweep::level_name(axis, level);
+            let rendered = sweep::render(&synth, axis, level, &drives, &dir, &|_, _| {})?;
+            if rendered > 0 {
+                observer.info(&format!("{name}: rendered {rendered} drives into {}", dir.display()));
+            }
+            let ds = Dataset::open(&dir, &LoadOptions::default())?;
+            let ev = evaluate(&net, &ds, &cfg, Split::Test, EvalLabels::LabelFree, &device, observer)?;
+            let rec = ev.record(cfg.eval.absent);
+            observer.info(&format!(
+                "{}: {name}: mIoU {}",
+                RunDir::new(run).name(),
+                rec.overall.miou.map_or("undefined".to_string(), |v| format!("{v:.2}"))
+            ));
+            scores.push(LevelScore {
+                level,
+                frames: rec.frames,
+                miou: rec.overall.miou,
+                mf1: rec.overall.mf1,
+                mvc8: rec.temporal.and_then(|t| t.mvc8),
+                mvc16: rec.temporal.and_then(|t| t.mvc16),
+            });
+        }
+        out.runs.push(RunSweep { name: RunDir::new(run).name(), run: run.clone(), levels: scores });
+    }
+    let names: Vec<String> = out.runs.iter().map(|r| r.name.clone()).collect();
+    if (1..names.len()).any(|i| names[..i].contains(&names[i])) {
+        for r in &mut out.runs {
+            r.name = r.run.display().to_string();
+        }
+    }
+    Ok(out)
+}
+
+fn cell(v: Option<f64>) -> String {
+    v.map_or("—".to_string(), |v| format!("{v:.2}"))
+}
+
+impl Sweep {
+    /// Two Markdown tables, rows the levels and columns the runs: mIoU with mF1 beside it,
+    /// then mVC_8 with mVC_16.
+    pub fn markdown(&self) -> String {
+        let mut md = String::new();
+        for (what, a, b) in [
+            (
+                "mIoU (mF1)",
+                (|s: &LevelScore| s.miou) as fn(&LevelScore) -> Option<f64>,
+                (|s: &LevelScore| s.mf1) as fn(&LevelScore) -> Option<f64>,
+            ),
+            ("mVC8 (mVC16)", |s: &LevelScore| s.mvc8, |s: &LevelScore| s.mvc16),
+        ] {
+            md += &format!(
+                "| {} level | {} |\n",
+                self.axis,
+                self.runs.iter().map(|r| format!("{} {what}", r.name)).collect::<Vec<_>>().join(" | ")
+            );
+            md += &format!("|:--|{}\n", "--:|".repeat(self.runs.len()));
+            for (i, level) in self.levels.iter().enumerate() {
+                let cells: Vec<String> = self
+                    .runs
+                    .iter()
+                    .map(|r| format!("{} ({})", cell(a(&r.levels[i])), cell(b(&r.levels[i]))))
+                    .collect();
+                md += &format!("| {level:.2} | {} |\n", cells.join(" | "));
+            }
+            md += "\n";
+        }
+        md
+    }
+
+    /// mIoU against severity, one line a run.
+    pub fn figure(&self) -> advent_plot::Result<image::RgbImage> {
+        let series: Vec<Series> = self
+            .runs
+            .iter()
+            .map(|r| Series {
+                name: r.name.clone(),
+                points: r.levels.iter().filter_map(|s| Some((s.level, s.miou?, 0.0))).collect(),
+                seeds: 1,
+            })
+            .collect();
+        let title = format!("Test mIoU against {} severity (label-free; the same drives at every level)", self.axis);
+        advent_plot::lines(
+            &title,
+            &format!("{} level (0 = ClearNoon)", self.axis),
+            "mIoU (%)",
+            &series,
+            advent_plot::Axis::Percent,
+        )
+    }
+
+    /// [`Sweep::figure`] as PNG bytes with `header` in its text chunk.
+    pub fn png(&self, header: &str) -> advent_plot::Result<Vec<u8>> {
+        advent_plot::encode_png(&self.figure()?, header)
+    }
+}
