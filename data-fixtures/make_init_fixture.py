@@ -32,6 +32,9 @@ It writes, under data-fixtures/init/ (about 0.5 MB in all):
                            layer4 (1, 64, 2, 3): the cut torchvision resnet18's layer4 output
                              on `input` (eval mode)
                            metadata: versions of torch, torchvision, smp
+  tiny_state_dict.pth      torch.save of a three-entry state_dict in torchvision's names
+                           (conv1.weight (2, 3, 1, 1), bn1.running_mean (2), the int64
+                           bn1.num_batches_tracked): the seed of advent-fuzz's `pth` target
 """
 
 import copy
@@ -137,6 +140,12 @@ def main() -> None:
         "conv1_9": model9.encoder.conv1.weight.detach().contiguous(),
         "layer4": layer4.contiguous(),
     }
+    tiny = {
+        "conv1.weight": torch.arange(6, dtype=torch.float32).reshape(2, 3, 1, 1) / 10,
+        "bn1.running_mean": torch.tensor([0.5, -0.5]),
+        "bn1.num_batches_tracked": torch.tensor(3),
+    }
+    torch.save(tiny, os.path.join(OUT, "tiny_state_dict.pth"))
     versions = {"torch": torch.__version__, "torchvision": torchvision.__version__, "smp": smp.__version__}
     save_file(tensors, os.path.join(OUT, "reference.safetensors"), metadata={"versions": json.dumps(versions)})
     for name, t in tensors.items():

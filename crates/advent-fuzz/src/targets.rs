@@ -67,6 +67,14 @@ pub const ALL: &[Target] = &[
         dictionary: &["{", "}", "\"", ":", ",", "F32", "I64", "shape", "data_offsets", "__metadata__", "format", "loop", "geometry", "checksum", "crc32:", "advent-checkpoint/1", "advent-checkpoint/2", "18446744073709551615", "-1", "1e309"],
         repair: None,
     },
+    Target {
+        name: "pth",
+        about: "advent_models::pretrained::read and apply: a torch.save state_dict (zip, pickle, tensor storages) as model.init reads it",
+        corpus: pth_corpus,
+        run: run_pth,
+        dictionary: &["PK", "data.pkl", "archive/", "collections\nOrderedDict", "torch._utils\n_rebuild_tensor_v2", "FloatStorage", "LongStorage", "HalfStorage", "conv1.weight", "\u{80}\u{2}"],
+        repair: None,
+    },
 ];
 
 /// The target named `name`.
@@ -289,6 +297,27 @@ fn checkpoint_corpus() -> Vec<Vec<u8>> {
     let cfg = Preset::Smoke.config().to_toml();
     checkpoint::save(&path, &varmap, &adam, &state, &geometry, &cfg).expect("the checkpoint writes");
     vec![std::fs::read(&path).expect("the checkpoint reads")]
+}
+
+/// The seed: a three-entry state_dict written by `torch.save`
+/// (data-fixtures/make_init_fixture.py; the project has no `.pth` writer of its own).
+fn pth_corpus() -> Vec<Vec<u8>> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/init/tiny_state_dict.pth");
+    vec![std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))]
+}
+
+fn run_pth(input: &[u8]) -> Result<(), String> {
+    // candle's reader takes a path: one file a thread, in a folder made once.
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    let dir = DIR.get_or_init(|| tempfile::tempdir().expect("a temporary folder"));
+    let path = dir.path().join(format!("{:?}.pth", std::thread::current().id()).replace(['(', ')'], ""));
+    std::fs::write(&path, input).map_err(|e| e.to_string())?;
+    let tensors = advent_models::pretrained::read(&path).map_err(|e| e.to_string())?;
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    vb.get_with_hints((2, 3, 1, 1), "encoder.conv1.weight", candle_nn::Init::Const(0.0)).expect("a variable");
+    vb.get_with_hints(2, "encoder.bn1.running_mean", candle_nn::Init::Const(0.0)).expect("a variable");
+    advent_models::pretrained::apply(&varmap, tensors, &path).map(|_| ()).map_err(|e| e.to_string())
 }
 
 fn small_varmap() -> candle_nn::VarMap {

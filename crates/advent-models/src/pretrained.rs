@@ -173,10 +173,10 @@ pub fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
         if !path.is_file() {
             return Err(PretrainedError::Read { path: path.to_path_buf(), message: "no such file".into() });
         }
-        let mut found = candle_core::pickle::read_all(path).map_err(err)?;
+        let mut found = pickle(path, None)?.map_err(err)?;
         for key in ["state_dict", "model"] {
             if found.is_empty() {
-                found = candle_core::pickle::read_all_with_key(path, Some(key)).unwrap_or_default();
+                found = pickle(path, Some(key))?.unwrap_or_default();
             }
         }
         found
@@ -185,6 +185,22 @@ pub fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
         return Err(PretrainedError::Empty { path: path.to_path_buf() });
     }
     Ok(tensors)
+}
+
+/// candle's pickle reader on `path` (under `key`), its panics made an error: on some
+/// malformed archives it indexes past its stack (found by advent-fuzz's `pth` target).
+fn pickle(path: &Path, key: Option<&str>) -> Result<candle_core::Result<Vec<(String, Tensor)>>> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| candle_core::pickle::read_all_with_key(path, key)))
+        .map_err(|p| {
+            let why = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));
+            PretrainedError::Read {
+                path: path.to_path_buf(),
+                message: format!(
+                    "not a valid torch.save archive (the pickle reader failed: {})",
+                    why.unwrap_or_default()
+                ),
+            }
+        })
 }
 
 /// The first component of a dotted name.

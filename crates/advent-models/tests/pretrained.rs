@@ -184,3 +184,12 @@ fn smp_safetensors_file_loads_too() -> Result<()> {
     assert!(d < 1e-4, "max |ours − smp| = {d}");
     Ok(())
 }
+
+/// An archive on which candle's pickle reader panics (found by advent-fuzz) is an error
+/// naming the file, not a crash.
+#[test]
+fn a_malformed_archive_is_an_error_not_a_panic() {
+    let bad = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../advent-fuzz/regressions/pth/stack-index-panic.pth");
+    let e = pretrained::read(&bad).expect_err("malformed");
+    assert!(matches!(e, PretrainedError::Read { .. }) && e.to_string().contains("stack-index-panic.pth"), "{e}");
+}
