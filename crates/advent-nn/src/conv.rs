@@ -387,6 +387,31 @@ pub fn depthwise_conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Te
     x.contiguous()?.apply_op2(&weight.contiguous()?, Depthwise(geom))
 }
 
+/// Depthwise 2-D convolution with a channel multiplier `m`: `x` (B, C, H, W) with `weight`
+/// (C·m, 1, kh, kw) → (B, C·m, Ho, Wo), output channel `o` reading input channel `o / m`:
+/// PyTorch's `F.conv2d(x, weight, groups=C)` with `m·C` outputs (BiSeNetV2's
+/// gather-and-expansion layers use m = 6). The input channels are repeated `m` times in
+/// place (an index_select, differentiable everywhere), then [`depthwise_conv2d`]; `m = 1`
+/// is [`depthwise_conv2d`] itself.
+pub fn depthwise_conv2d_multiplier(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
+    let (_, c, _, _) = x.dims4()?;
+    let (wc, one, _, _) = weight.dims4()?;
+    if one != 1 || wc == 0 || wc % c != 0 {
+        bail!(
+            "depthwise_conv2d_multiplier: weight {:?} should be (C·m, 1, kh, kw) for input {:?}",
+            weight.dims(),
+            x.dims()
+        )
+    }
+    let m = wc / c;
+    if m == 1 {
+        return depthwise_conv2d(x, weight, p);
+    }
+    let index: Vec<u32> = (0..wc as u32).map(|o| o / m as u32).collect();
+    let repeated = x.index_select(&Tensor::from_vec(index, wc, x.device())?, 1)?;
+    depthwise_conv2d(&repeated, weight, p)
+}
+
 fn check_depthwise(x: &Tensor, weight: &Tensor) -> Result<(usize, usize)> {
     let (_, c, _, _) = x.dims4()?;
     let (wc, one, kh, kw) = weight.dims4()?;

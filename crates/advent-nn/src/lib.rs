@@ -1,8 +1,9 @@
 //! What candle 0.11 lacks for training conv nets (the gaps, with their upstream issues, are
 //! in `shared/design/CANDLE.md`): pooling with PyTorch's semantics and correct gradients,
-//! differentiable bilinear and nearest resizing, masked and weighted pixel cross-entropy,
+//! differentiable bilinear and nearest resizing, masked, weighted and OHEM pixel cross-entropy,
 //! Adam/AdamW with parameter groups and a saved state, and convolutions with a gemm backward
-//! and a real depthwise kernel. Every op exists as a composition of candle's own
+//! and a real depthwise kernel (with a channel multiplier for grouped convs of m outputs a
+//! group). Every op exists as a composition of candle's own
 //! differentiable ops (the `*_portable` functions), which is what non-CPU devices run; where
 //! that is slow on CPU, a custom op with its own backward (modules `cpu`, `act`, `conv`,
 //! `norm`, `optim`) takes over for CPU tensors in f32/f64, each kernel written the same way

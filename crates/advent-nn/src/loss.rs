@@ -1,6 +1,7 @@
 //! Pixel-wise cross-entropy for segmentation: logits `(B, C, H, W)`, u32 targets `(B, H, W)`,
 //! an ignore index and optional class weights, with PyTorch's `F.cross_entropy` reduction
-//! `"mean"`. It does not do label smoothing or probabilistic targets.
+//! `"mean"`; and its online hard-example-mining form (OHEM, the loss of BiSeNet and AttaNet).
+//! It does not do label smoothing or probabilistic targets.
 //!
 //! Why not candle's: `candle_nn::loss::cross_entropy` (candle-nn 0.11.1, `src/loss.rs`) takes
 //! rank-2 logits only, has no ignore index and no class weights.
@@ -82,4 +83,57 @@ pub fn cross_entropy2d_portable(
     // den + [den == 0]: the division is by 1 (and num is 0) when nothing counts.
     let den = (&den + den.eq(0.0)?.to_dtype(dtype)?)?;
     num / den
+}
+
+/// The per-pixel cross-entropy `−log softmax(x)_y`, `(B, H, W)`, 0 at ignored pixels.
+pub fn pixel_cross_entropy(logits: &Tensor, targets: &Tensor, ignore_index: u32) -> Result<Tensor> {
+    check(logits, targets, None)?;
+    let log_p = candle_nn::ops::log_softmax(logits, 1)?; // (B, C, H, W)
+    let valid = targets.ne(ignore_index)?; // (B, H, W) u8
+    let safe = valid.where_cond(targets, &targets.zeros_like()?)?;
+    let picked = log_p.gather(&safe.unsqueeze(1)?.contiguous()?, 1)?.squeeze(1)?; // (B, H, W)
+    (picked * valid.to_dtype(logits.dtype())?)?.neg()
+}
+
+/// OHEM cross-entropy as AttaNet's and BiSeNet's `OhemCELoss(thresh, n_min)` computes it:
+/// the per-pixel losses ([`pixel_cross_entropy`], ignored pixels 0) sorted from the largest;
+/// if the one at position `n_min` (0-based) is above `−ln thresh` (a predicted probability
+/// of the true class below `thresh`), the mean of every loss above `−ln thresh`; otherwise
+/// the mean of the `n_min` largest (at least one: where the reference divides by zero for
+/// `n_min = 0`). `n_min` is clamped to the pixel count. The selection is made on the host
+/// and carries no gradient; the mean does.
+pub fn ohem_cross_entropy2d(
+    logits: &Tensor,
+    targets: &Tensor,
+    ignore_index: u32,
+    thresh: f64,
+    n_min: usize,
+) -> Result<Tensor> {
+    if !(thresh > 0.0 && thresh <= 1.0) {
+        bail!("ohem_cross_entropy2d: thresh {thresh} must be in (0, 1]")
+    }
+    let loss = pixel_cross_entropy(logits, targets, ignore_index)?.flatten_all()?; // (N,)
+    let values = loss.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+    let n = values.len();
+    if n == 0 {
+        return loss.sum_all();
+    }
+    let cut = -thresh.ln();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| values[b].total_cmp(&values[a]));
+    let n_min = n_min.min(n - 1);
+    let keep: Vec<usize> = if values[order[n_min]] > cut {
+        order.into_iter().take_while(|&i| values[i] > cut).collect()
+    } else {
+        order[..n_min.max(1)].to_vec()
+    };
+    let mask: Vec<f64> = {
+        let mut m = vec![0.0; n];
+        for &i in &keep {
+            m[i] = 1.0;
+        }
+        m
+    };
+    let mask = Tensor::from_vec(mask, n, loss.device())?.to_dtype(loss.dtype())?;
+    (loss * mask)?.sum_all()? / keep.len() as f64
 }

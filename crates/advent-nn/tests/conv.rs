@@ -5,7 +5,10 @@
 use advent_testkit as common;
 use advent_testkit::device_tests;
 
-use advent_nn::conv::{conv2d, conv2d_portable, conv2d_taps, depthwise_conv2d, depthwise_conv2d_portable, ConvParams};
+use advent_nn::conv::{
+    conv2d, conv2d_portable, conv2d_taps, depthwise_conv2d, depthwise_conv2d_multiplier, depthwise_conv2d_portable,
+    ConvParams,
+};
 
 type Dense = fn(&Tensor, &Tensor, ConvParams) -> Result<Tensor>;
 
@@ -172,7 +175,33 @@ fn case_errors(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// A channel multiplier m = 3 is the grouped conv (groups = C) with m outputs a group: the
+/// same as a dense conv whose weight is zero but at [o, o / m], which [`conv2d_portable`]
+/// computes independently; and its gradients check against finite differences.
+fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
+    let (c, m) = (2, 3);
+    let x = rand_tensor(&[2, c, 5, 6], 11, dev)?;
+    let w = rand_tensor(&[c * m, 1, 3, 3], 12, dev)?;
+    let p = params(2, 1, 1);
+    let got = to_vec(&depthwise_conv2d_multiplier(&x, &w, p)?)?;
+    let mut dense = vec![0.0f64; c * m * c * 9];
+    let wv = to_vec(&w)?;
+    for o in 0..c * m {
+        for t in 0..9 {
+            dense[(o * c + o / m) * 9 + t] = wv[o * 9 + t];
+        }
+    }
+    let dense = Tensor::from_vec(dense, (c * m, c, 3, 3), dev)?;
+    let want = to_vec(&conv2d_portable(&x, &dense, p)?)?;
+    assert_close(&got, &want, 1e-12, "multiplier 3 against the dense grouped weight");
+    check_grad(|t| depthwise_conv2d_multiplier(t, &w, p), &x, 1e-6)?;
+    check_grad(|k| depthwise_conv2d_multiplier(&x, k, p), &w, 1e-6)?;
+    assert!(depthwise_conv2d_multiplier(&x, &rand_tensor(&[5, 1, 3, 3], 2, dev)?, p).is_err(), "5 is no multiple of 2");
+    Ok(())
+}
+
 device_tests!(
+    case_depthwise_multiplier,
     case_conv_box_sum,
     case_depthwise_dilated,
     case_grad_conv,

@@ -5,7 +5,9 @@
 use advent_testkit as common;
 use advent_testkit::device_tests;
 
-use advent_nn::loss::{cross_entropy2d, cross_entropy2d_portable, IGNORE_INDEX};
+use advent_nn::loss::{
+    cross_entropy2d, cross_entropy2d_portable, ohem_cross_entropy2d, pixel_cross_entropy, IGNORE_INDEX,
+};
 
 type Ce = fn(&Tensor, &Tensor, u32, Option<&Tensor>) -> Result<Tensor>;
 
@@ -137,7 +139,31 @@ fn case_paths_agree(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// OHEM on the three pixels of [`logits`]: losses −ln(1/2) = 0.693, −ln(1/9) = 2.197 and 0
+/// (ignored). thresh 0.7 (cut −ln 0.7 = 0.357): with n_min = 1, the loss at position 1 of
+/// the sorted (2.197, 0.693, 0) is above the cut, so the mean of those above it,
+/// (ln 2 + ln 9) / 2; with n_min = 2, position 2 (0) is not, so the mean of the two largest,
+/// the same here; thresh 0.4 (cut 0.916) with n_min = 1: 0.693 is below, so the top one,
+/// ln 9; with n_min = 0 and thresh 0.05 (cut 3.0): the top one again.
+fn case_ohem(dev: &Device) -> Result<()> {
+    let (x, y) = (logits(dev)?, targets(dev)?);
+    let per_pixel = to_vec(&pixel_cross_entropy(&x, &y, IGNORE_INDEX)?)?;
+    assert_close(&per_pixel, &[2f64.ln(), 9f64.ln(), 0.0], 1e-14, "per-pixel losses");
+    let ohem = |thresh, n_min| -> Result<f64> { scalar(&ohem_cross_entropy2d(&x, &y, IGNORE_INDEX, thresh, n_min)?) };
+    assert_close(&[ohem(0.7, 1)?], &[18f64.ln() / 2.0], 1e-14, "above the cut");
+    assert_close(&[ohem(0.7, 2)?], &[18f64.ln() / 2.0], 1e-14, "the n_min largest");
+    assert_close(&[ohem(0.4, 1)?], &[9f64.ln()], 1e-14, "the top one");
+    assert_close(&[ohem(0.05, 0)?], &[9f64.ln()], 1e-14, "at least one");
+    assert!(ohem_cross_entropy2d(&x, &y, IGNORE_INDEX, 0.0, 1).is_err());
+    // The gradient of the selected mean, by finite differences (the selection does not move
+    // under a small step here).
+    check_grad(|t| ohem_cross_entropy2d(t, &y, IGNORE_INDEX, 0.4, 1), &x, 1e-6)?;
+    check_grad(|t| ohem_cross_entropy2d(t, &y, IGNORE_INDEX, 0.7, 2), &x, 1e-6)?;
+    Ok(())
+}
+
 device_tests!(
+    case_ohem,
     case_value,
     case_weighted,
     case_stable,
