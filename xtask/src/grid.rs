@@ -267,7 +267,8 @@ pub fn models() -> Vec<Model> {
     ]
 }
 
-/// A baseline of the paper this project cannot train yet.
+/// A baseline of the paper this comparison does not train (SegNet: trainable, not in the
+/// grid yet; the others: not written yet).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Untrained {
     /// Its name.
@@ -278,7 +279,7 @@ pub struct Untrained {
     pub paper_cost: (f64, f64),
 }
 
-/// The baselines of the paper this project cannot train yet, with their paper rows, so the
+/// The baselines of the paper this comparison does not train, with their paper rows, so the
 /// comparison shows the whole published table (marked "not trained here").
 pub fn untrained_baselines() -> Vec<Untrained> {
     let rows: [(&'static str, PaperPerf, (f64, f64)); 7] = [

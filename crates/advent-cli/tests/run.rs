@@ -501,3 +501,38 @@ fn temporal_consistency_and_robustness_sweep() {
     let o = cli(cwd, &["robustness", "--run", "runs/t", "--axis", "fog", "--levels", "1.5"]);
     assert!(!o.status.success() && text(&o).contains("1.5"), "{}", text(&o));
 }
+
+/// SegNet through the same engine: with LSM-CE and URs on top (TINY's), and plain; its
+/// median-frequency weights written beside the run; evaluated; FI and another backbone
+/// refused by key.
+#[test]
+fn segnet_trains_and_evaluates_with_and_without_advents_parts() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train"];
+        args.extend_from_slice(TINY);
+        args.extend_from_slice(&["--set", "model.arch=segnet", "--set", "train.epochs=1", "--out", out]);
+        args.extend_from_slice(extra);
+        cli(cwd, &args)
+    };
+    let o = train("runs/advent-segnet", &[]);
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("median-frequency class weights") && t.contains("(α, γ, η)"), "{t}");
+    let w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cwd.join("runs/advent-segnet/class-weights.json")).unwrap())
+            .unwrap();
+    assert_eq!(w["weight"].as_array().unwrap().len(), 23);
+    let o = cli(cwd, &["eval", "--run", "runs/advent-segnet"]);
+    assert!(o.status.success() && text(&o).contains("| all |"), "{}", text(&o));
+    let o = train("runs/segnet", &["--set", "lsm.enabled=false", "--set", "reg.kind=none"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = cli(cwd, &["bench", "--preset", "smoke", "--set", "model.arch=segnet", "--iterations", "1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    for (set, key) in [("lsm.policy=fi", "lsm.policy"), ("model.backbone=resnet34", "model.backbone")] {
+        let o = train("runs/bad", &["--set", set]);
+        assert!(!o.status.success() && text(&o).contains(key), "{set}: {}", text(&o));
+    }
+    let o = train("runs/bad", &["--set", "model.arch=unet"]);
+    assert!(!o.status.success() && text(&o).contains("segnet") && text(&o).contains("deeplabv3plus"), "{}", text(&o));
+}

@@ -81,9 +81,17 @@ pub enum LsmError {
         /// This frame's.
         got: String,
     },
-    /// A frame that is not (B, 3, H, W) with H and W multiples of 16.
-    #[error("a frame must be (B, 3, H, W) with H and W multiples of 16, is {0:?}")]
-    Frame(Vec<usize>),
+    /// A frame that is not (B, 3, H, W) with H and W multiples of the model's stride.
+    #[error("a frame must be (B, 3, H, W) with H and W multiples of {stride}, is {shape:?}")]
+    Frame {
+        /// The frame's shape.
+        shape: Vec<usize>,
+        /// The model's output stride (16 for DeepLabv3+, 32 for SegNet).
+        stride: usize,
+    },
+    /// FI asked of a model without DeepLabv3+'s encoder/decoder split.
+    #[error("lsm.policy = \"fi\" fuses three encoders at layer1 and layer4 of a ResNet, which {0} does not have: use \"ce\" (or model.arch = \"deeplabv3plus\")")]
+    FiUnsupported(&'static str),
     /// Units of different shapes.
     #[error("units differ in shape: instant {instant:?}, integral {integral:?}, derivative {derivative:?}")]
     UnitShapes {

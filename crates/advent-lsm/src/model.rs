@@ -8,11 +8,16 @@
 //!   `fusion.layer{1,4}.{0,1}` (1×1 conv without bias, BatchNorm, ReLU), then the one
 //!   DeepLabv3+ decoder and head (`DeepLabV3Plus::decode`).
 //!
+//! The same holds for SegNet (`LsmModel::segnet`): off, or CE's 9-channel input; FI needs
+//! DeepLabv3+'s ResNet encoder and decoder split, so it is refused there by name.
+//!
 //! Invariant: every forward takes an `advent_models::Mode`, so training's dropout is seeded;
 //! this module builds and runs networks and knows nothing of data or the training loop.
 
 use advent_models::count::{self, Counts};
-use advent_models::{ConvBnRelu, DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ResNet, OUTPUT_STRIDE};
+use advent_models::{
+    ConvBnRelu, DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ResNet, SegNet, SegNetConfig, OUTPUT_STRIDE, SEGNET_STRIDE,
+};
 use advent_nn::conv::ConvParams;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
@@ -73,14 +78,37 @@ struct Fi {
     fuse4: ConvBnRelu,
 }
 
-/// A DeepLabv3+ segmentation model with the LSM off, CE or FI.
+/// The network the LSM feeds.
+#[derive(Clone, Debug)]
+enum Head {
+    /// DeepLabv3+ (9 input channels under CE); its 3-channel configuration.
+    DeepLab(Box<(DeepLabV3Plus, DeepLabV3PlusConfig)>),
+    /// SegNet (9 input channels under CE).
+    SegNet(SegNet),
+}
+
+impl Head {
+    fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match self {
+            Head::DeepLab(d) => d.0.forward_mode(x, mode),
+            Head::SegNet(m) => m.forward_mode(x, mode),
+        }
+    }
+
+    /// The multiple a frame's height and width must be.
+    fn stride(&self) -> usize {
+        match self {
+            Head::DeepLab(..) => OUTPUT_STRIDE,
+            Head::SegNet(_) => SEGNET_STRIDE,
+        }
+    }
+}
+
+/// A DeepLabv3+ (or SegNet) segmentation model with the LSM off, CE or FI.
 #[derive(Clone, Debug)]
 pub struct LsmModel {
-    /// The 3-channel configuration it was asked for.
-    cfg: DeepLabV3PlusConfig,
     lsm: Option<LsmConfig>,
-    /// The DeepLabV3Plus (9 input channels under CE).
-    head: DeepLabV3Plus,
+    head: Head,
     fi: Option<Fi>,
 }
 
@@ -121,7 +149,24 @@ impl LsmModel {
             }
             _ => None,
         };
-        Ok(Self { cfg: head.clone(), lsm, head: deeplab, fi })
+        Ok(Self { lsm, head: Head::DeepLab(Box::new((deeplab, head.clone()))), fi })
+    }
+
+    /// SegNet with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
+    /// [`LsmError::FiUnsupported`].
+    pub fn segnet(cfg: &SegNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
+        if cfg.in_channels != 3 {
+            return Err(wrap(LsmError::InChannels(cfg.in_channels)));
+        }
+        if let Some(l) = &lsm {
+            l.validate().map_err(wrap)?;
+            if l.policy == Policy::Fi {
+                return Err(wrap(LsmError::FiUnsupported("SegNet")));
+            }
+        }
+        let in_channels = if lsm.is_some() { 9 } else { 3 };
+        let net = SegNet::new(&SegNetConfig { in_channels, ..cfg.clone() }, vb)?;
+        Ok(Self { lsm, head: Head::SegNet(net), fi: None })
     }
 
     /// The LSM depth D, 0 when the LSM is off.
@@ -134,9 +179,13 @@ impl LsmModel {
         self.lsm
     }
 
-    /// The plain (3-channel) configuration the model was built from.
-    pub fn config(&self) -> &DeepLabV3PlusConfig {
-        &self.cfg
+    /// The plain (3-channel) DeepLabv3+ configuration the model was built from (`None` for
+    /// SegNet).
+    pub fn config(&self) -> Option<&DeepLabV3PlusConfig> {
+        match &self.head {
+            Head::DeepLab(d) => Some(&d.1),
+            Head::SegNet(_) => None,
+        }
     }
 
     /// Logits (B, classes, H, W) of a window `I_{t-D} .. I_t` of frames (B, 3, H, W), oldest
@@ -160,7 +209,7 @@ impl LsmModel {
             return Err(wrap(LsmError::Off));
         };
         let shape = u.instant.dims4()?;
-        check_frame(&u.instant)?;
+        check_frame(&u.instant, self.head.stride())?;
         if u.integral.dims4()? != shape || u.derivative.dims4()? != shape {
             return Err(wrap(LsmError::UnitShapes {
                 instant: u.instant.dims().to_vec(),
@@ -168,20 +217,21 @@ impl LsmModel {
                 derivative: u.derivative.dims().to_vec(),
             }));
         }
-        // `fi` is built exactly when the policy is FI.
-        let Some(fi) = &self.fi else {
+        // `fi` is built exactly when the policy is FI (and the head is DeepLabv3+).
+        let (Some(fi), Head::DeepLab(d)) = (&self.fi, &self.head) else {
             debug_assert_eq!(lsm.policy, Policy::Ce);
             return self.head.forward_mode(&u.concat()?, mode);
         };
         let train = mode.is_train();
-        let ins = self.head.encoder().forward_features(&u.instant, train)?;
+        let head = &d.0;
+        let ins = head.encoder().forward_features(&u.instant, train)?;
         let int = fi.encoder_integral.forward_features(&u.integral, train)?;
         let der = fi.encoder_derivative.forward_features(&u.derivative, train)?;
         // (B, 3·c₁, H/4, W/4) → (B, c₁, H/4, W/4)
         let layer1 = fi.fuse1.forward_t(&Tensor::cat(&[&ins[2], &int[2], &der[2]], 1)?, train)?;
         // (B, 3·c₄, H/16, W/16) → (B, c₄, H/16, W/16)
         let layer4 = fi.fuse4.forward_t(&Tensor::cat(&[&ins[5], &int[5], &der[5]], 1)?, train)?;
-        self.head.decode(&layer1, &layer4, mode)
+        head.decode(&layer1, &layer4, mode)
     }
 
     /// Logits (B, classes, H, W) of one frame (B, 3, H, W). The LSM must be off.
@@ -189,7 +239,7 @@ impl LsmModel {
         if self.lsm.is_some() {
             return Err(wrap(LsmError::On(self.depth())));
         }
-        check_frame(x)?;
+        check_frame(x, self.head.stride())?;
         self.head.forward_mode(x, mode)
     }
 
@@ -198,15 +248,19 @@ impl LsmModel {
     /// with a 9-channel `conv1`; under FI the plain model, two more encoders and the two
     /// fusion convs, about three backbones.
     pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        let (deeplab, cfg) = match &self.head {
+            Head::SegNet(net) => return count::segnet(net.config(), hw),
+            Head::DeepLab(d) => (&d.0, &d.1),
+        };
         match self.lsm.map(|l| l.policy) {
-            None => self.cfg.counts(hw),
-            Some(Policy::Ce) => self.head.config().counts(hw),
+            None => cfg.counts(hw),
+            Some(Policy::Ce) => deeplab.config().counts(hw),
             Some(Policy::Fi) => {
-                let enc = self.cfg.encoder();
+                let enc = cfg.encoder();
                 let ch = enc.out_channels();
                 let sizes = count::resnet_feature_sizes(&enc, hw);
                 let one = ConvParams::default();
-                self.cfg.counts(hw)
+                cfg.counts(hw)
                     + enc.counts(hw)
                     + enc.counts(hw)
                     + count::conv_bn(3 * ch[2], ch[2], 1, one, sizes[2])
@@ -216,11 +270,11 @@ impl LsmModel {
     }
 }
 
-/// A frame is (B, 3, H, W) with H and W multiples of the output stride.
-fn check_frame(x: &Tensor) -> Result<()> {
+/// A frame is (B, 3, H, W) with H and W multiples of the model's stride.
+fn check_frame(x: &Tensor, stride: usize) -> Result<()> {
     let (_, c, h, w) = x.dims4()?;
-    if c != 3 || h % OUTPUT_STRIDE != 0 || w % OUTPUT_STRIDE != 0 {
-        return Err(wrap(LsmError::Frame(x.dims().to_vec())));
+    if c != 3 || h % stride != 0 || w % stride != 0 {
+        return Err(wrap(LsmError::Frame { shape: x.dims().to_vec(), stride }));
     }
     Ok(())
 }

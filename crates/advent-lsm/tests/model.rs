@@ -284,3 +284,29 @@ device_tests!(
     stream_forward_matches_window,
     bad_input,
 );
+
+/// SegNet under the LSM: off or CE (a 9-channel first conv, the window's units stacked), its
+/// counts those of a 9-channel SegNet; FI refused by name.
+#[test]
+fn segnet_takes_ce_and_refuses_fi() -> Result<()> {
+    let cfg = advent_models::SegNetConfig { in_channels: 3, num_classes: CLASSES, width: 0.125 };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let model = LsmModel::segnet(&cfg, lsm(2, Policy::Ce), vb.clone())?;
+    assert_eq!(names_and_shapes(&vm)["encoder.stage1.0.conv.weight"], [8, 9, 3, 3]);
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 32, 64], i, &Device::Cpu)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    assert_eq!(model.forward(&window, Mode::Eval)?.dims(), [2, CLASSES, 32, 64]);
+    let nine = advent_models::SegNetConfig { in_channels: 9, ..cfg.clone() };
+    assert_eq!(model.counts((32, 64)), count::segnet(&nine, (32, 64)));
+    assert_eq!(model.counts((32, 64)).params, trainable_params(&vm));
+    let fi =
+        LsmModel::segnet(&cfg, lsm(2, Policy::Fi), VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu));
+    let msg = fi.expect_err("FI is refused").to_string();
+    assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("SegNet"), "{msg}");
+    // Frames must be multiples of SegNet's 32, not DeepLabv3+'s 16.
+    let short: Vec<Tensor> =
+        (0..3).map(|_| Tensor::zeros((1, 3, 48, 64), DType::F32, &Device::Cpu)).collect::<Result<_>>()?;
+    assert!(model.forward(&short, Mode::Eval).unwrap_err().to_string().contains("multiples of 32"));
+    Ok(())
+}

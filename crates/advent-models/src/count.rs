@@ -14,6 +14,7 @@ use advent_nn::conv::ConvParams;
 
 use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
 use crate::resnet::ResNetConfig;
+use crate::segnet::SegNetConfig;
 
 /// Parameters and FLOPs of a model on one image of a given size.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -129,6 +130,32 @@ pub fn conv_bn(cin: usize, cout: usize, k: usize, params: ConvParams, hw: (usize
 /// Counts of the ResNet encoder alone (no `fc`) on one `(h, w)` image.
 pub fn resnet(cfg: &ResNetConfig, hw: (usize, usize)) -> Counts {
     resnet_walk(cfg, hw).0
+}
+
+/// Counts of SegNet on one `(h, w)` image: every conv 3×3 with bias (BatchNorm after all
+/// but the classifier), the 2×2/2 pools halving the size (rounding down, as PyTorch does;
+/// the unpools give each stage its size back).
+pub fn segnet(cfg: &SegNetConfig, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    let p = ConvParams { stride: 1, padding: 1, dilation: 1 };
+    let mut sizes = Vec::with_capacity(5);
+    let mut cur = hw;
+    for s in 0..5 {
+        for (cin, cout) in cfg.encoder_convs(s) {
+            cur = c.conv(cin, cout, 3, 1, true, p, cur);
+            c.bn(cout);
+        }
+        sizes.push(cur);
+        cur = (cur.0 / 2, cur.1 / 2);
+    }
+    for s in (0..5).rev() {
+        for (cin, cout) in cfg.decoder_convs(s) {
+            c.conv(cin, cout, 3, 1, true, p, sizes[s]);
+            c.bn(cout);
+        }
+    }
+    c.conv(cfg.channels(0), cfg.num_classes, 3, 1, true, p, sizes[0]);
+    c
 }
 
 /// Counts of DeepLabv3+ on one `(h, w)` image (`h`, `w` multiples of 16).

@@ -58,6 +58,7 @@ mod deeplab;
 mod layers;
 pub mod pretrained;
 mod resnet;
+mod segnet;
 
 pub use count::Counts;
 pub use deeplab::{
@@ -66,6 +67,7 @@ pub use deeplab::{
 };
 pub use layers::ConvBnRelu;
 pub use resnet::{Backbone, BlockSpec, ResNet, ResNetConfig};
+pub use segnet::{SegNet, SegNetConfig, SEGNET_STRIDE};
 
 /// A model configuration that cannot be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

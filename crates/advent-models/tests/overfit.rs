@@ -12,7 +12,7 @@ use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};
 use advent_nn::optim::{split_decay, Adam, AdamConfig};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::{deeplab, rand_tensor};
+use common::{deeplab, rand_tensor, reseed};
 
 /// Labels (B, H, W): 16×16 blocks whose class is (row block + column block + image) mod 5,
 /// with one ignored block per image.
@@ -27,28 +27,6 @@ fn labels(b: usize, h: usize, w: usize, dev: &Device) -> Result<Tensor> {
         }
     }
     Tensor::from_vec(v, (b, h, w), dev)
-}
-
-/// Replaces every randomly initialised variable by seeded values of the same standard
-/// deviation (uniform, so scaled by √3), because candle's CPU generator cannot be seeded:
-/// the start of training is then the same on every run. Constant tensors (BatchNorm weights
-/// and biases, running statistics) are left as they are.
-fn reseed(vm: &VarMap, dev: &Device) -> Result<()> {
-    let data = vm.data().lock().expect("VarMap lock");
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for (k, name) in names.into_iter().enumerate() {
-        let var = &data[name];
-        let t = var.as_tensor().to_dtype(DType::F64)?;
-        let n = t.elem_count() as f64;
-        let mean = t.sum_all()?.to_scalar::<f64>()? / n;
-        let std = ((t.sqr()?.sum_all()?.to_scalar::<f64>()? / n) - mean * mean).max(0.0).sqrt();
-        if std > 0.0 {
-            let fresh = (rand_tensor(t.dims(), 1000 + k as u64, dev)? * (std * 3f64.sqrt()))?;
-            var.set(&fresh.to_dtype(var.dtype())?)?;
-        }
-    }
-    Ok(())
 }
 
 fn case_overfits_fixed_batch(dev: &Device) -> Result<()> {

@@ -121,20 +121,24 @@ impl Default for SynthSection {
     }
 }
 
-/// `model.arch`.
+/// `model.arch` (serde lists the valid names when a value is not one of them).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Arch {
     /// DeepLabv3+ as segmentation_models.pytorch builds it (SPEC §4).
     #[default]
     DeepLabV3Plus,
+    /// SegNet (VGG-16 encoder with BatchNorm, unpooling by the pools' indices), trained with
+    /// median-frequency class weights from the training split (`class-weights.json` in the
+    /// run folder). LSM off or CE; `model.backbone` must stay at its default.
+    SegNet,
 }
 
 /// `model.*`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
-    /// The architecture; `"deeplabv3plus"` until the baselines land.
+    /// The architecture: `"deeplabv3plus"` or `"segnet"`.
     pub arch: Arch,
     /// `"resnet18"`, `"resnet34"` or `"resnet50"`.
     pub backbone: Backbone,
@@ -615,6 +619,18 @@ impl Config {
                 b.check(v)?;
             }
         }
+        if self.model.arch == Arch::SegNet {
+            if self.model.backbone != ModelConfig::default().backbone {
+                return bad("model.backbone", "segnet's encoder is VGG-16; leave model.backbone at its default".into());
+            }
+            if self.lsm.enabled && self.lsm.policy == Policy::Fi {
+                return bad(
+                    "lsm.policy",
+                    "\"fi\" fuses three ResNet encoders at layer1 and layer4, which segnet does not have: use \"ce\""
+                        .into(),
+                );
+            }
+        }
         let [h, w] = self.data.size;
         if h % 32 != 0 || w % 32 != 0 {
             return bad("data.size", format!("[{h}, {w}] must be positive multiples of 32 (the backbone's stride)"));
@@ -672,6 +688,11 @@ impl Config {
         let mut out = std::collections::BTreeMap::new();
         walk("", &to_tree(self).expect("a Config always serialises"), &mut out);
         out
+    }
+
+    /// The SegNet config of `model.*`, for `num_classes` classes.
+    pub fn segnet_config(&self, num_classes: usize) -> advent_models::SegNetConfig {
+        advent_models::SegNetConfig { in_channels: 3, num_classes, width: self.model.width }
     }
 
     /// The DeepLabv3+ config of `model.*`, for `num_classes` classes.

@@ -46,6 +46,7 @@ macro_rules! keywords {
 
 pub mod bench;
 pub mod checkpoint;
+pub mod class_weights;
 pub mod config;
 pub mod curves;
 pub mod data;

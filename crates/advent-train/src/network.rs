@@ -51,6 +51,9 @@ pub struct Network {
     vrs: Option<VrsConfig>,
     num_classes: usize,
     seed: u64,
+    /// Per-class weights of the training loss's cross-entropy (SegNet's median-frequency
+    /// weights), `None` for the plain mean.
+    class_weights: Option<Tensor>,
 }
 
 impl Network {
@@ -61,13 +64,19 @@ impl Network {
         let vb = vars.builder(device);
         let model = match cfg.model.arch {
             Arch::DeepLabV3Plus => LsmModel::new(&cfg.deeplab_config(num_classes), cfg.lsm_config(), vb.clone())?,
+            Arch::SegNet => LsmModel::segnet(&cfg.segnet_config(num_classes), cfg.lsm_config(), vb.clone())?,
         };
         let unfold = match cfg.reg.kind {
             RegKind::Urs => Some(Unfolding::new(&cfg.unfold_config(), vb.pp(UNFOLD_PREFIX))?),
             RegKind::None | RegKind::Vrs => None,
         };
         let vrs = (cfg.reg.kind == RegKind::Vrs).then(|| cfg.vrs_config());
-        Ok(Network { vars, model, unfold, vrs, num_classes, seed: cfg.train.seed })
+        Ok(Network { vars, model, unfold, vrs, num_classes, seed: cfg.train.seed, class_weights: None })
+    }
+
+    /// Weights the training loss's cross-entropy by class (`(C,)`, on the network's device).
+    pub fn set_class_weights(&mut self, weights: Option<Tensor>) {
+        self.class_weights = weights;
     }
 
     /// The number of classes of the logits.
@@ -85,10 +94,13 @@ impl Network {
         let loss = match (&self.unfold, &self.vrs) {
             (Some(u), _) => {
                 let out = u.forward(&x0, RegLabels::Truth(labels), anchors)?;
-                ce(&out, labels)?
+                ce(&out, labels, self.class_weights.as_ref())?
             }
-            (None, Some(vrs)) => (ce(&x0, labels)? + advent_unfold::vrs_penalty(&x0, labels, vrs, anchors)?)?,
-            (None, None) => ce(&x0, labels)?,
+            (None, Some(vrs)) => {
+                (ce(&x0, labels, self.class_weights.as_ref())?
+                    + advent_unfold::vrs_penalty(&x0, labels, vrs, anchors)?)?
+            }
+            (None, None) => ce(&x0, labels, self.class_weights.as_ref())?,
         };
         Ok(loss)
     }
@@ -181,6 +193,6 @@ fn checkpoint_bytes(path: &Path) -> Result<Option<Vec<u8>>> {
     Ok(ours.then_some(bytes))
 }
 
-fn ce(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
-    Ok(advent_nn::loss::cross_entropy2d(logits, labels, advent_data::IGNORE as u32, None)?)
+fn ce(logits: &Tensor, labels: &Tensor, weights: Option<&Tensor>) -> Result<Tensor> {
+    Ok(advent_nn::loss::cross_entropy2d(logits, labels, advent_data::IGNORE as u32, weights)?)
 }

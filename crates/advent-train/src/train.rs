@@ -112,6 +112,12 @@ impl RunDir {
         Config::from_file(&p)
     }
 
+    /// `class-weights.json`: SegNet's median-frequency class weights
+    /// ([`crate::class_weights`]).
+    pub fn class_weights(&self) -> PathBuf {
+        self.root.join("class-weights.json")
+    }
+
     /// `curves.png`: the run's training curves ([`crate::curves`]).
     pub fn curves(&self) -> PathBuf {
         self.root.join("curves.png")
@@ -194,6 +200,14 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
     let ds = crate::data::open(cfg, observer)?;
     let mut trainer = Trainer::new(cfg, &ds, &device)?;
     check_eval_splits(cfg, &ds, observer)?;
+    if let Some(w) = &trainer.class_weights {
+        let json = serde_json::to_string_pretty(w).expect("weights serialise") + "\n";
+        checkpoint::atomic_write(&dir.class_weights(), json.as_bytes())?;
+        observer.info(&format!(
+            "median-frequency class weights of the training split in {}",
+            dir.class_weights().display()
+        ));
+    }
     if resume && dir.checkpoint().is_file() {
         trainer.restore(&dir.checkpoint())?;
         observer.info(&format!(
@@ -290,6 +304,8 @@ pub struct Trainer<'a> {
     /// Where the loop stands.
     pub state: LoopState,
     last_checkpoint: Option<PathBuf>,
+    /// SegNet's median-frequency class weights, as the loss uses them.
+    pub class_weights: Option<crate::class_weights::ClassWeights>,
 }
 
 impl<'a> Trainer<'a> {
@@ -326,7 +342,17 @@ impl<'a> Trainer<'a> {
             ));
         }
         let batcher = Batcher::new(cfg.batch_config(), depth)?;
-        let net = Network::new(cfg, ds.classes.len(), device)?;
+        let mut net = Network::new(cfg, ds.classes.len(), device)?;
+        let class_weights = match cfg.model.arch {
+            crate::config::Arch::SegNet => {
+                let w = crate::class_weights::of_training_split(ds)?;
+                let t =
+                    Tensor::from_vec(w.weight.iter().map(|&v| v as f32).collect::<Vec<_>>(), w.weight.len(), device)?;
+                net.set_class_weights(Some(t));
+                Some(w)
+            }
+            crate::config::Arch::DeepLabV3Plus => None,
+        };
         let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
         let adam = match cfg.train.optimizer {
             OptimizerKind::Adam => AdamConfig::adam(cfg.train.lr),
@@ -359,6 +385,7 @@ impl<'a> Trainer<'a> {
             schedule,
             state: LoopState::default(),
             last_checkpoint: None,
+            class_weights,
         })
     }
 
