@@ -449,20 +449,13 @@ pub fn config(args: &ConfigCmdArgs) -> Result<()> {
 
 pub fn plot(args: &PlotArgs) -> Result<()> {
     let mut runs = Vec::new();
-    for run in &args.runs {
+    for (run, name) in args.runs.iter().zip(RunDir::legend_names(&args.runs)) {
         let dir = RunDir::new(run);
         let logs = dir.epoch_logs()?;
         if logs.is_empty() {
             bail!("{}: no epoch in its metrics.jsonl yet (is it a run folder?)", dir.metrics().display());
         }
-        runs.push((dir.name(), logs));
-    }
-    // Two runs of one name (`a/quick`, `b/quick`) are told apart by their paths.
-    let names: Vec<&String> = runs.iter().map(|r| &r.0).collect();
-    if (1..names.len()).any(|i| names[..i].contains(&names[i])) {
-        for (r, path) in runs.iter_mut().zip(&args.runs) {
-            r.0 = path.display().to_string();
-        }
+        runs.push((name, logs));
     }
     let out = match (&args.out, args.runs.as_slice()) {
         (Some(out), _) => out.clone(),

@@ -66,11 +66,7 @@ pub fn cross_entropy2d_portable(
     check(logits, targets, class_weights)?;
     let (b, _, h, w) = logits.dims4()?;
     let dtype = logits.dtype();
-    let log_p = candle_nn::ops::log_softmax(logits, 1)?; // (B, C, H, W)
-    let valid = targets.ne(ignore_index)?; // (B, H, W) u8
-    let safe = valid.where_cond(targets, &targets.zeros_like()?)?; // ignored → class 0
-    let picked = log_p.gather(&safe.unsqueeze(1)?.contiguous()?, 1)?.squeeze(1)?; // (B, H, W)
-    let valid = valid.to_dtype(dtype)?;
+    let (picked, valid, safe) = log_p_at_targets(logits, targets, ignore_index)?;
     let weight = match class_weights {
         None => valid,
         Some(cw) => {
@@ -85,14 +81,22 @@ pub fn cross_entropy2d_portable(
     num / den
 }
 
+/// `log softmax(x)_y` at every pixel `(B, H, W)` (class 0's at ignored pixels), the mask of
+/// the pixels that count (1, in the logits' dtype), and the targets with ignored pixels
+/// read as class 0.
+fn log_p_at_targets(logits: &Tensor, targets: &Tensor, ignore_index: u32) -> Result<(Tensor, Tensor, Tensor)> {
+    let log_p = candle_nn::ops::log_softmax(logits, 1)?; // (B, C, H, W)
+    let valid = targets.ne(ignore_index)?; // (B, H, W) u8
+    let safe = valid.where_cond(targets, &targets.zeros_like()?)?; // ignored → class 0
+    let picked = log_p.gather(&safe.unsqueeze(1)?.contiguous()?, 1)?.squeeze(1)?; // (B, H, W)
+    Ok((picked, valid.to_dtype(logits.dtype())?, safe))
+}
+
 /// The per-pixel cross-entropy `−log softmax(x)_y`, `(B, H, W)`, 0 at ignored pixels.
 pub fn pixel_cross_entropy(logits: &Tensor, targets: &Tensor, ignore_index: u32) -> Result<Tensor> {
     check(logits, targets, None)?;
-    let log_p = candle_nn::ops::log_softmax(logits, 1)?; // (B, C, H, W)
-    let valid = targets.ne(ignore_index)?; // (B, H, W) u8
-    let safe = valid.where_cond(targets, &targets.zeros_like()?)?;
-    let picked = log_p.gather(&safe.unsqueeze(1)?.contiguous()?, 1)?.squeeze(1)?; // (B, H, W)
-    (picked * valid.to_dtype(logits.dtype())?)?.neg()
+    let (picked, valid, _) = log_p_at_targets(logits, targets, ignore_index)?;
+    (picked * valid)?.neg()
 }
 
 /// OHEM cross-entropy as AttaNet's and BiSeNet's `OhemCELoss(thresh, n_min)` computes it:

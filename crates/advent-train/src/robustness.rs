@@ -88,7 +88,7 @@ pub fn sweep(
         labels: EvalLabels::LabelFree.as_str().to_string(),
         runs: Vec::new(),
     };
-    for run in runs {
+    for (run, name) in runs.iter().zip(RunDir::legend_names(runs)) {
         let (cfg, net, device) = load_run(run)?;
         if cfg.data.kind != DataKind::WeatherWorld {
             return Err(TrainError::config(
@@ -108,17 +108,16 @@ pub fn sweep(
         let mut scores = Vec::new();
         for &level in levels {
             let dir = sweep::level_dir(&cache, &synth, axis, level);
-            let name = sweep::level_name(axis, level);
+            let label = sweep::level_name(axis, level);
             let rendered = sweep::render(&synth, axis, level, &drives, &dir, &|_, _| {})?;
             if rendered > 0 {
-                observer.info(&format!("{name}: rendered {rendered} drives into {}", dir.display()));
+                observer.info(&format!("{label}: rendered {rendered} drives into {}", dir.display()));
             }
             let ds = Dataset::open(&dir, &LoadOptions::default())?;
             let ev = evaluate(&net, &ds, &cfg, Split::Test, EvalLabels::LabelFree, &device, observer)?;
             let rec = ev.record(cfg.eval.absent);
             observer.info(&format!(
-                "{}: {name}: mIoU {}",
-                RunDir::new(run).name(),
+                "{name}: {label}: mIoU {}",
                 rec.overall.miou.map_or("undefined".to_string(), |v| format!("{v:.2}"))
             ));
             scores.push(LevelScore {
@@ -130,13 +129,7 @@ pub fn sweep(
                 mvc16: rec.temporal.and_then(|t| t.mvc16),
             });
         }
-        out.runs.push(RunSweep { name: RunDir::new(run).name(), run: run.clone(), levels: scores });
-    }
-    let names: Vec<String> = out.runs.iter().map(|r| r.name.clone()).collect();
-    if (1..names.len()).any(|i| names[..i].contains(&names[i])) {
-        for r in &mut out.runs {
-            r.name = r.run.display().to_string();
-        }
+        out.runs.push(RunSweep { name, run: run.clone(), levels: scores });
     }
     Ok(out)
 }

@@ -128,6 +128,16 @@ impl RunDir {
         self.root.file_name().map_or_else(|| self.root.display().to_string(), |n| n.to_string_lossy().into_owned())
     }
 
+    /// The legend names of several runs: each folder's [`RunDir::name`], or every run's
+    /// whole path where two share a name (`a/quick`, `b/quick`).
+    pub fn legend_names(runs: &[PathBuf]) -> Vec<String> {
+        let names: Vec<String> = runs.iter().map(|r| RunDir::new(r).name()).collect();
+        if (1..names.len()).any(|i| names[..i].contains(&names[i])) {
+            return runs.iter().map(|r| r.display().to_string()).collect();
+        }
+        names
+    }
+
     /// Redraws [`RunDir::curves`] from the epoch logs (atomically).
     pub fn write_curves(&self) -> Result<()> {
         let runs = [(self.name(), self.epoch_logs()?)];
