@@ -38,24 +38,46 @@ pub fn keep_mask(n: usize, p: f32, seed: u64) -> Vec<bool> {
 /// error. The mask is one constant tensor on `x`'s device and dtype, so the gradient with
 /// respect to `x` is `mask / (1 − p)`.
 pub fn dropout(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
+    if check_p(p)? {
+        return Ok(x.clone());
+    }
+    x.mul(&mask(x, x.dims(), p, seed)?)
+}
+
+/// Channel dropout, PyTorch's `nn.Dropout2d` in training: `x` (B, C, H, W) with each whole
+/// plane `(b, c)` kept with probability `1 − p` (scaled by `1/(1 − p)`) or zeroed. The keep
+/// decisions are those of [`keep_mask`] for `B·C` elements in `(b, c)` row-major order, so
+/// the mask is [`dropout`]'s on a `(B, C)` tensor, broadcast over each plane.
+pub fn dropout2d(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
+    let (b, c, _, _) = x.dims4()?;
+    if check_p(p)? {
+        return Ok(x.clone());
+    }
+    x.broadcast_mul(&mask(x, &[b, c, 1, 1], p, seed)?)
+}
+
+/// An error unless `p` is in `[0, 1)`; `true` when it is 0 (nothing is dropped).
+fn check_p(p: f32) -> Result<bool> {
     if !(0.0..1.0).contains(&p) {
         bail!("dropout: drop probability must be in [0, 1), is {p}")
     }
-    if p == 0.0 {
-        return Ok(x.clone());
-    }
-    let keep = keep_mask(x.elem_count(), p, seed);
+    Ok(p == 0.0)
+}
+
+/// The scaled keep-mask of `shape` (its element count drawn from `seed`) in `x`'s dtype, on
+/// `x`'s device.
+fn mask(x: &Tensor, shape: &[usize], p: f32, seed: u64) -> Result<Tensor> {
+    let keep = keep_mask(shape.iter().product(), p, seed);
     let scale = 1.0 / (1.0 - p as f64);
-    let mask = match x.dtype() {
+    match x.dtype() {
         DType::F64 => {
             let v: Vec<f64> = keep.iter().map(|&k| if k { scale } else { 0.0 }).collect();
-            Tensor::from_vec(v, x.shape(), x.device())?
+            Tensor::from_vec(v, shape, x.device())
         }
         DType::F32 | DType::F16 | DType::BF16 => {
             let v: Vec<f32> = keep.iter().map(|&k| if k { scale as f32 } else { 0.0 }).collect();
-            Tensor::from_vec(v, x.shape(), x.device())?.to_dtype(x.dtype())?
+            Tensor::from_vec(v, shape, x.device())?.to_dtype(x.dtype())
         }
         dt => bail!("dropout: wants a float tensor, got {dt:?}"),
-    };
-    x.mul(&mask)
+    }
 }

@@ -5,7 +5,7 @@
 use advent_testkit as common;
 use advent_testkit::device_tests;
 
-use advent_nn::dropout::{dropout, keep_mask};
+use advent_nn::dropout::{dropout, dropout2d, keep_mask};
 use candle_core::{DType, Device, Result, Tensor, Var};
 use common::{assert_close, check_grad, rand_tensor, to_vec};
 
@@ -135,7 +135,28 @@ fn bad_p_is_error(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// Channel dropout: each (b, c) plane is all kept (scaled by 1/(1 − p)) or all zero, as the
+/// reference rule says for B·C draws in (b, c) order; its gradient against finite
+/// differences; p = 0 is the identity and a rank other than 4 is refused.
+fn channel_dropout(dev: &Device) -> Result<()> {
+    let (b, c, h, w) = (3, 7, 2, 5);
+    let x = rand_tensor(&[b, c, h, w], 5, dev)?;
+    let (p, seed) = (0.4f32, 2024u64);
+    let y = to_vec(&dropout2d(&x, p, seed)?)?;
+    let xv = to_vec(&x)?;
+    let keep = reference_keep(b * c, p as f64, seed);
+    assert!(keep.iter().any(|&k| k) && keep.iter().any(|&k| !k), "the draw keeps some planes and drops some");
+    let want: Vec<f64> =
+        (0..b * c * h * w).map(|i| if keep[i / (h * w)] { xv[i] / (1.0 - p as f64) } else { 0.0 }).collect();
+    assert_close(&y, &want, 1e-12, "dropout2d values");
+    check_grad(|t| dropout2d(t, p, seed), &x, 1e-7)?;
+    assert_eq!(to_vec(&dropout2d(&x, 0.0, seed)?)?, xv);
+    assert!(dropout2d(&x.flatten_from(2)?, p, seed).is_err());
+    Ok(())
+}
+
 device_tests!(
+    channel_dropout,
     mask_follows_rule,
     same_seed_same_output,
     different_seed_different_mask,
