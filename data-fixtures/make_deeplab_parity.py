@@ -93,6 +93,19 @@ def value(name: str, shape) -> np.ndarray:
     return v.astype(np.float32).reshape(shape)
 
 
+def fill_by_formula(m: torch.nn.Module, skip=lambda name: False) -> list:
+    """Sets every state_dict entry of `m` but the BatchNorm counters (and those `skip` names)
+    to its formula value; returns [[name, shape], ...] of those set, in state_dict order."""
+    names = []
+    with torch.no_grad():
+        for name, t in m.state_dict().items():
+            if name.endswith("num_batches_tracked") or skip(name):
+                continue
+            names.append([name, list(t.shape)])
+            t.copy_(torch.from_numpy(value(name, tuple(t.shape))))
+    return names
+
+
 def model(backbone: str, in_channels: int, classes: int) -> torch.nn.Module:
     return smp.DeepLabV3Plus(backbone, encoder_weights=None, in_channels=in_channels, classes=classes)
 
@@ -109,14 +122,7 @@ def counts(backbone: str, in_channels: int, classes: int, h: int, w: int) -> dic
 def main() -> None:
     torch.manual_seed(0)
     m = model("resnet18", 3, 5)
-    sd = m.state_dict()
-    names = []
-    with torch.no_grad():
-        for name, t in sd.items():
-            if name.endswith("num_batches_tracked"):
-                continue
-            names.append([name, list(t.shape)])
-            t.copy_(torch.from_numpy(value(name, tuple(t.shape))))
+    names = fill_by_formula(m)
     m = m.eval().double()
     # The image: u_i of the name "input", as f32.
     x = torch.from_numpy(uniform("input", 2 * 3 * 64 * 96).astype(np.float32).reshape(2, 3, 64, 96))

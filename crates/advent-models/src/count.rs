@@ -12,6 +12,8 @@
 
 use advent_nn::conv::ConvParams;
 
+use crate::attanet::{AttaNetConfig, ATTANET_CHANNELS, AUX_OUT_CHANNELS, STRIP_KEY_CHANNELS};
+use crate::bisenetv2::{BiSeNetV2Config, AUX_CHANNELS, EXPANSION, HEAD_CHANNELS};
 use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
 use crate::resnet::ResNetConfig;
 use crate::segnet::SegNetConfig;
@@ -158,6 +160,132 @@ pub fn segnet(cfg: &SegNetConfig, hw: (usize, usize)) -> Counts {
     c
 }
 
+/// Counts of BiSeNetV2's inference network (backbone and main head, not the auxiliary heads)
+/// on one `(h, w)` image (`h`, `w` multiples of 32). The stride-2 convs (padding 1) and the
+/// 3×3/2/1 pools round odd sizes up, as PyTorch's do.
+pub fn bisenetv2(cfg: &BiSeNetV2Config, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    let k3 = |stride| ConvParams { stride, padding: 1, dilation: 1 };
+    let one = ConvParams::default();
+    // The detail branch.
+    let (mut cur, mut cin) = (hw, cfg.in_channels);
+    for (i, &ch) in cfg.detail().iter().enumerate() {
+        for j in 0..if i == 0 { 2 } else { 3 } {
+            cur = c.conv_bn(if j == 0 { cin } else { ch }, ch, 3, k3(if j == 0 { 2 } else { 1 }), cur);
+        }
+        cin = ch;
+    }
+    let detail = cur;
+    // The stem.
+    let (s, mid) = (cfg.semantic(), cfg.stem_mid());
+    let first = c.conv_bn(cfg.in_channels, s[0], 3, k3(2), hw);
+    c.conv_bn(s[0], mid, 1, one, first);
+    let mut cur = c.conv_bn(mid, s[0], 3, k3(2), first);
+    cur = c.conv_bn(2 * s[0], s[0], 3, k3(1), cur);
+    // Gather-and-expansion layers.
+    for (cin, cout, stride) in cfg.ge_layers().into_iter().flatten() {
+        let input = cur;
+        let m = cin * EXPANSION;
+        cur = c.conv_bn(cin, cin, 3, k3(1), cur);
+        cur = c.conv(cin, m, 3, cin, false, k3(stride), cur);
+        c.bn(m);
+        if stride != 1 {
+            cur = c.conv(m, m, 3, m, false, k3(1), cur);
+            c.bn(m);
+            let down = c.conv(cin, cin, 3, cin, false, k3(stride), input);
+            c.bn(cin);
+            c.conv_bn(cin, cout, 1, one, down);
+        }
+        cur = c.conv_bn(m, cout, 1, one, cur);
+    }
+    // The context embedding: BatchNorm and a 1×1 on the pooled map, then a 3×3.
+    let ch = s[3];
+    c.bn(ch);
+    c.conv_bn(ch, ch, 1, one, (1, 1));
+    let semantic = c.conv_bn(ch, ch, 3, k3(1), cur);
+    // The aggregation: two depthwise-separable convs (pointwise with bias), three 3×3.
+    for at in [detail, semantic] {
+        let hw = c.conv(ch, ch, 3, ch, false, k3(1), at);
+        c.bn(ch);
+        c.conv(ch, ch, 1, 1, true, one, hw);
+    }
+    c.conv_bn(ch, ch, 3, k3(2), detail);
+    c.conv_bn(ch, ch, 3, k3(1), semantic);
+    c.conv_bn(ch, ch, 3, k3(1), detail);
+    c += fcn_head(ch, cfg.scaled(HEAD_CHANNELS), 1, cfg.num_classes, detail);
+    c
+}
+
+/// Counts of AttaNet's inference network (encoder, fusion, strip attention and the main
+/// output) on one `(h, w)` image (`h`, `w` multiples of 32). The strip attention's two batched
+/// products count as `FlopCounterMode` counts them: 2·W·K·HW for q·k and 2·C·W·HW for
+/// v·attention at the 1/16 map.
+pub fn attanet(cfg: &AttaNetConfig, hw: (usize, usize)) -> Counts {
+    let enc = cfg.encoder();
+    let (mut c, sizes) = resnet_walk(&enc, hw);
+    let ch = enc.out_channels();
+    let (m, key) = (cfg.scaled(ATTANET_CHANNELS), cfg.scaled(STRIP_KEY_CHANNELS));
+    let (s16, s32) = (sizes[4], sizes[5]);
+    let k3 = ConvParams { stride: 1, padding: 1, dilation: 1 };
+    let one = ConvParams::default();
+    c.conv_bn(ch[4], m, 3, k3, s16); // conv_head16
+    c.conv_bn(m + ch[5], m, 1, one, s16); // afm.conv
+    c.conv_bn(m, m, 1, one, (1, 1)); // afm.conv_atten, bn_atten
+    c.conv_bn(ch[5], m, 3, k3, s32); // conv_head32
+    c.conv_bn(m, m, 3, k3, s16); // conv_head1
+    c.conv_bn(m, key, 1, one, s16);
+    c.conv_bn(m, key, 1, one, s16);
+    c.conv_bn(m, m, 1, one, s16);
+    let (w, hw16) = (s16.1 as u64, (s16.0 * s16.1) as u64);
+    c.flops += 2 * w * key as u64 * hw16 + 2 * m as u64 * w * hw16;
+    let s8 = sizes[3];
+    c.conv_bn(m, m, 3, k3, s8); // conv_head2
+    c += attanet_output(m, m, cfg.num_classes, s8);
+    c
+}
+
+/// Counts of AttaNet's two auxiliary outputs (training only) on one `(h, w)` image.
+pub fn attanet_aux(cfg: &AttaNetConfig, hw: (usize, usize)) -> Counts {
+    let enc = cfg.encoder();
+    let sizes = resnet_feature_sizes(&enc, hw);
+    let (m, aux) = (cfg.scaled(ATTANET_CHANNELS), cfg.scaled(AUX_OUT_CHANNELS));
+    attanet_output(m, aux, cfg.num_classes, sizes[4])
+        + attanet_output(enc.out_channels()[3], aux, cfg.num_classes, sizes[3])
+}
+
+/// AttaNet's `AttaNetOutput`: 3×3 conv-BN(-ReLU) `cin → mid`, 1×1 without bias to the
+/// classes, on a `(h, w)` map.
+fn attanet_output(cin: usize, mid: usize, classes: usize, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    c.conv_bn(cin, mid, 3, ConvParams { stride: 1, padding: 1, dilation: 1 }, hw);
+    c.conv(mid, classes, 1, 1, false, ConvParams::default(), hw);
+    c
+}
+
+/// Counts of BiSeNetV2's four auxiliary heads (training only) on one `(h, w)` image.
+pub fn bisenetv2_aux(cfg: &BiSeNetV2Config, (h, w): (usize, usize)) -> Counts {
+    let s = cfg.semantic();
+    let mut c = Counts::default();
+    for i in 0..4 {
+        let stride = 4 << i;
+        let at = (h.div_ceil(stride), w.div_ceil(stride));
+        c += fcn_head(s[i], cfg.scaled(AUX_CHANNELS[i]), 2, cfg.num_classes, at);
+    }
+    c
+}
+
+/// mmseg's `FCNHead`: `n` 3×3 conv-BN(-ReLU) units `cin → mid → mid`, a 1×1 classifier with
+/// bias, on a `(h, w)` map.
+fn fcn_head(cin: usize, mid: usize, n: usize, classes: usize, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    let p = ConvParams { stride: 1, padding: 1, dilation: 1 };
+    for i in 0..n {
+        c.conv_bn(if i == 0 { cin } else { mid }, mid, 3, p, hw);
+    }
+    c.conv(mid, classes, 1, 1, true, ConvParams::default(), hw);
+    c
+}
+
 /// Counts of DeepLabv3+ on one `(h, w)` image (`h`, `w` multiples of 16).
 pub fn deeplab_v3_plus(cfg: &DeepLabV3PlusConfig, hw: (usize, usize)) -> Counts {
     let enc = cfg.encoder();
@@ -186,6 +314,20 @@ impl ResNetConfig {
     /// [`resnet`] of this configuration.
     pub fn counts(&self, hw: (usize, usize)) -> Counts {
         resnet(self, hw)
+    }
+}
+
+impl AttaNetConfig {
+    /// [`attanet`] of this configuration (the inference network).
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        attanet(self, hw)
+    }
+}
+
+impl BiSeNetV2Config {
+    /// [`bisenetv2`] of this configuration (the inference network).
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        bisenetv2(self, hw)
     }
 }
 

@@ -188,6 +188,14 @@ impl Mode {
         matches!(self, Mode::Train { .. })
     }
 
+    /// The dropout seed of `Train`, `None` in evaluation.
+    pub fn dropout_seed(self) -> Option<u64> {
+        match self {
+            Mode::Eval => None,
+            Mode::Train { dropout_seed } => Some(dropout_seed),
+        }
+    }
+
     fn aspp_dropout(self) -> AsppDropout {
         match self {
             Mode::Eval => AsppDropout::Off,

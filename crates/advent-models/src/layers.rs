@@ -6,7 +6,7 @@
 //! `running_mean`, `running_var`), so a state_dict loads by name. Nothing here knows which
 //! model it belongs to.
 
-use advent_nn::conv::{conv2d, depthwise_conv2d, ConvParams};
+use advent_nn::conv::{conv2d, depthwise_conv2d, depthwise_conv2d_multiplier, ConvParams};
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
@@ -24,6 +24,11 @@ pub(crate) enum WeightInit {
     KaimingUniformFanIn,
     /// smp's `initialize_head`: `xavier_uniform_`, U(±sqrt(6 / ((Cin/groups + Cout)·k²))).
     XavierUniform,
+    /// `normal_(0, std)`: mmseg's decode heads' `conv_seg` (std 0.01).
+    Normal(f64),
+    /// `kaiming_normal_(a=1)` (fan_in, leaky-ReLU gain 1): N(0, 1 / (Cin/groups·k²)),
+    /// AttaNet's convs outside its ResNet.
+    NormalFanIn,
 }
 
 impl WeightInit {
@@ -40,6 +45,8 @@ impl WeightInit {
                 let bound = (6.0 / ((cin_per_group + cout) as f64 * k2)).sqrt();
                 Init::Uniform { lo: -bound, up: bound }
             }
+            WeightInit::Normal(stdev) => Init::Randn { mean: 0.0, stdev },
+            WeightInit::NormalFanIn => Init::Randn { mean: 0.0, stdev: (1.0 / (cin_per_group as f64 * k2)).sqrt() },
         }
     }
 }
@@ -80,7 +87,9 @@ impl Conv2d {
     }
 }
 
-/// `nn.Conv2d(c, c, k, stride, padding, dilation, groups=c, bias=False)`: weight (C, 1, k, k).
+/// `nn.Conv2d(c, m·c, k, stride, padding, dilation, groups=c, bias=False)`: weight
+/// (m·C, 1, k, k), output channel `o` reading input channel `o / m` (m = 1: a plain
+/// depthwise conv).
 #[derive(Clone, Debug)]
 pub(crate) struct DepthwiseConv2d {
     weight: Tensor,
@@ -90,13 +99,29 @@ pub(crate) struct DepthwiseConv2d {
 impl DepthwiseConv2d {
     /// A square depthwise conv without bias.
     pub(crate) fn new(c: usize, k: usize, params: ConvParams, init: WeightInit, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints((c, 1, k, k), "weight", init.init(c, 1, k))?;
+        Self::with_multiplier(c, 1, k, params, init, vb)
+    }
+
+    /// A square depthwise conv without bias and `m` outputs per input channel.
+    pub(crate) fn with_multiplier(
+        c: usize,
+        m: usize,
+        k: usize,
+        params: ConvParams,
+        init: WeightInit,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints((c * m, 1, k, k), "weight", init.init(c * m, 1, k))?;
         Ok(Self { weight, params })
     }
 
-    /// (B, C, H, W) → (B, C, Ho, Wo).
+    /// (B, C, H, W) → (B, m·C, Ho, Wo).
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        depthwise_conv2d(x, &self.weight, self.params)
+        if self.weight.dim(0)? == x.dim(1)? {
+            depthwise_conv2d(x, &self.weight, self.params)
+        } else {
+            depthwise_conv2d_multiplier(x, &self.weight, self.params)
+        }
     }
 }
 
@@ -161,6 +186,93 @@ impl SeparableConv2d {
     /// (B, Cin, H, W) → (B, Cout, H, W).
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.pointwise.forward(&self.depthwise.forward(x)?)
+    }
+}
+
+/// The `(H, W)` of a model's input `x` (B, C, H, W), or an error naming the `model` unless
+/// `C` is `in_channels` and `H` and `W` are multiples of `stride`.
+pub(crate) fn check_input(model: &str, x: &Tensor, in_channels: usize, stride: usize) -> Result<(usize, usize)> {
+    let (_, c, h, w) = x.dims4()?;
+    if c != in_channels || h % stride != 0 || w % stride != 0 {
+        candle_core::bail!(
+            "{model}: input {:?} must have {in_channels} channels and a height and width that are multiples of {stride}",
+            x.dims()
+        )
+    }
+    Ok((h, w))
+}
+
+/// How a conv is grouped.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum Groups {
+    /// `groups = 1`.
+    Dense,
+    /// `groups = cin` with `m` outputs per input channel.
+    Depthwise(usize),
+}
+
+/// What follows a conv.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum After {
+    /// BatchNorm, then ReLU.
+    BnRelu,
+    /// BatchNorm alone.
+    Bn,
+    /// Nothing; the conv has a bias (mmcv's `bias="auto"` without a norm).
+    Bias,
+}
+
+#[derive(Clone, Debug)]
+enum Conv {
+    Dense(Conv2d),
+    Depthwise(DepthwiseConv2d),
+}
+
+/// mmcv's `ConvModule` (and AttaNet's `ConvBNReLU`): a square conv (padding `k / 2`), then
+/// what `After` says; weight at `{vb}.conv.weight`, BatchNorm at `{vb}.bn.*`.
+#[derive(Clone, Debug)]
+pub(crate) struct Unit {
+    conv: Conv,
+    bn: Option<BatchNorm>,
+    relu: bool,
+}
+
+impl Unit {
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        groups: Groups,
+        after: After,
+        init: WeightInit,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let p = ConvParams { stride, padding: k / 2, dilation: 1 };
+        let cvb = vb.pp("conv");
+        let conv = match groups {
+            Groups::Dense => Conv::Dense(Conv2d::new(cin, cout, k, p, after == After::Bias, init, cvb)?),
+            Groups::Depthwise(m) => {
+                debug_assert!(after != After::Bias && cout == m * cin);
+                Conv::Depthwise(DepthwiseConv2d::with_multiplier(cin, m, k, p, init, cvb)?)
+            }
+        };
+        let bn = if after == After::Bias { None } else { Some(batch_norm(cout, vb.pp("bn"))?) };
+        Ok(Unit { conv, bn, relu: after == After::BnRelu })
+    }
+
+    /// (B, Cin, H, W) → (B, Cout, Ho, Wo); `train` selects BatchNorm's batch statistics.
+    pub(crate) fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = match &self.conv {
+            Conv::Dense(c) => c.forward(x)?,
+            Conv::Depthwise(c) => c.forward(x)?,
+        };
+        match (&self.bn, self.relu) {
+            (Some(bn), true) => bn.forward_relu_t(&y, train),
+            (Some(bn), false) => bn.forward_t(&y, train),
+            (None, _) => Ok(y),
+        }
     }
 }
 

@@ -1,8 +1,13 @@
 //! The networks: ResNet-18/34/50 backbones with torchvision's layout and parameter names, and
 //! DeepLabv3+ exactly as segmentation_models.pytorch (smp 0.6.0) builds `DeepLabV3Plus`, with
 //! its state_dict names, so that a state_dict exported from smp to safetensors loads as it is
-//! (`shared/design/SPEC.md` §4). Both take a width multiplier and any number of input
-//! channels; [`count`] gives parameters and FLOPs of any configuration without building it.
+//! (`shared/design/SPEC.md` §4); and three of the paper's baselines, each with its reference's
+//! state_dict names, its parameter and FLOP counts equal to the reference's, and (where the
+//! reference runs) its logits checked against it: SegNet (VGG-16 with index unpooling),
+//! BiSeNetV2 (mmsegmentation's, with its four auxiliary heads) and AttaNet (the authors',
+//! ResNet-18 with attention fusion and strip attention, two auxiliary outputs). All take a
+//! width multiplier and any number of input channels; [`count`] gives parameters and FLOPs
+//! of any configuration without building it.
 //! Training ops come from `advent-nn` (max pool, bilinear resize, gemm-backward convs,
 //! depthwise conv, seeded dropout); BatchNorm from `candle_nn`. Trainers call
 //! [`DeepLabV3Plus::forward_mode`], whose dropout is reproducible; [`ConvBnRelu`] is public
@@ -53,6 +58,8 @@
 //! # }
 //! ```
 
+mod attanet;
+mod bisenetv2;
 pub mod count;
 mod deeplab;
 mod layers;
@@ -60,6 +67,14 @@ pub mod pretrained;
 mod resnet;
 mod segnet;
 
+pub use attanet::{
+    strip_attention, AttaNet, AttaNetConfig, ATTANET_CHANNELS, ATTANET_STRIDE, AUX_OUT_CHANNELS, OUT_DROPOUT,
+    STRIP_KEY_CHANNELS,
+};
+pub use bisenetv2::{
+    BiSeNetV2, BiSeNetV2Config, HeadOutputs, AUX_CHANNELS, BISENET_STRIDE, DETAIL_CHANNELS, EXPANSION, HEAD_CHANNELS,
+    HEAD_DROPOUT, SEMANTIC_CHANNELS,
+};
 pub use count::Counts;
 pub use deeplab::{
     DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ASPP_DROPOUT, ATROUS_RATES, DECODER_CHANNELS, HIGHRES_CHANNELS,
@@ -84,4 +99,21 @@ pub enum ConfigError {
     /// An output stride other than 8, 16 or 32.
     #[error("output_stride must be 8, 16 or 32, is {0}")]
     OutputStride(usize),
+}
+
+impl ConfigError {
+    /// An error unless `width` is positive and finite and there are input channels and
+    /// classes.
+    pub fn check(width: f64, in_channels: usize, num_classes: usize) -> Result<(), ConfigError> {
+        if !(width.is_finite() && width > 0.0) {
+            return Err(ConfigError::Width(width));
+        }
+        if in_channels == 0 {
+            return Err(ConfigError::InChannels);
+        }
+        if num_classes == 0 {
+            return Err(ConfigError::NumClasses);
+        }
+        Ok(())
+    }
 }

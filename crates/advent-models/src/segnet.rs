@@ -22,7 +22,7 @@
 
 use advent_nn::conv::ConvParams;
 use advent_nn::pool::{max_pool2d_with_indices, max_unpool2d};
-use candle_core::{bail, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::layers::{batch_norm, BatchNorm, Conv2d, WeightInit};
@@ -50,16 +50,7 @@ impl SegNetConfig {
     /// An error unless the width is positive and finite and there are input channels and
     /// classes.
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
-        if !(self.width.is_finite() && self.width > 0.0) {
-            return Err(ConfigError::Width(self.width));
-        }
-        if self.in_channels == 0 {
-            return Err(ConfigError::InChannels);
-        }
-        if self.num_classes == 0 {
-            return Err(ConfigError::NumClasses);
-        }
-        Ok(())
+        ConfigError::check(self.width, self.in_channels, self.num_classes)
     }
 
     /// Channels of encoder stage `s` (0-based) at this width.
@@ -140,14 +131,7 @@ impl SegNet {
     /// `mode` selects BatchNorm's batch statistics (training) or running ones; SegNet has no
     /// dropout.
     pub fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let (_, c, h, w) = x.dims4()?;
-        if c != self.cfg.in_channels || h % SEGNET_STRIDE != 0 || w % SEGNET_STRIDE != 0 {
-            bail!(
-                "SegNet: input {:?} must have {} channels and a height and width that are multiples of {SEGNET_STRIDE}",
-                x.dims(),
-                self.cfg.in_channels
-            )
-        }
+        crate::layers::check_input("SegNet", x, self.cfg.in_channels, SEGNET_STRIDE)?;
         let train = mode.is_train();
         let mut y = x.clone();
         // (indices, the size before the pool) of every stage.

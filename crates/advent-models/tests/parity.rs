@@ -17,59 +17,16 @@ use advent_models::{Backbone, DeepLabV3Plus};
 use advent_testkit::{max_abs_diff, names_and_shapes, safetensors_metadata};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::deeplab;
+use common::{deeplab, fill_by_formula, formula_input, max_abs};
 
 fn fixture() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/parity/deeplabv3plus_resnet18.safetensors")
 }
 
-fn fnv1a64(name: &str) -> u64 {
-    name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
-}
-
-/// u_i in [-1, 1) for the tensor `name`, i in 0..n (the script's formula).
-fn uniform(name: &str, n: usize) -> Vec<f64> {
-    let seed = fnv1a64(name);
-    (1..=n as u64)
-        .map(|i| {
-            let mut z = seed.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            z ^= z >> 30;
-            z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z ^= z >> 27;
-            z = z.wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 11) as f64 * 2f64.powi(-53) * 2.0 - 1.0
-        })
-        .collect()
-}
-
-/// The script's value for every element of `name`, rounded to f32.
-fn value(name: &str, shape: &[usize]) -> Vec<f32> {
-    let u = uniform(name, shape.iter().product());
-    let f: Box<dyn Fn(f64) -> f64> = if name.ends_with("running_var") {
-        Box::new(|u| 1.0 + u / 4.0)
-    } else if name.ends_with("running_mean") {
-        Box::new(|u| u / 10.0)
-    } else if shape.len() == 1 && name.ends_with("weight") {
-        Box::new(|u| 1.0 + u / 4.0)
-    } else if shape.len() == 1 && name.ends_with("bias") {
-        Box::new(|u| u / 10.0)
-    } else if shape.len() == 4 {
-        let fan_in = (shape[1] * shape[2] * shape[3]) as f64;
-        Box::new(move |u| u * (4.5 / fan_in).sqrt())
-    } else {
-        panic!("no formula for {name} {shape:?}")
-    };
-    u.into_iter().map(|u| f(u) as f32).collect()
-}
-
 fn filled_model(dtype: DType, dev: &Device) -> Result<(VarMap, DeepLabV3Plus)> {
     let vm = VarMap::new();
     let model = DeepLabV3Plus::new(&deeplab(Backbone::ResNet18, 3, 5, 1.0), VarBuilder::from_varmap(&vm, dtype, dev))?;
-    for (name, var) in vm.data().lock().expect("VarMap lock").iter() {
-        let t = Tensor::from_vec(value(name, var.dims()), var.dims(), dev)?.to_dtype(dtype)?;
-        var.set(&t)?;
-    }
+    fill_by_formula(&vm, dtype, dev)?;
     Ok((vm, model))
 }
 
@@ -88,15 +45,6 @@ fn names_and_shapes_are_smps() -> Result<()> {
     )?;
     assert_eq!(names_and_shapes(&vm), smp);
     Ok(())
-}
-
-fn formula_input(name: &str, shape: (usize, usize, usize, usize), dev: &Device) -> Result<Tensor> {
-    let u: Vec<f32> = uniform(name, shape.0 * shape.1 * shape.2 * shape.3).into_iter().map(|u| u as f32).collect();
-    Tensor::from_vec(u, shape, dev)
-}
-
-fn max_abs(t: &Tensor) -> Result<f64> {
-    t.abs()?.flatten_all()?.max(0)?.to_dtype(DType::F64)?.to_scalar::<f64>()
 }
 
 /// Our logits against PyTorch's for `x`, in f32 and f64, each within its tolerance.

@@ -8,11 +8,10 @@ mod common;
 use advent_models::count;
 use advent_models::{Mode, SegNet, SegNetConfig};
 use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};
-use advent_nn::optim::{split_decay, Adam, AdamConfig};
 use advent_testkit::{names_and_shapes, trainable_params};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::{rand_tensor, reseed};
+use common::{adam_losses, fixed_batch, rand_tensor, reseed};
 
 fn build(cfg: &SegNetConfig) -> Result<(VarMap, SegNet)> {
     let vm = VarMap::new();
@@ -97,18 +96,11 @@ fn loss_falls_on_a_fixed_batch() -> Result<()> {
     let cfg = SegNetConfig { in_channels: 3, num_classes: 4, width: 0.125 };
     let (vm, net) = build(&cfg)?;
     reseed(&vm, &dev)?;
-    let x = rand_tensor(&[2, 3, 32, 64], 3, &dev)?.to_dtype(DType::F32)?;
-    let labels: Vec<u32> =
-        (0..2 * 32 * 64).map(|i| if i % 97 == 0 { IGNORE_INDEX } else { ((i % 64) / 16) as u32 }).collect();
-    let y = Tensor::from_vec(labels, (2, 32, 64), &dev)?;
-    let [decay, no_decay] = split_decay(&vm, 0.0)?;
-    let mut opt = Adam::new(vec![decay, no_decay], AdamConfig::adam(3e-3))?;
-    let mut losses = Vec::new();
-    for step in 0..40 {
+    let (x, y) = fixed_batch(&dev)?;
+    let losses = adam_losses(&vm, 40, |step| {
         let loss = cross_entropy2d(&net.forward_mode(&x, Mode::Train { dropout_seed: step })?, &y, IGNORE_INDEX, None)?;
-        losses.push(loss.to_scalar::<f32>()?);
-        opt.step(&loss.backward()?)?;
-    }
+        Ok((loss.clone(), loss))
+    })?;
     assert!(losses[39] < 0.3 * losses[0], "loss {} → {}", losses[0], losses[39]);
     Ok(())
 }

@@ -46,3 +46,135 @@ pub fn reseed(vm: &VarMap, dev: &Device) -> Result<()> {
     }
     Ok(())
 }
+
+fn fnv1a64(name: &str) -> u64 {
+    name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
+}
+
+/// u_i in [-1, 1) for the tensor `name`, i in 0..n (the formula of
+/// data-fixtures/make_deeplab_parity.py).
+pub fn uniform(name: &str, n: usize) -> Vec<f64> {
+    let seed = fnv1a64(name);
+    (1..=n as u64)
+        .map(|i| {
+            let mut z = seed.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            z ^= z >> 30;
+            z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z ^= z >> 27;
+            z = z.wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 * 2f64.powi(-53) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// The script's value for every element of `name`, rounded to f32.
+pub fn value(name: &str, shape: &[usize]) -> Vec<f32> {
+    let u = uniform(name, shape.iter().product());
+    let f: Box<dyn Fn(f64) -> f64> = if name.ends_with("running_var") {
+        Box::new(|u| 1.0 + u / 4.0)
+    } else if name.ends_with("running_mean") {
+        Box::new(|u| u / 10.0)
+    } else if shape.len() == 1 && name.ends_with("weight") {
+        Box::new(|u| 1.0 + u / 4.0)
+    } else if shape.len() == 1 && name.ends_with("bias") {
+        Box::new(|u| u / 10.0)
+    } else if shape.len() == 4 {
+        let fan_in = (shape[1] * shape[2] * shape[3]) as f64;
+        Box::new(move |u| u * (4.5 / fan_in).sqrt())
+    } else {
+        panic!("no formula for {name} {shape:?}")
+    };
+    u.into_iter().map(|u| f(u) as f32).collect()
+}
+
+/// Sets every variable of `vm` to the formula's value of its name (in `dtype`).
+pub fn fill_by_formula(vm: &VarMap, dtype: DType, dev: &Device) -> Result<()> {
+    for (name, var) in vm.data().lock().expect("VarMap lock").iter() {
+        let t = Tensor::from_vec(value(name, var.dims()), var.dims(), dev)?.to_dtype(dtype)?;
+        var.set(&t)?;
+    }
+    Ok(())
+}
+
+/// An input image batch: u_i of `name`, as f32.
+pub fn formula_input(name: &str, shape: (usize, usize, usize, usize), dev: &Device) -> Result<Tensor> {
+    let u: Vec<f32> = uniform(name, shape.0 * shape.1 * shape.2 * shape.3).into_iter().map(|u| u as f32).collect();
+    Tensor::from_vec(u, shape, dev)
+}
+
+/// max |t|, as f64.
+pub fn max_abs(t: &Tensor) -> Result<f64> {
+    t.abs()?.flatten_all()?.max(0)?.to_dtype(DType::F64)?.to_scalar::<f64>()
+}
+
+/// A fixture file of `data-fixtures/parity`.
+pub fn parity_fixture(file: &str) -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data-fixtures/parity").join(file)
+}
+
+/// The `state_dict` names and shapes a fixture's metadata records.
+pub fn fixture_names(path: &std::path::Path) -> std::collections::BTreeMap<String, Vec<usize>> {
+    let meta = advent_testkit::safetensors_metadata(path);
+    let names: Vec<(String, Vec<usize>)> = serde_json::from_str(&meta["state_dict"]).expect("state_dict list");
+    names.into_iter().collect()
+}
+
+/// One row of a fixture's `counts` metadata: the reference's own counts of a configuration.
+#[derive(serde::Deserialize)]
+pub struct CountRow {
+    /// Classes.
+    pub classes: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Parameters of the inference network.
+    pub params: u64,
+    /// Parameters of the auxiliary heads.
+    pub aux_params: u64,
+    /// FLOPs of the inference network on one image.
+    pub flops: u64,
+}
+
+/// The `counts` rows of a fixture's metadata.
+pub fn fixture_counts(path: &std::path::Path) -> Vec<CountRow> {
+    serde_json::from_str(&advent_testkit::safetensors_metadata(path)["counts"]).expect("counts table")
+}
+
+/// `got` against `want` to `tol` (max abs), `want` at least `min_scale` somewhere so the test
+/// can fail.
+pub fn check_close(what: &str, got: &Tensor, want: &Tensor, tol: f64, min_scale: f64) -> Result<()> {
+    assert_eq!(got.dims(), want.dims(), "{what}");
+    let scale = max_abs(want)?;
+    assert!(scale > min_scale, "{what}: values too small to test anything: {scale}");
+    let err = advent_testkit::max_abs_diff(got, want)?;
+    eprintln!("parity {what}: max abs error {err:e} (max |value| {scale:.3})");
+    assert!(err < tol, "{what}: max abs error {err:e} ≥ {tol:e}");
+    Ok(())
+}
+
+/// The fixed batch of the loss-falls tests: images (2, 3, 32, 64) and labels (2, 32, 64)
+/// of four vertical bands, every 97th pixel ignored.
+pub fn fixed_batch(dev: &Device) -> Result<(Tensor, Tensor)> {
+    let x = rand_tensor(&[2, 3, 32, 64], 3, dev)?;
+    let labels: Vec<u32> = (0..2 * 32 * 64)
+        .map(|i| if i % 97 == 0 { advent_nn::loss::IGNORE_INDEX } else { ((i % 64) / 16) as u32 })
+        .collect();
+    Ok((x, Tensor::from_vec(labels, (2, 32, 64), dev)?))
+}
+
+/// `steps` Adam steps (lr 3e-3, no decay) on the variables of `vm`, `step(i)` giving the loss to
+/// record and the loss to minimise of step i; the recorded losses.
+pub fn adam_losses(vm: &VarMap, steps: u64, mut step: impl FnMut(u64) -> Result<(Tensor, Tensor)>) -> Result<Vec<f32>> {
+    use advent_nn::optim::{split_decay, Adam, AdamConfig};
+    let [decay, no_decay] = split_decay(vm, 0.0)?;
+    let mut opt = Adam::new(vec![decay, no_decay], AdamConfig::adam(3e-3))?;
+    let mut losses = Vec::new();
+    for i in 0..steps {
+        let (shown, total) = step(i)?;
+        losses.push(shown.to_scalar::<f32>()?);
+        opt.step(&total.backward()?)?;
+    }
+    Ok(losses)
+}
