@@ -2,7 +2,7 @@
 //! weather world in a temporary folder: the tables printed, the run folder's files, the
 //! pictures written, and bad input refused with the key named.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn cli(cwd: &Path, args: &[&str]) -> Output {
@@ -502,37 +502,77 @@ fn temporal_consistency_and_robustness_sweep() {
     assert!(!o.status.success() && text(&o).contains("1.5"), "{}", text(&o));
 }
 
-/// SegNet through the same engine: with LSM-CE and URs on top (TINY's), and plain; its
-/// median-frequency weights written beside the run; evaluated; FI and another backbone
-/// refused by key.
+/// A baseline `arch` through the same engine: with LSM-CE and URs on top (TINY's), and
+/// plain; evaluated; benched; another backbone refused by key, and FI refused by key too
+/// unless the model has a ResNet encoder (`fi`), where it trains. Returns the folder of the
+/// LSM-CE + URs run and what its `train` printed.
+fn baseline_trains_and_evaluates(cwd: &Path, arch: &str, fi: bool) -> (PathBuf, String) {
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train"];
+        args.extend_from_slice(TINY);
+        let arch = format!("model.arch={arch}");
+        args.extend_from_slice(&["--set", &arch, "--set", "train.epochs=1", "--out", out]);
+        args.extend_from_slice(extra);
+        cli(cwd, &args)
+    };
+    let advent = format!("runs/advent-{arch}");
+    let o = train(&advent, &[]);
+    let printed = text(&o);
+    assert!(o.status.success() && printed.contains("(α, γ, η)"), "{printed}");
+    let o = cli(cwd, &["eval", "--run", &advent]);
+    assert!(o.status.success() && text(&o).contains("| all |"), "{}", text(&o));
+    let o = train(&format!("runs/{arch}"), &["--set", "lsm.enabled=false", "--set", "reg.kind=none"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let set = format!("model.arch={arch}");
+    let o = cli(cwd, &["bench", "--preset", "smoke", "--set", &set, "--iterations", "1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = train("runs/bad", &["--set", "model.backbone=resnet34"]);
+    assert!(!o.status.success() && text(&o).contains("model.backbone") && text(&o).contains(arch), "{}", text(&o));
+    let o = train(&format!("runs/fi-{arch}"), &["--set", "lsm.policy=fi"]);
+    if fi {
+        assert!(o.status.success(), "{}", text(&o));
+    } else {
+        assert!(!o.status.success() && text(&o).contains("lsm.policy") && text(&o).contains(arch), "{}", text(&o));
+    }
+    (cwd.join(advent), printed)
+}
+
+/// SegNet: [`baseline_trains_and_evaluates`], its median-frequency weights written beside the
+/// run and announced; an unknown arch is refused with the valid names.
 #[test]
 fn segnet_trains_and_evaluates_with_and_without_advents_parts() {
     let dir = tempfile::tempdir().unwrap();
     let cwd = dir.path();
-    let train = |out: &str, extra: &[&str]| {
-        let mut args = vec!["train"];
-        args.extend_from_slice(TINY);
-        args.extend_from_slice(&["--set", "model.arch=segnet", "--set", "train.epochs=1", "--out", out]);
-        args.extend_from_slice(extra);
-        cli(cwd, &args)
-    };
-    let o = train("runs/advent-segnet", &[]);
-    let t = text(&o);
-    assert!(o.status.success() && t.contains("median-frequency class weights") && t.contains("(α, γ, η)"), "{t}");
+    let (run, printed) = baseline_trains_and_evaluates(cwd, "segnet", false);
+    assert!(printed.contains("median-frequency class weights"), "{printed}");
     let w: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(cwd.join("runs/advent-segnet/class-weights.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(run.join("class-weights.json")).unwrap()).unwrap();
     assert_eq!(w["weight"].as_array().unwrap().len(), 23);
-    let o = cli(cwd, &["eval", "--run", "runs/advent-segnet"]);
-    assert!(o.status.success() && text(&o).contains("| all |"), "{}", text(&o));
-    let o = train("runs/segnet", &["--set", "lsm.enabled=false", "--set", "reg.kind=none"]);
-    assert!(o.status.success(), "{}", text(&o));
-    let o = cli(cwd, &["bench", "--preset", "smoke", "--set", "model.arch=segnet", "--iterations", "1"]);
-    assert!(o.status.success(), "{}", text(&o));
-    for (set, key) in [("lsm.policy=fi", "lsm.policy"), ("model.backbone=resnet34", "model.backbone")] {
-        let o = train("runs/bad", &["--set", set]);
-        assert!(!o.status.success() && text(&o).contains(key), "{set}: {}", text(&o));
-    }
-    let o = train("runs/bad", &["--set", "model.arch=unet"]);
-    assert!(!o.status.success() && text(&o).contains("segnet") && text(&o).contains("deeplabv3plus"), "{}", text(&o));
+    let mut args = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&["--set", "model.arch=unet", "--out", "runs/bad"]);
+    let o = cli(cwd, &args);
+    let t = text(&o);
+    assert!(
+        !o.status.success() && ["deeplabv3plus", "segnet", "bisenetv2", "attanet"].iter().all(|a| t.contains(a)),
+        "{t}"
+    );
+}
+
+/// BiSeNetV2: [`baseline_trains_and_evaluates`], without class weights (plain cross-entropy,
+/// its auxiliary heads in the loss).
+#[test]
+fn bisenetv2_trains_and_evaluates_with_and_without_advents_parts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, printed) = baseline_trains_and_evaluates(dir.path(), "bisenetv2", false);
+    assert!(!run.join("class-weights.json").exists() && !printed.contains("class weights"), "{printed}");
+}
+
+/// AttaNet: [`baseline_trains_and_evaluates`] with FI too (three ResNet-18 encoders), its
+/// OHEM loss needing no class weights.
+#[test]
+fn attanet_trains_and_evaluates_with_and_without_advents_parts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, _) = baseline_trains_and_evaluates(dir.path(), "attanet", true);
+    assert!(!run.join("class-weights.json").exists());
 }

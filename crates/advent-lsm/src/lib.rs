@@ -86,11 +86,11 @@ pub enum LsmError {
     Frame {
         /// The frame's shape.
         shape: Vec<usize>,
-        /// The model's output stride (16 for DeepLabv3+, 32 for SegNet).
+        /// The model's output stride (16 for DeepLabv3+, 32 for SegNet and BiSeNetV2).
         stride: usize,
     },
-    /// FI asked of a model without DeepLabv3+'s encoder/decoder split.
-    #[error("lsm.policy = \"fi\" fuses three encoders at layer1 and layer4 of a ResNet, which {0} does not have: use \"ce\" (or model.arch = \"deeplabv3plus\")")]
+    /// FI asked of a model without a ResNet encoder and decoder split.
+    #[error("lsm.policy = \"fi\" fuses three ResNet encoders at the maps the decoder reads, and {0} has no such encoder: use \"ce\" (or model.arch = \"deeplabv3plus\" or \"attanet\")")]
     FiUnsupported(&'static str),
     /// Units of different shapes.
     #[error("units differ in shape: instant {instant:?}, integral {integral:?}, derivative {derivative:?}")]

@@ -8,15 +8,21 @@
 //!   `fusion.layer{1,4}.{0,1}` (1×1 conv without bias, BatchNorm, ReLU), then the one
 //!   DeepLabv3+ decoder and head (`DeepLabV3Plus::decode`).
 //!
-//! The same holds for SegNet (`LsmModel::segnet`): off, or CE's 9-channel input; FI needs
-//! DeepLabv3+'s ResNet encoder and decoder split, so it is refused there by name.
+//! AttaNet (`LsmModel::attanet`) has the same split, a ResNet-18 encoder and a decoder: under
+//! FI the three encoders' maps are fused at each map its decoder reads, layer2, layer3 and
+//! layer4 (`fusion.layer{2,3,4}`). SegNet (`LsmModel::segnet`) and BiSeNetV2
+//! (`LsmModel::bisenetv2`) take the LSM off or CE's 9-channel input; FI needs an encoder and
+//! decoder split, which neither has, so it is refused there by name. A model with auxiliary
+//! heads (BiSeNetV2, AttaNet) gives their logits to training through
+//! [`LsmModel::forward_with_aux`]; every other forward is the main head's alone.
 //!
 //! Invariant: every forward takes an `advent_models::Mode`, so training's dropout is seeded;
 //! this module builds and runs networks and knows nothing of data or the training loop.
 
 use advent_models::count::{self, Counts};
 use advent_models::{
-    ConvBnRelu, DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ResNet, SegNet, SegNetConfig, OUTPUT_STRIDE, SEGNET_STRIDE,
+    AttaNet, AttaNetConfig, BiSeNetV2, BiSeNetV2Config, ConvBnRelu, DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ResNet,
+    ResNetConfig, SegNet, SegNetConfig, ATTANET_STRIDE, BISENET_STRIDE, OUTPUT_STRIDE, SEGNET_STRIDE,
 };
 use advent_nn::conv::ConvParams;
 use candle_core::{Result, Tensor};
@@ -67,16 +73,63 @@ impl LsmConfig {
     }
 }
 
-/// FI's parts beyond the DeepLabV3Plus: the IntU and DU encoders and the two fusions.
+/// FI's parts beyond the single-encoder model: the IntU and DU encoders and one fusion for
+/// each encoder map the decoder reads.
 #[derive(Clone, Debug)]
 struct Fi {
     encoder_integral: ResNet,
     encoder_derivative: ResNet,
-    /// `fusion.layer1`: 3·c₁ → c₁.
-    fuse1: ConvBnRelu,
-    /// `fusion.layer4`: 3·c₄ → c₄.
-    fuse4: ConvBnRelu,
+    /// (index into `forward_features`, `fusion.layer{index − 1}`: 3·c → c).
+    fusions: Vec<(usize, ConvBnRelu)>,
 }
+
+impl Fi {
+    /// The two extra encoders of configuration `enc` and the fusions at the feature maps
+    /// `maps` (indices into [`ResNet::forward_features`]: 2..=5 are layer1..layer4).
+    fn new(enc: &ResNetConfig, maps: &[usize], vb: &VarBuilder) -> Result<Self> {
+        let ch = enc.out_channels();
+        let one = ConvParams::default();
+        let fusion = vb.pp("fusion");
+        let fusions = maps
+            .iter()
+            .map(|&i| {
+                let l = fusion.pp(format!("layer{}", i - 1));
+                Ok((i, ConvBnRelu::new(3 * ch[i], ch[i], 1, one, l.pp("0"), l.pp("1"))?))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Fi {
+            encoder_integral: ResNet::new(enc, vb.pp("encoder_integral"))?,
+            encoder_derivative: ResNet::new(enc, vb.pp("encoder_derivative"))?,
+            fusions,
+        })
+    }
+
+    /// The instant encoder's maps `ins` with each fused map replaced by the fusion of the
+    /// three encoders' maps there, (B, 3·c, h, w) → (B, c, h, w).
+    fn fuse(&self, mut ins: Vec<Tensor>, u: &Units, train: bool) -> Result<Vec<Tensor>> {
+        let int = self.encoder_integral.forward_features(&u.integral, train)?;
+        let der = self.encoder_derivative.forward_features(&u.derivative, train)?;
+        for (i, f) in &self.fusions {
+            ins[*i] = f.forward_t(&Tensor::cat(&[&ins[*i], &int[*i], &der[*i]], 1)?, train)?;
+        }
+        Ok(ins)
+    }
+
+    /// Counts of the two extra encoders and the fusions on an `(h, w)` image.
+    fn counts(&self, enc: &ResNetConfig, hw: (usize, usize)) -> Counts {
+        let ch = enc.out_channels();
+        let sizes = count::resnet_feature_sizes(enc, hw);
+        let one = ConvParams::default();
+        self.fusions.iter().fold(enc.counts(hw) + enc.counts(hw), |c, (i, _)| {
+            c + count::conv_bn(3 * ch[*i], ch[*i], 1, one, sizes[*i])
+        })
+    }
+}
+
+/// The maps of the ResNet encoder DeepLabv3+'s decoder reads (layer1, layer4).
+const DEEPLAB_MAPS: [usize; 2] = [2, 5];
+/// The maps AttaNet's decoder reads (layer2, layer3, layer4).
+const ATTANET_MAPS: [usize; 3] = [3, 4, 5];
 
 /// The network the LSM feeds.
 #[derive(Clone, Debug)]
@@ -85,13 +138,20 @@ enum Head {
     DeepLab(Box<(DeepLabV3Plus, DeepLabV3PlusConfig)>),
     /// SegNet (9 input channels under CE).
     SegNet(SegNet),
+    /// BiSeNetV2 (9 input channels under CE).
+    BiSeNet(Box<BiSeNetV2>),
+    /// AttaNet (9 input channels under CE).
+    AttaNet(Box<AttaNet>),
 }
 
 impl Head {
-    fn forward_mode(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+    /// The logits and, with `aux`, the auxiliary heads' logits (at the input's size).
+    fn forward_mode(&self, x: &Tensor, mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
         match self {
-            Head::DeepLab(d) => d.0.forward_mode(x, mode),
-            Head::SegNet(m) => m.forward_mode(x, mode),
+            Head::DeepLab(d) => Ok((d.0.forward_mode(x, mode)?, Vec::new())),
+            Head::SegNet(m) => Ok((m.forward_mode(x, mode)?, Vec::new())),
+            Head::BiSeNet(m) => m.forward_with_aux(x, mode, aux),
+            Head::AttaNet(m) => m.forward_with_aux(x, mode, aux),
         }
     }
 
@@ -100,11 +160,13 @@ impl Head {
         match self {
             Head::DeepLab(..) => OUTPUT_STRIDE,
             Head::SegNet(_) => SEGNET_STRIDE,
+            Head::BiSeNet(_) => BISENET_STRIDE,
+            Head::AttaNet(_) => ATTANET_STRIDE,
         }
     }
 }
 
-/// A DeepLabv3+ (or SegNet) segmentation model with the LSM off, CE or FI.
+/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet) segmentation model with the LSM off, CE or FI.
 #[derive(Clone, Debug)]
 pub struct LsmModel {
     lsm: Option<LsmConfig>,
@@ -134,19 +196,7 @@ impl LsmModel {
         };
         let deeplab = DeepLabV3Plus::new(&deeplab_cfg, vb.clone())?;
         let fi = match policy {
-            Some(Policy::Fi) => {
-                let enc = head.encoder();
-                let ch = enc.out_channels();
-                let one = ConvParams::default();
-                let fusion = vb.pp("fusion");
-                let (l1, l4) = (fusion.pp("layer1"), fusion.pp("layer4"));
-                Some(Fi {
-                    encoder_integral: ResNet::new(&enc, vb.pp("encoder_integral"))?,
-                    encoder_derivative: ResNet::new(&enc, vb.pp("encoder_derivative"))?,
-                    fuse1: ConvBnRelu::new(3 * ch[2], ch[2], 1, one, l1.pp("0"), l1.pp("1"))?,
-                    fuse4: ConvBnRelu::new(3 * ch[5], ch[5], 1, one, l4.pp("0"), l4.pp("1"))?,
-                })
-            }
+            Some(Policy::Fi) => Some(Fi::new(&head.encoder(), &DEEPLAB_MAPS, &vb)?),
             _ => None,
         };
         Ok(Self { lsm, head: Head::DeepLab(Box::new((deeplab, head.clone()))), fi })
@@ -155,18 +205,36 @@ impl LsmModel {
     /// SegNet with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn segnet(cfg: &SegNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
+        let in_channels = single_network_input(cfg.in_channels, lsm, "SegNet")?;
+        let net = SegNet::new(&SegNetConfig { in_channels, ..cfg.clone() }, vb)?;
+        Ok(Self { lsm, head: Head::SegNet(net), fi: None })
+    }
+
+    /// BiSeNetV2 with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
+    /// [`LsmError::FiUnsupported`].
+    pub fn bisenetv2(cfg: &BiSeNetV2Config, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
+        let in_channels = single_network_input(cfg.in_channels, lsm, "BiSeNetV2")?;
+        let net = BiSeNetV2::new(&BiSeNetV2Config { in_channels, ..cfg.clone() }, vb)?;
+        Ok(Self { lsm, head: Head::BiSeNet(Box::new(net)), fi: None })
+    }
+
+    /// AttaNet with the LSM off, CE (`cfg` with 3 input channels; CE makes them 9) or FI
+    /// (three ResNet-18 encoders fused at layer2, layer3 and layer4, then the one decoder).
+    pub fn attanet(cfg: &AttaNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
         if cfg.in_channels != 3 {
             return Err(wrap(LsmError::InChannels(cfg.in_channels)));
         }
         if let Some(l) = &lsm {
             l.validate().map_err(wrap)?;
-            if l.policy == Policy::Fi {
-                return Err(wrap(LsmError::FiUnsupported("SegNet")));
-            }
         }
-        let in_channels = if lsm.is_some() { 9 } else { 3 };
-        let net = SegNet::new(&SegNetConfig { in_channels, ..cfg.clone() }, vb)?;
-        Ok(Self { lsm, head: Head::SegNet(net), fi: None })
+        let policy = lsm.map(|l| l.policy);
+        let in_channels = if policy == Some(Policy::Ce) { 9 } else { 3 };
+        let net = AttaNet::new(&AttaNetConfig { in_channels, ..cfg.clone() }, vb.clone())?;
+        let fi = match policy {
+            Some(Policy::Fi) => Some(Fi::new(&cfg.encoder(), &ATTANET_MAPS, &vb)?),
+            _ => None,
+        };
+        Ok(Self { lsm, head: Head::AttaNet(Box::new(net)), fi })
     }
 
     /// The LSM depth D, 0 when the LSM is off.
@@ -180,11 +248,11 @@ impl LsmModel {
     }
 
     /// The plain (3-channel) DeepLabv3+ configuration the model was built from (`None` for
-    /// SegNet).
+    /// the other networks).
     pub fn config(&self) -> Option<&DeepLabV3PlusConfig> {
         match &self.head {
             Head::DeepLab(d) => Some(&d.1),
-            Head::SegNet(_) => None,
+            Head::SegNet(_) | Head::BiSeNet(_) | Head::AttaNet(_) => None,
         }
     }
 
@@ -192,19 +260,33 @@ impl LsmModel {
     /// first, `D + 1` frames ([`LsmModel::depth`]` + 1`; one frame when the LSM is off), H and W
     /// multiples of 16.
     pub fn forward(&self, window: &[Tensor], mode: Mode) -> Result<Tensor> {
+        Ok(self.forward_with_aux(window, mode, false)?.0)
+    }
+
+    /// [`LsmModel::forward`] and, with `aux`, the auxiliary heads' logits (B, classes, H, W)
+    /// of a model that has them (BiSeNetV2's four; none for the others): what training's
+    /// loss needs.
+    pub fn forward_with_aux(&self, window: &[Tensor], mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
         let want = self.depth() + 1;
         if window.len() != want {
             return Err(wrap(LsmError::WindowLength { want, got: window.len() }));
         }
         match self.lsm {
-            None => self.forward_frame(&window[0], mode),
-            Some(l) => self.forward_units(&units(window, l.derivative)?, mode),
+            None => {
+                check_frame(&window[0], self.head.stride())?;
+                self.head.forward_mode(&window[0], mode, aux)
+            }
+            Some(l) => self.forward_units_aux(&units(window, l.derivative)?, mode, aux),
         }
     }
 
     /// Logits of given units (from [`crate::Stream::push`] when predicting on a stream). An
     /// error when the LSM is off.
     pub fn forward_units(&self, u: &Units, mode: Mode) -> Result<Tensor> {
+        Ok(self.forward_units_aux(u, mode, false)?.0)
+    }
+
+    fn forward_units_aux(&self, u: &Units, mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
         let Some(lsm) = self.lsm else {
             return Err(wrap(LsmError::Off));
         };
@@ -217,21 +299,24 @@ impl LsmModel {
                 derivative: u.derivative.dims().to_vec(),
             }));
         }
-        // `fi` is built exactly when the policy is FI (and the head is DeepLabv3+).
-        let (Some(fi), Head::DeepLab(d)) = (&self.fi, &self.head) else {
+        // `fi` is built exactly when the policy is FI (and the head has an encoder).
+        let Some(fi) = &self.fi else {
             debug_assert_eq!(lsm.policy, Policy::Ce);
-            return self.head.forward_mode(&u.concat()?, mode);
+            return self.head.forward_mode(&u.concat()?, mode, aux);
         };
         let train = mode.is_train();
-        let head = &d.0;
-        let ins = head.encoder().forward_features(&u.instant, train)?;
-        let int = fi.encoder_integral.forward_features(&u.integral, train)?;
-        let der = fi.encoder_derivative.forward_features(&u.derivative, train)?;
-        // (B, 3·c₁, H/4, W/4) → (B, c₁, H/4, W/4)
-        let layer1 = fi.fuse1.forward_t(&Tensor::cat(&[&ins[2], &int[2], &der[2]], 1)?, train)?;
-        // (B, 3·c₄, H/16, W/16) → (B, c₄, H/16, W/16)
-        let layer4 = fi.fuse4.forward_t(&Tensor::cat(&[&ins[5], &int[5], &der[5]], 1)?, train)?;
-        head.decode(&layer1, &layer4, mode)
+        match &self.head {
+            Head::DeepLab(d) => {
+                let f = fi.fuse(d.0.encoder().forward_features(&u.instant, train)?, u, train)?;
+                Ok((d.0.decode(&f[2], &f[5], mode)?, Vec::new()))
+            }
+            Head::AttaNet(net) => {
+                let f = fi.fuse(net.encoder().forward_features(&u.instant, train)?, u, train)?;
+                let (_, _, h, w) = u.instant.dims4()?;
+                net.outputs(&net.decode(&f, train)?, (h, w), mode, aux)
+            }
+            Head::SegNet(_) | Head::BiSeNet(_) => unreachable!("FI is refused for networks without an encoder"),
+        }
     }
 
     /// Logits (B, classes, H, W) of one frame (B, 3, H, W). The LSM must be off.
@@ -240,7 +325,7 @@ impl LsmModel {
             return Err(wrap(LsmError::On(self.depth())));
         }
         check_frame(x, self.head.stride())?;
-        self.head.forward_mode(x, mode)
+        Ok(self.head.forward_mode(x, mode, false)?.0)
     }
 
     /// Parameters and FLOPs of the whole model on one `(h, w)` image (see
@@ -248,26 +333,33 @@ impl LsmModel {
     /// with a 9-channel `conv1`; under FI the plain model, two more encoders and the two
     /// fusion convs, about three backbones.
     pub fn counts(&self, hw: (usize, usize)) -> Counts {
-        let (deeplab, cfg) = match &self.head {
-            Head::SegNet(net) => return count::segnet(net.config(), hw),
-            Head::DeepLab(d) => (&d.0, &d.1),
+        // The network as built (9 input channels under CE), then FI's extra encoders.
+        let (net, enc) = match &self.head {
+            Head::SegNet(net) => (count::segnet(net.config(), hw), None),
+            Head::BiSeNet(net) => (count::bisenetv2(net.config(), hw), None),
+            Head::DeepLab(d) => (d.0.config().counts(hw), Some(d.0.config().encoder())),
+            Head::AttaNet(net) => (count::attanet(net.config(), hw), Some(net.config().encoder())),
         };
-        match self.lsm.map(|l| l.policy) {
-            None => cfg.counts(hw),
-            Some(Policy::Ce) => deeplab.config().counts(hw),
-            Some(Policy::Fi) => {
-                let enc = cfg.encoder();
-                let ch = enc.out_channels();
-                let sizes = count::resnet_feature_sizes(&enc, hw);
-                let one = ConvParams::default();
-                cfg.counts(hw)
-                    + enc.counts(hw)
-                    + enc.counts(hw)
-                    + count::conv_bn(3 * ch[2], ch[2], 1, one, sizes[2])
-                    + count::conv_bn(3 * ch[5], ch[5], 1, one, sizes[5])
-            }
+        match (&self.fi, enc) {
+            (Some(fi), Some(enc)) => net + fi.counts(&enc, hw),
+            _ => net,
         }
     }
+}
+
+/// The input channels of a network without an encoder/decoder split under `lsm`: 3, or 9
+/// under CE; FI is refused with the network's `name`.
+fn single_network_input(in_channels: usize, lsm: Option<LsmConfig>, name: &'static str) -> Result<usize> {
+    if in_channels != 3 {
+        return Err(wrap(LsmError::InChannels(in_channels)));
+    }
+    if let Some(l) = &lsm {
+        l.validate().map_err(wrap)?;
+        if l.policy == Policy::Fi {
+            return Err(wrap(LsmError::FiUnsupported(name)));
+        }
+    }
+    Ok(if lsm.is_some() { 9 } else { 3 })
 }
 
 /// A frame is (B, 3, H, W) with H and W multiples of the model's stride.

@@ -310,3 +310,81 @@ fn segnet_takes_ce_and_refuses_fi() -> Result<()> {
     assert!(model.forward(&short, Mode::Eval).unwrap_err().to_string().contains("multiples of 32"));
     Ok(())
 }
+
+/// BiSeNetV2 under LSM-CE: both stems take the 9 channels, the training forward gives the
+/// four auxiliary logits at the frame's size (every other forward none), the counts are the
+/// 9-channel inference network's (the variables add the auxiliary heads); FI is refused.
+#[test]
+fn bisenetv2_takes_ce_gives_aux_and_refuses_fi() -> Result<()> {
+    let cfg = advent_models::BiSeNetV2Config { in_channels: 3, num_classes: CLASSES, width: 0.125 };
+    let vm = VarMap::new();
+    let model = LsmModel::bisenetv2(&cfg, lsm(2, Policy::Ce), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    let names = names_and_shapes(&vm);
+    assert_eq!(names["backbone.detail.detail_branch.0.0.conv.weight"], [8, 9, 3, 3]);
+    assert_eq!(names["backbone.semantic.stage1.conv_first.conv.weight"], [2, 9, 3, 3]);
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 32, 64], i, &Device::Cpu)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    let (main, aux) = model.forward_with_aux(&window, Mode::Train { dropout_seed: 1 }, true)?;
+    assert_eq!(main.dims(), [2, CLASSES, 32, 64]);
+    assert_eq!(aux.len(), 4);
+    assert!(aux.iter().all(|a| a.dims() == [2, CLASSES, 32, 64]));
+    assert!(model.forward_with_aux(&window, Mode::Eval, false)?.1.is_empty());
+    let eval = model.forward(&window, Mode::Eval)?;
+    assert_eq!(eval.dims(), [2, CLASSES, 32, 64]);
+    let nine = advent_models::BiSeNetV2Config { in_channels: 9, ..cfg.clone() };
+    assert_eq!(model.counts((32, 64)), count::bisenetv2(&nine, (32, 64)));
+    let aux_params = count::bisenetv2_aux(&nine, (32, 64)).params;
+    assert_eq!(model.counts((32, 64)).params + aux_params, trainable_params(&vm));
+    let fi = LsmModel::bisenetv2(
+        &cfg,
+        lsm(2, Policy::Fi),
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+    );
+    let msg = fi.expect_err("FI is refused").to_string();
+    assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("BiSeNetV2"), "{msg}");
+    Ok(())
+}
+
+/// AttaNet under the LSM: CE (9-channel stem, two auxiliary outputs in training) and FI (two
+/// more ResNet-18 encoders fused at layer2, layer3 and layer4, whose gradients reach all three
+/// encoders); the counts are the inference network's (the variables add the auxiliary
+/// outputs).
+#[test]
+fn attanet_takes_ce_and_fi() -> Result<()> {
+    let dev = Device::Cpu;
+    let cfg = advent_models::AttaNetConfig { in_channels: 3, num_classes: CLASSES, width: 0.125 };
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 32, 64], i, &dev)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    let aux_params = count::attanet_aux(&cfg, (32, 64)).params;
+    for policy in [Policy::Ce, Policy::Fi] {
+        let vm = VarMap::new();
+        let model = LsmModel::attanet(&cfg, lsm(2, policy), VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
+        let names = names_and_shapes(&vm);
+        let (main, aux) = model.forward_with_aux(&window, Mode::Train { dropout_seed: 3 }, true)?;
+        assert_eq!(main.dims(), [2, CLASSES, 32, 64]);
+        assert!(aux.len() == 2 && aux.iter().all(|a| a.dims() == [2, CLASSES, 32, 64]));
+        assert_eq!(model.forward(&window, Mode::Eval)?.dims(), [2, CLASSES, 32, 64]);
+        assert_eq!(model.counts((32, 64)).params + aux_params, trainable_params(&vm), "{policy:?}");
+        match policy {
+            Policy::Ce => {
+                assert_eq!(names["head.resnet.conv1.weight"], [8, 9, 7, 7]);
+                let nine = advent_models::AttaNetConfig { in_channels: 9, ..cfg.clone() };
+                assert_eq!(model.counts((32, 64)), count::attanet(&nine, (32, 64)));
+            }
+            Policy::Fi => {
+                assert_eq!(names["head.resnet.conv1.weight"], [8, 3, 7, 7]);
+                assert_eq!(names["encoder_integral.conv1.weight"], [8, 3, 7, 7]);
+                assert_eq!(names["fusion.layer2.0.weight"], [16, 48, 1, 1]);
+                assert_eq!(names["fusion.layer3.0.weight"], [32, 96, 1, 1]);
+                assert_eq!(names["fusion.layer4.0.weight"], [64, 192, 1, 1]);
+                let grads = main.sum_all()?.backward()?;
+                for enc in ["head.resnet", "encoder_integral", "encoder_derivative"] {
+                    let var = vm.data().lock().unwrap()[&format!("{enc}.conv1.weight")].clone();
+                    let g = grads.get(var.as_tensor()).expect("a gradient");
+                    assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{enc} gets no gradient");
+                }
+            }
+        }
+    }
+    Ok(())
+}

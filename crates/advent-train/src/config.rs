@@ -132,13 +132,42 @@ pub enum Arch {
     /// median-frequency class weights from the training split (`class-weights.json` in the
     /// run folder). LSM off or CE; `model.backbone` must stay at its default.
     SegNet,
+    /// BiSeNetV2 as mmsegmentation builds its default (detail and semantic branches,
+    /// bilateral guided aggregation, FCN head), its four auxiliary heads in the training
+    /// loss at weight 1 each. LSM off or CE; `model.backbone` must stay at its default.
+    #[serde(rename = "bisenetv2")]
+    BiSeNetV2,
+    /// AttaNet (ResNet-18 with the attention fusion and strip attention modules), trained
+    /// with OHEM cross-entropy (threshold 0.7, at least half a label's pixels) on its main
+    /// and two auxiliary outputs, weight 1 each. LSM off, CE or FI (fused at layer2, layer3
+    /// and layer4); `model.backbone` must stay at its default.
+    #[serde(rename = "attanet")]
+    AttaNet,
+}
+
+impl Arch {
+    /// The `model.arch` name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Arch::DeepLabV3Plus => "deeplabv3plus",
+            Arch::SegNet => "segnet",
+            Arch::BiSeNetV2 => "bisenetv2",
+            Arch::AttaNet => "attanet",
+        }
+    }
+
+    /// Whether the model has a ResNet encoder and a decoder to fuse three encoders for
+    /// (`lsm.policy = "fi"`).
+    pub fn has_encoder(self) -> bool {
+        matches!(self, Arch::DeepLabV3Plus | Arch::AttaNet)
+    }
 }
 
 /// `model.*`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
-    /// The architecture: `"deeplabv3plus"` or `"segnet"`.
+    /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"` or `"attanet"`.
     pub arch: Arch,
     /// `"resnet18"`, `"resnet34"` or `"resnet50"`.
     pub backbone: Backbone,
@@ -619,15 +648,20 @@ impl Config {
                 b.check(v)?;
             }
         }
-        if self.model.arch == Arch::SegNet {
+        if self.model.arch != Arch::DeepLabV3Plus {
+            let arch = self.model.arch.as_str();
             if self.model.backbone != ModelConfig::default().backbone {
-                return bad("model.backbone", "segnet's encoder is VGG-16; leave model.backbone at its default".into());
+                return bad(
+                    "model.backbone",
+                    format!("{arch} has its own encoder; leave model.backbone at its default"),
+                );
             }
-            if self.lsm.enabled && self.lsm.policy == Policy::Fi {
+            if self.lsm.enabled && self.lsm.policy == Policy::Fi && !self.model.arch.has_encoder() {
                 return bad(
                     "lsm.policy",
-                    "\"fi\" fuses three ResNet encoders at layer1 and layer4, which segnet does not have: use \"ce\""
-                        .into(),
+                    format!(
+                        "\"fi\" fuses three ResNet encoders at layer1 and layer4, which {arch} does not have: use \"ce\""
+                    ),
                 );
             }
         }
@@ -688,6 +722,16 @@ impl Config {
         let mut out = std::collections::BTreeMap::new();
         walk("", &to_tree(self).expect("a Config always serialises"), &mut out);
         out
+    }
+
+    /// The AttaNet config of `model.*`, for `num_classes` classes.
+    pub fn attanet_config(&self, num_classes: usize) -> advent_models::AttaNetConfig {
+        advent_models::AttaNetConfig { in_channels: 3, num_classes, width: self.model.width }
+    }
+
+    /// The BiSeNetV2 config of `model.*`, for `num_classes` classes.
+    pub fn bisenetv2_config(&self, num_classes: usize) -> advent_models::BiSeNetV2Config {
+        advent_models::BiSeNetV2Config { in_channels: 3, num_classes, width: self.model.width }
     }
 
     /// The SegNet config of `model.*`, for `num_classes` classes.

@@ -16,6 +16,9 @@ use crate::config::{Arch, Config, EvalLabels, RegKind};
 use crate::error::Result;
 use crate::init::SeededVarMap;
 
+/// The weight of each auxiliary head's loss (mmseg's BiSeNetV2 config: 1).
+pub const AUX_WEIGHT: f64 = 1.0;
+
 /// Variables of the unfolding live under this prefix.
 pub const UNFOLD_PREFIX: &str = "unfold";
 
@@ -54,7 +57,26 @@ pub struct Network {
     /// Per-class weights of the training loss's cross-entropy (SegNet's median-frequency
     /// weights), `None` for the plain mean.
     class_weights: Option<Tensor>,
+    /// The per-pixel loss of the training objective.
+    pixel_loss: PixelLoss,
 }
+
+/// The per-pixel loss a model trains with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelLoss {
+    /// Cross-entropy, the mean over the labelled pixels (weighted by class where the model
+    /// has class weights).
+    CrossEntropy,
+    /// AttaNet's OHEM cross-entropy: the pixels whose true class has a probability below
+    /// [`OHEM_THRESH`], or the [`OHEM_MIN_SHARE`] hardest of a batch's label pixels if fewer
+    /// are (`advent_nn::loss::ohem_cross_entropy2d`).
+    Ohem,
+}
+
+/// AttaNet's OHEM threshold on the true class's probability.
+pub const OHEM_THRESH: f64 = 0.7;
+/// AttaNet's OHEM minimum, as a share of one label's H·W (its `n_min = H·W / 2`).
+pub const OHEM_MIN_SHARE: f64 = 0.5;
 
 impl Network {
     /// Builds the network of `cfg` for `num_classes` classes on `device`, its initial
@@ -65,13 +87,19 @@ impl Network {
         let model = match cfg.model.arch {
             Arch::DeepLabV3Plus => LsmModel::new(&cfg.deeplab_config(num_classes), cfg.lsm_config(), vb.clone())?,
             Arch::SegNet => LsmModel::segnet(&cfg.segnet_config(num_classes), cfg.lsm_config(), vb.clone())?,
+            Arch::BiSeNetV2 => LsmModel::bisenetv2(&cfg.bisenetv2_config(num_classes), cfg.lsm_config(), vb.clone())?,
+            Arch::AttaNet => LsmModel::attanet(&cfg.attanet_config(num_classes), cfg.lsm_config(), vb.clone())?,
         };
         let unfold = match cfg.reg.kind {
             RegKind::Urs => Some(Unfolding::new(&cfg.unfold_config(), vb.pp(UNFOLD_PREFIX))?),
             RegKind::None | RegKind::Vrs => None,
         };
         let vrs = (cfg.reg.kind == RegKind::Vrs).then(|| cfg.vrs_config());
-        Ok(Network { vars, model, unfold, vrs, num_classes, seed: cfg.train.seed, class_weights: None })
+        let pixel_loss = match cfg.model.arch {
+            Arch::AttaNet => PixelLoss::Ohem,
+            Arch::DeepLabV3Plus | Arch::SegNet | Arch::BiSeNetV2 => PixelLoss::CrossEntropy,
+        };
+        Ok(Network { vars, model, unfold, vrs, num_classes, seed: cfg.train.seed, class_weights: None, pixel_loss })
     }
 
     /// Weights the training loss's cross-entropy by class (`(C,)`, on the network's device).
@@ -86,23 +114,38 @@ impl Network {
 
     /// The training loss of one batch at global step `step`: cross-entropy on the logits
     /// (none), plus the fixed-weight regularizers (VRs), or on the unfolded logits (URs,
-    /// the regularizers seeing the ground truth).
+    /// the regularizers seeing the ground truth); plus, for a model with auxiliary heads
+    /// (BiSeNetV2, AttaNet), the same per-pixel loss of each, without class weights, at
+    /// weight [`AUX_WEIGHT`]. The per-pixel loss is the model's [`PixelLoss`].
     pub fn train_loss(&self, frames: &[Tensor], labels: &Tensor, step: u64) -> Result<Tensor> {
         let mode = Mode::Train { dropout_seed: seed_of(self.seed, Stream::Dropout, step) };
-        let x0 = self.model.forward(frames, mode)?;
+        let (x0, aux) = self.model.forward_with_aux(frames, mode, true)?;
         let anchors = seed_of(self.seed, Stream::Anchors, step);
         let loss = match (&self.unfold, &self.vrs) {
             (Some(u), _) => {
                 let out = u.forward(&x0, RegLabels::Truth(labels), anchors)?;
-                ce(&out, labels, self.class_weights.as_ref())?
+                self.pixel(&out, labels, self.class_weights.as_ref())?
             }
             (None, Some(vrs)) => {
-                (ce(&x0, labels, self.class_weights.as_ref())?
+                (self.pixel(&x0, labels, self.class_weights.as_ref())?
                     + advent_unfold::vrs_penalty(&x0, labels, vrs, anchors)?)?
             }
-            (None, None) => ce(&x0, labels, self.class_weights.as_ref())?,
+            (None, None) => self.pixel(&x0, labels, self.class_weights.as_ref())?,
         };
-        Ok(loss)
+        aux.iter().try_fold(loss, |sum, a| Ok((sum + self.pixel(a, labels, None)?.affine(AUX_WEIGHT, 0.0)?)?))
+    }
+
+    /// The model's per-pixel loss of `logits` against `labels`.
+    fn pixel(&self, logits: &Tensor, labels: &Tensor, weights: Option<&Tensor>) -> Result<Tensor> {
+        match self.pixel_loss {
+            PixelLoss::CrossEntropy => ce(logits, labels, weights),
+            PixelLoss::Ohem => {
+                let (_, h, w) = labels.dims3()?;
+                let n_min = ((h * w) as f64 * OHEM_MIN_SHARE) as usize;
+                let ignore = advent_data::IGNORE as u32;
+                Ok(advent_nn::loss::ohem_cross_entropy2d(logits, labels, ignore, OHEM_THRESH, n_min)?)
+            }
+        }
     }
 
     /// Output logits `(B, C, H, W)` of a window at evaluation. With URs, `labels` selects
