@@ -314,8 +314,16 @@ pub const SWEEP_DRIVES: usize = 4;
 /// cached beside the data, not here).
 pub fn robustness(bin: &Path, per_model: &[Vec<Run>], runs_root: &Path, threads: usize) -> Result<()> {
     let out = runs_root.join(ROBUSTNESS);
+    let want: Vec<&Path> = per_model.iter().flatten().map(|r| r.dir.as_path()).collect();
     for axis in advent_data::sweep::Axis::ALL {
-        if out.join(format!("{}.json", axis.as_str())).is_file() {
+        // An axis is swept again, every run of it, when a run of the grid is missing from it
+        // (a model added to the grid).
+        let path = out.join(format!("{}.json", axis.as_str()));
+        let done = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<advent_train::robustness::Sweep>(&t).ok())
+            .is_some_and(|s| want.iter().all(|w| s.runs.iter().any(|r| r.run == *w)));
+        if done {
             continue;
         }
         eprintln!(

@@ -242,8 +242,9 @@ pub struct Model {
     pub paper_cost: (f64, f64),
 }
 
-/// The models `cargo xtask compare` trains: Advent (the base) and every baseline the
-/// project can train (plain DeepLabv3+ today: LSM off, cross-entropy alone).
+/// The models `cargo xtask compare` trains: Advent (the base) and the baselines the project
+/// can train at the preset's cost (plain DeepLabv3+, BiSeNetV2 and AttaNet: LSM off, each
+/// with its own loss, no regularizer; SegNet is trainable but not in the grid).
 pub fn models() -> Vec<Model> {
     vec![
         Model {
@@ -254,6 +255,24 @@ pub fn models() -> Vec<Model> {
                 [(36.90, 1.00), (46.96, 0.97), (42.44, 0.79), (43.78, 0.93)],
             ],
             paper_cost: (50.58, 297.06),
+        },
+        Model {
+            name: "BiSeNetV2",
+            sets: &["model.arch=bisenetv2", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(22.92, 0.86), (27.85, 1.20), (27.10, 1.11), (27.12, 1.57)],
+                [(28.80, 1.93), (34.47, 2.23), (33.46, 2.19), (33.59, 2.30)],
+            ],
+            paper_cost: (36.46, 545.84),
+        },
+        Model {
+            name: "AttaNet",
+            sets: &["model.arch=attanet", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(20.59, 0.18), (25.88, 0.31), (25.38, 0.22), (25.55, 0.19)],
+                [(27.12, 1.40), (33.41, 1.68), (32.90, 1.65), (32.60, 1.57)],
+            ],
+            paper_cost: (23.91, 506.40),
         },
         Model {
             name: "Advent",
@@ -282,15 +301,7 @@ pub struct Untrained {
 /// The baselines of the paper this comparison does not train, with their paper rows, so the
 /// comparison shows the whole published table (marked "not trained here").
 pub fn untrained_baselines() -> Vec<Untrained> {
-    let rows: [(&'static str, PaperPerf, (f64, f64)); 7] = [
-        (
-            "BiSeNetV2",
-            [
-                [(22.92, 0.86), (27.85, 1.20), (27.10, 1.11), (27.12, 1.57)],
-                [(28.80, 1.93), (34.47, 2.23), (33.46, 2.19), (33.59, 2.30)],
-            ],
-            (36.46, 545.84),
-        ),
+    let rows: [(&'static str, PaperPerf, (f64, f64)); 5] = [
         (
             "SegNet",
             [
@@ -298,14 +309,6 @@ pub fn untrained_baselines() -> Vec<Untrained> {
                 [(31.67, 2.11), (38.45, 3.09), (36.55, 2.44), (37.15, 2.70)],
             ],
             (327.93, 65.54),
-        ),
-        (
-            "AttaNet",
-            [
-                [(20.59, 0.18), (25.88, 0.31), (25.38, 0.22), (25.55, 0.19)],
-                [(27.12, 1.40), (33.41, 1.68), (32.90, 1.65), (32.60, 1.57)],
-            ],
-            (23.91, 506.40),
         ),
         (
             "BASeg",
