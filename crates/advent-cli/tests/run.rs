@@ -576,3 +576,22 @@ fn attanet_trains_and_evaluates_with_and_without_advents_parts() {
     let (run, _) = baseline_trains_and_evaluates(dir.path(), "attanet", true);
     assert!(!run.join("class-weights.json").exists());
 }
+
+/// A device the machine does not have (CUDA, on a CPU build or without a GPU) is an error
+/// naming `train.device` before the run folder is written, so the same command with another
+/// device needs no `--resume`.
+#[test]
+fn a_missing_device_leaves_no_run_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let mut args = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&["--set", "train.epochs=1", "--out", "runs/d", "--set", "train.device=cuda"]);
+    let o = cli(cwd, &args);
+    assert!(!o.status.success() && text(&o).contains("train.device"), "{}", text(&o));
+    assert!(!cwd.join("runs/d/config.toml").exists(), "the failed start wrote the run folder");
+    args.pop();
+    args.pop();
+    let o = cli(cwd, &args);
+    assert!(o.status.success(), "{}", text(&o));
+}

@@ -205,8 +205,9 @@ pub fn train(cfg: &Config, run: &Path, resume: bool, observer: &mut dyn Observer
         let message = "no such file".to_string();
         return Err(advent_models::pretrained::PretrainedError::Read { path: init.clone(), message }.into());
     }
-    prepare(cfg, &dir, resume)?;
+    // The device too, so that a machine without the asked-for GPU leaves no run folder.
     let device = device(cfg.train.device)?;
+    prepare(cfg, &dir, resume)?;
     let ds = crate::data::open(cfg, observer)?;
     let mut trainer = Trainer::new(cfg, &ds, &device)?;
     check_eval_splits(cfg, &ds, observer)?;
