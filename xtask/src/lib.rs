@@ -8,6 +8,8 @@
 //!   and per-condition tables and the qualitative grid ([`compare`]).
 //! - `kill-resume`: the kill-and-resume harness ([`kill`]): smoke runs killed at random
 //!   moments and resumed must end byte-identical to an uninterrupted one.
+//! - `cuda-build`: the `cuda` feature built without a GPU or a CUDA toolkit, from NVIDIA's
+//!   PyPI wheels ([`cuda`]).
 //! - `ci`: what `.ci/run` runs.
 //!
 //! What the grid is (presets, rows, the paper's numbers and claims) is written once, in
@@ -16,6 +18,7 @@
 //! through advent-train's own types.
 
 pub mod compare;
+pub mod cuda;
 pub mod grid;
 pub mod kill;
 pub mod report;

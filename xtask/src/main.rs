@@ -34,6 +34,23 @@ enum Task {
         #[command(flatten)]
         grid: GridArgs,
     },
+    /// Build advent-cli and the test binaries with `--features cuda` on a machine without a
+    /// GPU or a CUDA toolkit (nvcc and the libraries from NVIDIA's PyPI wheels, cached in a
+    /// virtual environment under target/).
+    CudaBuild {
+        /// The virtual environment with the CUDA wheels (made when missing).
+        #[arg(long, default_value = "target/cuda-venv")]
+        venv: PathBuf,
+        /// The target folder of the CUDA build (apart from the CPU build's).
+        #[arg(long, default_value = "target/cuda")]
+        target_dir: PathBuf,
+        /// The GPU's compute capability (90: Hopper, H100/H200).
+        #[arg(long, default_value_t = 90)]
+        compute_cap: u32,
+        /// Only advent-cli, not the test binaries.
+        #[arg(long)]
+        no_tests: bool,
+    },
     /// Kill smoke runs at random moments, resume them, and check that each ends
     /// byte-identical to an uninterrupted run (docs/RELIABILITY.md).
     KillResume {
@@ -135,6 +152,9 @@ fn main() -> Result<()> {
         }
         Task::Ablate { grid, only } => xtask::ablate(&grid.options(), &only),
         Task::Compare { grid } => xtask::compare_cmd(&grid.options()),
+        Task::CudaBuild { venv, target_dir, compute_cap, no_tests } => {
+            xtask::cuda::cuda_build(&xtask::cuda::CudaOptions { venv, target_dir, compute_cap, tests: !no_tests })
+        }
         Task::KillResume { runs, kills, seed, out, sets, advent_cli } => {
             let opts = xtask::kill::KillOptions {
                 runs,
