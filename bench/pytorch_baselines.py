@@ -1,0 +1,122 @@
+"""PyTorch twins of `advent-cli bench --preset paper --set model.arch=ARCH --set
+lsm.enabled=false --set reg.kind=none` for the convolutional baselines, at batch B, 3x128x256,
+23 classes:
+- `bisenetv2`: mmsegmentation 1.2.2's BiSeNetV2 (backbone, decode head and the four auxiliary
+  heads of its default config, as data-fixtures/make_bisenetv2_parity.py builds them), trained
+  with cross-entropy on the main logits and on each auxiliary head's (resized bilinearly to the
+  label), weight 1 each;
+- `attanet`: the authors' AttaNet (songqi-github/AttaNet, a checkout given by --attanet; its
+  ResNet-18 built without ImageNet weights), trained with OHEM cross-entropy (threshold 0.7, at
+  least H*W/2 pixels, as its train.py) on its three outputs.
+The training step is a train-mode forward, the loss, backward, Adam lr 3e-4 with weight decay
+1e-4 off BatchNorm and biases; inference is the main output alone in eval mode on one image, at
+the input size. CPU, as many threads as cores; median of the timed repetitions after one
+warm-up. Peak memory: run it under `/usr/bin/time -f %M`.
+
+    pip install torch mmsegmentation==1.2.2 mmcv-lite==2.1.0 mmengine ftfy regex scipy
+    python bench/pytorch_baselines.py bisenetv2 [batch] [steps] [infer_reps]
+    python bench/pytorch_baselines.py attanet --attanet /tmp/AttaNet [batch] [steps] [infer_reps]
+"""
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+FIXTURES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "data-fixtures")
+IGNORE = 255
+
+
+def bisenetv2():
+    sys.path.insert(0, FIXTURES)
+    from make_bisenetv2_parity import Segmentor
+
+    model = Segmentor(23)
+
+    def train_loss(x, y):
+        main, aux = model(x)
+        loss = F.cross_entropy(main, y, ignore_index=IGNORE)
+        for a in aux:
+            a = F.interpolate(a, size=y.shape[1:], mode="bilinear", align_corners=False)
+            loss = loss + F.cross_entropy(a, y, ignore_index=IGNORE)
+        return loss
+
+    def infer(x):
+        return F.interpolate(model.decode_head(model.backbone(x)), size=x.shape[2:], mode="bilinear")
+
+    return model, train_loss, infer
+
+
+def ohem(logits, y, thresh=0.7):
+    """OHEM cross-entropy as AttaNet's OhemCELoss (without its .cuda())."""
+    n_min = y.shape[1] * y.shape[2] // 2
+    loss = F.cross_entropy(logits, y, ignore_index=IGNORE, reduction="none").view(-1)
+    loss, _ = torch.sort(loss, descending=True)
+    cut = -math.log(thresh)
+    return loss[loss > cut].mean() if loss[n_min] > cut else loss[:n_min].mean()
+
+
+def attanet(checkout):
+    sys.path.insert(0, FIXTURES)
+    from make_attanet_parity import inference, load_reference
+
+    model = load_reference(checkout)(23)
+
+    def train_loss(x, y):
+        return sum(ohem(out, y) for out in model(x))
+
+    return model, train_loss, lambda x: inference(model, x)
+
+
+def median_seconds(fn, reps):
+    """Median wall time of `reps` calls of `fn` after one warm-up call."""
+    times = []
+    for rep in range(reps + 1):
+        t = time.perf_counter()
+        fn()
+        if rep > 0:
+            times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("arch", choices=["bisenetv2", "attanet"])
+    p.add_argument("batch", type=int, nargs="?", default=8)
+    p.add_argument("steps", type=int, nargs="?", default=5)
+    p.add_argument("reps", type=int, nargs="?", default=10)
+    p.add_argument("--attanet", help="a checkout of songqi-github/AttaNet")
+    a = p.parse_intermixed_args()
+    torch.set_num_threads(os.cpu_count())
+    torch.manual_seed(0)
+    if a.arch == "attanet" and not a.attanet:
+        p.error("attanet needs --attanet DIR, a checkout of songqi-github/AttaNet")
+    model, train_loss, infer = bisenetv2() if a.arch == "bisenetv2" else attanet(a.attanet)
+    decay = [p for n, p in model.named_parameters() if p.ndim > 1]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
+    opt = torch.optim.Adam([{"params": decay, "weight_decay": 1e-4}, {"params": no_decay, "weight_decay": 0.0}], lr=3e-4)
+    x = torch.randn(a.batch, 3, 128, 256)
+    y = torch.randint(0, 23, (a.batch, 128, 256))
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        train_loss(x, y).backward()
+        opt.step()
+
+    model.train()
+    step_s = median_seconds(step, a.steps)
+    model.eval()
+    with torch.no_grad():
+        inf_s = median_seconds(lambda: infer(x[:1]).sum().item(), a.reps)
+    print(
+        f"pytorch {torch.__version__}: {a.arch} batch {a.batch}: train step {step_s:.3f} s "
+        f"({a.batch / step_s:.2f} images/s), inference {inf_s * 1e3:.1f} ms ({1 / inf_s:.2f} images/s)"
+    )
+
+
+if __name__ == "__main__":
+    main()
