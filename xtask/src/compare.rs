@@ -159,9 +159,7 @@ pub fn outputs(
            over k consecutive frames, the share whose predicted class stays the same too; the paper reports none):\n\n";
     md += &temporal_table(models, results)?;
     md += "\n## The paper's Table \"perf_comp\"\n\nIts numbers, for reference (its data, full-size models, 200 epochs on GPUs). \
-           Rows marked † are baselines this comparison does not train: SegNet can be trained (`model.arch = \"segnet\"`) \
-           but its runs are not in this grid yet (at the quick preset it takes 8.5 times DeepLabv3+'s FLOPs and a training step ten times as long); the \
-           others are not written yet.\n\n";
+           Rows marked † are baselines this comparison does not train: they are not written yet.\n\n";
     let trained = models.iter().map(|(m, _)| (m.name.to_string(), m.paper));
     let untrained = grid::untrained_baselines().into_iter().map(|u| (format!("{} †", u.name), u.paper));
     let all: Vec<(String, grid::PaperPerf)> = untrained.chain(trained).collect();
@@ -205,8 +203,7 @@ pub fn outputs(
     }
     for u in grid::untrained_baselines() {
         let (g, f) = u.paper_cost;
-        let status = if u.name == "SegNet" { "not in this grid" } else { "not trainable here yet" };
-        cx += &format!("| {} † | — | — | — | — | {status} | — | {g:.2} | {f:.2} |\n", u.name);
+        cx += &format!("| {} † | — | — | — | — | not trainable here yet | — | {g:.2} | {f:.2} |\n", u.name);
     }
 
     // mIoU per test condition.

@@ -242,9 +242,9 @@ pub struct Model {
     pub paper_cost: (f64, f64),
 }
 
-/// The models `cargo xtask compare` trains: Advent (the base) and the baselines the project
-/// can train at the preset's cost (plain DeepLabv3+, BiSeNetV2 and AttaNet: LSM off, each
-/// with its own loss, no regularizer; SegNet is trainable but not in the grid).
+/// The models `cargo xtask compare` trains: Advent (the base) and every baseline the project
+/// can train (DeepLabv3+, SegNet, BiSeNetV2 and AttaNet: LSM off, each with its own loss, no
+/// regularizer).
 pub fn models() -> Vec<Model> {
     vec![
         Model {
@@ -255,6 +255,15 @@ pub fn models() -> Vec<Model> {
                 [(36.90, 1.00), (46.96, 0.97), (42.44, 0.79), (43.78, 0.93)],
             ],
             paper_cost: (50.58, 297.06),
+        },
+        Model {
+            name: "SegNet",
+            sets: &["model.arch=segnet", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(21.01, 0.51), (24.80, 1.11), (24.96, 0.54), (24.60, 0.70)],
+                [(31.67, 2.11), (38.45, 3.09), (36.55, 2.44), (37.15, 2.70)],
+            ],
+            paper_cost: (327.93, 65.54),
         },
         Model {
             name: "BiSeNetV2",
@@ -286,8 +295,7 @@ pub fn models() -> Vec<Model> {
     ]
 }
 
-/// A baseline of the paper this comparison does not train (SegNet: trainable, not in the
-/// grid yet; the others: not written yet).
+/// A baseline of the paper this comparison does not train (not written yet).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Untrained {
     /// Its name.
@@ -301,15 +309,7 @@ pub struct Untrained {
 /// The baselines of the paper this comparison does not train, with their paper rows, so the
 /// comparison shows the whole published table (marked "not trained here").
 pub fn untrained_baselines() -> Vec<Untrained> {
-    let rows: [(&'static str, PaperPerf, (f64, f64)); 5] = [
-        (
-            "SegNet",
-            [
-                [(21.01, 0.51), (24.80, 1.11), (24.96, 0.54), (24.60, 0.70)],
-                [(31.67, 2.11), (38.45, 3.09), (36.55, 2.44), (37.15, 2.70)],
-            ],
-            (327.93, 65.54),
-        ),
+    let rows: [(&'static str, PaperPerf, (f64, f64)); 4] = [
         (
             "BASeg",
             [

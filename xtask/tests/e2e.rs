@@ -123,27 +123,32 @@ fn smoke_grid_end_to_end() {
     assert!(status.status.success());
     xtask::ablate(&options(&b, &world, Mode::Check), &only).unwrap();
 
-    // The comparison: DeepLabv3+ is trained, Advent's runs are shared with the ablation.
+    // The comparison: every baseline is trained, Advent's runs are shared with the ablation.
+    let names: Vec<&str> = xtask::grid::models().iter().map(|m| m.name).collect();
+    assert_eq!(names.last(), Some(&"Advent"));
     xtask::compare_cmd(&opts).unwrap();
     for f in ["main.md", "main.tex", "main.csv", "complexity.md", "conditions.md", "predictions.png", "compare.json"] {
         assert!(a.join(f).is_file(), "{f} missing");
     }
-    // The severity sweeps: a figure an axis, both models in the table at every level.
+    // The severity sweeps: a figure an axis, every model in the table at every level.
     for axis in ["fog", "rain", "snow", "night", "noise"] {
         assert!(a.join(format!("robustness-{axis}.png")).is_file(), "robustness-{axis}.png missing");
     }
     let rob = std::fs::read_to_string(a.join("robustness.md")).unwrap();
-    assert!(rob.contains("## fog: test mIoU\n\n| level | DeepLabv3+ | Advent |"), "{rob}");
+    assert!(rob.contains(&format!("## fog: test mIoU\n\n| level | {} |", names.join(" | "))), "{rob}");
     assert!(!rob.contains("| 1.00 | — |"), "a model without values at a level: {rob}");
-    assert_eq!(mtimes(&a.join("runs")).len(), 6);
+    assert_eq!(mtimes(&a.join("runs")).len(), 4 + 2 * (names.len() - 1));
     let main = std::fs::read_to_string(a.join("main.md")).unwrap();
-    assert!(main.contains("Finished runs: DeepLabv3+ 2, Advent 2."), "{main}");
+    let finished: Vec<String> = names.iter().map(|n| format!("{n} 2")).collect();
+    assert!(main.contains(&format!("Finished runs: {}.", finished.join(", "))), "{main}");
     assert!(main.contains("| Method | mVC8 | mVC16 | runs |") && main.contains(" | 2 of 2 |"), "{main}");
     let cx = std::fs::read_to_string(a.join("complexity.md")).unwrap();
     assert!(cx.contains("| Advent | ") && !cx.contains("| Advent | — "), "{cx}");
     let grid = image::open(a.join("predictions.png")).unwrap();
-    // 64×128 cells: four columns (frame, truth, two methods) and a row per test condition.
-    assert!(grid.width() > 4 * 128 && grid.height() > 64, "{}×{}", grid.width(), grid.height());
+    // 64×128 cells: a column each for the frame, the truth and every method, and a row per
+    // test condition.
+    let columns = 2 + names.len() as u32;
+    assert!(grid.width() > columns * 128 && grid.height() > 64, "{}×{}", grid.width(), grid.height());
     xtask::compare_cmd(&options(&a, &world, Mode::Check)).unwrap();
 
     // As in a clean clone of committed results: no data set, no checkpoints. Both commands
