@@ -183,19 +183,9 @@ impl LsmModel {
     /// configuration and must have 3 input channels (CE makes them 9 itself); `lsm` is `None`
     /// for the plain single-frame model.
     pub fn new(head: &DeepLabV3PlusConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        if head.in_channels != 3 {
-            return Err(wrap(LsmError::InChannels(head.in_channels)));
-        }
-        if let Some(l) = &lsm {
-            l.validate().map_err(wrap)?;
-        }
-        let policy = lsm.map(|l| l.policy);
-        let deeplab_cfg = match policy {
-            Some(Policy::Ce) => DeepLabV3PlusConfig { in_channels: 9, ..head.clone() },
-            _ => head.clone(),
-        };
-        let deeplab = DeepLabV3Plus::new(&deeplab_cfg, vb.clone())?;
-        let fi = match policy {
+        let in_channels = network_input(head.in_channels, lsm, None)?;
+        let deeplab = DeepLabV3Plus::new(&DeepLabV3PlusConfig { in_channels, ..head.clone() }, vb.clone())?;
+        let fi = match lsm.map(|l| l.policy) {
             Some(Policy::Fi) => Some(Fi::new(&head.encoder(), &DEEPLAB_MAPS, &vb)?),
             _ => None,
         };
@@ -205,7 +195,7 @@ impl LsmModel {
     /// SegNet with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn segnet(cfg: &SegNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        let in_channels = single_network_input(cfg.in_channels, lsm, "SegNet")?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some("SegNet"))?;
         let net = SegNet::new(&SegNetConfig { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::SegNet(net), fi: None })
     }
@@ -213,7 +203,7 @@ impl LsmModel {
     /// BiSeNetV2 with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn bisenetv2(cfg: &BiSeNetV2Config, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        let in_channels = single_network_input(cfg.in_channels, lsm, "BiSeNetV2")?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some("BiSeNetV2"))?;
         let net = BiSeNetV2::new(&BiSeNetV2Config { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::BiSeNet(Box::new(net)), fi: None })
     }
@@ -221,16 +211,9 @@ impl LsmModel {
     /// AttaNet with the LSM off, CE (`cfg` with 3 input channels; CE makes them 9) or FI
     /// (three ResNet-18 encoders fused at layer2, layer3 and layer4, then the one decoder).
     pub fn attanet(cfg: &AttaNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        if cfg.in_channels != 3 {
-            return Err(wrap(LsmError::InChannels(cfg.in_channels)));
-        }
-        if let Some(l) = &lsm {
-            l.validate().map_err(wrap)?;
-        }
-        let policy = lsm.map(|l| l.policy);
-        let in_channels = if policy == Some(Policy::Ce) { 9 } else { 3 };
+        let in_channels = network_input(cfg.in_channels, lsm, None)?;
         let net = AttaNet::new(&AttaNetConfig { in_channels, ..cfg.clone() }, vb.clone())?;
-        let fi = match policy {
+        let fi = match lsm.map(|l| l.policy) {
             Some(Policy::Fi) => Some(Fi::new(&cfg.encoder(), &ATTANET_MAPS, &vb)?),
             _ => None,
         };
@@ -347,19 +330,20 @@ impl LsmModel {
     }
 }
 
-/// The input channels of a network without an encoder/decoder split under `lsm`: 3, or 9
-/// under CE; FI is refused with the network's `name`.
-fn single_network_input(in_channels: usize, lsm: Option<LsmConfig>, name: &'static str) -> Result<usize> {
+/// The input channels of the network under `lsm`, given the plain model's `in_channels`
+/// (which must be 3): 9 under CE, 3 off or under FI (each encoder takes one unit). A network
+/// without an encoder to triple names itself in `no_encoder`, and FI is refused for it.
+fn network_input(in_channels: usize, lsm: Option<LsmConfig>, no_encoder: Option<&'static str>) -> Result<usize> {
     if in_channels != 3 {
         return Err(wrap(LsmError::InChannels(in_channels)));
     }
-    if let Some(l) = &lsm {
-        l.validate().map_err(wrap)?;
-        if l.policy == Policy::Fi {
-            return Err(wrap(LsmError::FiUnsupported(name)));
-        }
+    let Some(l) = lsm else { return Ok(3) };
+    l.validate().map_err(wrap)?;
+    match (l.policy, no_encoder) {
+        (Policy::Fi, Some(name)) => Err(wrap(LsmError::FiUnsupported(name))),
+        (Policy::Fi, None) => Ok(3),
+        (Policy::Ce, _) => Ok(9),
     }
-    Ok(if lsm.is_some() { 9 } else { 3 })
 }
 
 /// A frame is (B, 3, H, W) with H and W multiples of the model's stride.
