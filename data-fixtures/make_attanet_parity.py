@@ -26,19 +26,17 @@ outputs, and FLOPs of the inference network on one image from FlopCounterMode, w
 strip attention's batched products as well as the convs).
 """
 
-import json
 import os
 import sys
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
 from torch.utils.flop_counter import FlopCounterMode
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from make_deeplab_parity import fill_by_formula, uniform  # noqa: E402
+from make_deeplab_parity import fill_by_formula, uniform, write_fixture  # noqa: E402
 
 OUT = os.path.join(HERE, "parity", "attanet.safetensors")
 COMMIT = "7ccb67b66064f47dadfa446f1e8b4250805c8fe4"
@@ -80,21 +78,9 @@ def main() -> None:
     x = torch.from_numpy(uniform("input", 2 * 3 * 64 * 96).astype(np.float32).reshape(2, 3, 64, 96))
     with torch.no_grad():
         logits, aux1, aux2 = m(x.double())
-    tensors = {"input": x.contiguous(), "logits": logits.contiguous(), "aux1": aux1.contiguous(),
-               "aux2": aux2.contiguous()}
-    for k, t in tensors.items():
-        print(k, tuple(t.shape), "max |v|", float(t.abs().max()), "std", float(t.std()))
+    tensors = {"input": x, "logits": logits, "aux1": aux1, "aux2": aux2}
     table = [counts(AttaNet, 19, 512, 1024), counts(AttaNet, 5, 64, 96), counts(AttaNet, 11, 128, 256)]
-    for row in table:
-        print(row)
-    meta = {
-        "versions": json.dumps({"torch": torch.__version__, "AttaNet": COMMIT}),
-        "state_dict": json.dumps(names),
-        "counts": json.dumps(table),
-    }
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    save_file(tensors, OUT, metadata=meta)
-    print("wrote", OUT, os.path.getsize(OUT), "bytes")
+    write_fixture(OUT, tensors, {"torch": torch.__version__, "AttaNet": COMMIT}, names, table)
 
 
 if __name__ == "__main__":

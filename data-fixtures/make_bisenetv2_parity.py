@@ -26,19 +26,17 @@ parameters of backbone + decode head, of the auxiliary heads, and FLOPs of backb
 head on one image from torch.utils.flop_counter.FlopCounterMode).
 """
 
-import json
 import os
 import sys
 import types
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from torch.utils.flop_counter import FlopCounterMode
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from make_deeplab_parity import fill_by_formula, uniform  # noqa: E402
+from make_deeplab_parity import fill_by_formula, uniform, write_fixture  # noqa: E402
 
 
 def stub_mmcv_ops() -> None:
@@ -104,22 +102,10 @@ def main() -> None:
     x = torch.from_numpy(uniform("input", 2 * 3 * 64 * 96).astype(np.float32).reshape(2, 3, 64, 96))
     with torch.no_grad():
         logits, aux = m(x.double())
-    tensors = {"input": x.contiguous(), "logits": logits.contiguous()}
-    for i, a in enumerate(aux):
-        tensors[f"aux{i}"] = a.contiguous()
-    for k, t in tensors.items():
-        print(k, tuple(t.shape), "max |v|", float(t.abs().max()), "std", float(t.std()))
+    tensors = {"input": x, "logits": logits, **{f"aux{i}": a for i, a in enumerate(aux)}}
     table = [counts(19, 512, 1024), counts(5, 64, 96), counts(11, 128, 256)]
-    for row in table:
-        print(row)
-    meta = {
-        "versions": json.dumps({"torch": torch.__version__, "mmsegmentation": mmseg.__version__}),
-        "state_dict": json.dumps(names),
-        "counts": json.dumps(table),
-    }
-    os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    save_file(tensors, OUT, metadata=meta)
-    print("wrote", OUT, os.path.getsize(OUT), "bytes")
+    versions = {"torch": torch.__version__, "mmsegmentation": mmseg.__version__}
+    write_fixture(OUT, tensors, versions, names, table)
 
 
 if __name__ == "__main__":

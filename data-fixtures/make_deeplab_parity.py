@@ -106,6 +106,19 @@ def fill_by_formula(m: torch.nn.Module, skip=lambda name: False) -> list:
     return names
 
 
+def write_fixture(out: str, tensors: dict, versions: dict, names: list, table: list) -> None:
+    """Prints a summary of `tensors` and the counts `table`, then saves the tensors to `out` with
+    the metadata `versions`, `state_dict` (`names`) and `counts` (`table`), each as JSON."""
+    for k, t in tensors.items():
+        print(k, tuple(t.shape), "max |v|", float(t.abs().max()), "std", float(t.std()))
+    for row in table:
+        print(row)
+    meta = {"versions": json.dumps(versions), "state_dict": json.dumps(names), "counts": json.dumps(table)}
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    save_file({k: t.contiguous() for k, t in tensors.items()}, out, metadata=meta)
+    print("wrote", out, os.path.getsize(out), "bytes")
+
+
 def model(backbone: str, in_channels: int, classes: int) -> torch.nn.Module:
     return smp.DeepLabV3Plus(backbone, encoder_weights=None, in_channels=in_channels, classes=classes)
 
