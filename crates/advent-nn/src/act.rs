@@ -1,5 +1,6 @@
 //! ReLU, and the residual `relu(a + b)` of a ResNet block, as single passes with a one-pass
-//! backward.
+//! backward; and the activations of the transformer baselines, ReLU6, h_sigmoid and GELU, as
+//! compositions of candle ops (they act on small token maps, so no kernel of their own).
 //!
 //! Why: candle's `relu` backward is five full passes over the activations (a zeros tensor,
 //! a comparison into a `u8` mask, its conversion to the float type, a product, and the
@@ -12,6 +13,10 @@
 //!
 //! The kernels run for CPU tensors in f32 or f64; every other device or dtype takes
 //! candle's `relu` and addition ([`relu_portable`], [`add_relu_portable`]), the same values.
+//!
+//! [`gelu`] is written with candle's `erf`, whose backward is exact, rather than candle's
+//! `gelu_erf`, whose backward rounds 1/√(2π) to 0.398942 (a relative error of 7e-7 in every
+//! gradient).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
@@ -164,4 +169,28 @@ impl CustomOp2 for ReluGrad {
         }
         float_dispatch!(s1.dtype(), "relu backward", |T| self.run::<T>(s1, l1, s2, l2))
     }
+}
+
+/// `min(max(x, 0), 6)` (PyTorch's `ReLU6`), with PyTorch's gradient: `g` where `0 < x < 6`,
+/// 0 elsewhere (also at 0 and 6). NaN stays NaN; ±∞ give 6 and 0. Any device.
+pub fn relu6(x: &Tensor) -> Result<Tensor> {
+    let zero = x.zeros_like()?;
+    let six = (&zero + 6.0)?;
+    // Two selections rather than candle's `clamp`, whose maximum turns NaN into the bound
+    // and whose backward splits the gradient at ties.
+    let low = x.le(0.0)?.where_cond(&zero, x)?;
+    x.ge(6.0)?.where_cond(&six, &low)
+}
+
+/// `relu6(x + 3) / 6`: the `h_sigmoid` of TopFormer and SeaFormer (PyTorch's `Hardsigmoid`),
+/// with gradient `g / 6` where `−3 < x < 3`. Any device.
+pub fn hard_sigmoid(x: &Tensor) -> Result<Tensor> {
+    relu6(&(x + 3.0)?)? / 6.0
+}
+
+/// `x · Φ(x) = x/2 · (1 + erf(x/√2))`: PyTorch's `GELU()` (the erf form, not the tanh
+/// approximation). Any device.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    let phi = ((x * std::f64::consts::FRAC_1_SQRT_2)?.erf()? + 1.0)?;
+    (x * 0.5)? * phi
 }

@@ -56,6 +56,24 @@ pub fn dropout2d(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
     x.broadcast_mul(&mask(x, &[b, c, 1, 1], p, seed)?)
 }
 
+/// Drop path (stochastic depth) in training, as timm's and the transformer baselines'
+/// `drop_path`: each whole sample `x[b]` (any shape with the batch first) kept with
+/// probability `1 − p` and scaled by `1/(1 − p)`, or zeroed. The keep decisions are those of
+/// [`keep_mask`] for `B` elements, so the mask is [`dropout`]'s on a `(B,)` tensor broadcast
+/// over each sample. (The references draw `floor(1 − p + u)`, kept when `u ≥ p`: the same rule.)
+pub fn drop_path(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
+    let dims = x.dims();
+    if dims.is_empty() {
+        bail!("drop_path: wants a batch dimension, got a scalar")
+    }
+    if check_p(p)? {
+        return Ok(x.clone());
+    }
+    let mut shape = vec![1; dims.len()];
+    shape[0] = dims[0];
+    x.broadcast_mul(&mask(x, &shape, p, seed)?)
+}
+
 /// An error unless `p` is in `[0, 1)`; `true` when it is 0 (nothing is dropped).
 fn check_p(p: f32) -> Result<bool> {
     if !(0.0..1.0).contains(&p) {

@@ -11,8 +11,12 @@
 //! finite-difference gradient tests in `tests/`. ReLU, the residual `relu(a + b)` and
 //! BatchNorm followed by ReLU are single passes with a one-pass backward (`act`, `norm`),
 //! because candle's ReLU backward alone is five passes over the activations. Dropout draws its
-//! mask on the host from a seed (`dropout`), so that training is reproducible. This crate
-//! knows nothing of models, data or the training loop.
+//! mask on the host from a seed (`dropout`, also channel dropout and drop path), so that
+//! training is reproducible. For the transformer baselines: ReLU6, h_sigmoid and GELU (`act`),
+//! LayerNorm (`norm`), multi-head attention (`attention`), adaptive average pooling (`pool`)
+//! and 1-D linear resizing (`resize`), compositions of candle ops on every device (candle-nn's
+//! own LayerNorm and last-dimension softmax have no backward). This crate knows nothing of
+//! models, data or the training loop.
 
 /// The dtype dispatch of every CPU kernel: `$body` with `$t` standing for f32 or f64, as
 /// `$dtype` says; any other dtype is an error naming the kernel. A kernel is an op struct with
@@ -37,6 +41,7 @@ macro_rules! float_dispatch {
 }
 
 pub mod act;
+pub mod attention;
 pub mod conv;
 mod cpu;
 pub mod dropout;

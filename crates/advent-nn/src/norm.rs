@@ -13,6 +13,11 @@
 //! `dw = Σ g·x̂` and `db = Σ g`. Other devices and dtypes run [`BatchNorm2d::forward_portable`],
 //! the same formula in candle ops. Reductions run per channel in a fixed order, so results
 //! do not depend on the thread count.
+//!
+//! [`LayerNorm`] (`nn.LayerNorm` over the last dimension, for the transformer baselines) is a
+//! composition of candle ops: candle-nn 0.11's `ops::layer_norm` and `LayerNorm` module run a
+//! custom op without a backward (`apply_op3_no_bwd`), so no gradient would reach the input,
+//! the weight or the bias.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{
@@ -163,6 +168,47 @@ impl BatchNorm2d {
         self.running_mean.set(&Tensor::from_vec(new_m, mean.len(), dev)?.to_dtype(dt)?)?;
         self.running_var.set(&Tensor::from_vec(new_v, var.len(), dev)?.to_dtype(dt)?)
     }
+}
+
+/// `nn.LayerNorm(c, eps)`: the last dimension of `x` normalised by its mean and biased
+/// variance, then scaled by `weight` and shifted by `bias` (each `(c,)`; PyTorch's state_dict
+/// names, initialised to 1 and 0). Differentiable on every device.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    /// `nn.LayerNorm(c, eps=eps)` with its variables under `vb` (PyTorch's default eps is
+    /// 1e-5; SegFormer's encoder uses 1e-6).
+    pub fn new(c: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(c, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(c, "bias", Init::Const(0.0))?;
+        Ok(LayerNorm { weight, bias, eps })
+    }
+
+    /// `x` (…, C) → (…, C).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        layer_norm(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+/// `F.layer_norm(x, (C,), weight, bias, eps)` over the last dimension of `x`, from candle ops.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let c = x.dim(candle_core::D::Minus1)?;
+    if weight.dims() != [c] || bias.dims() != [c] {
+        bail!(
+            "layer_norm: input {:?} wants weight and bias of ({c},), got {:?} and {:?}",
+            x.dims(),
+            weight.dims(),
+            bias.dims()
+        )
+    }
+    let centred = x.broadcast_sub(&x.mean_keepdim(candle_core::D::Minus1)?)?;
+    let var = centred.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
+    centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
 impl ModuleT for BatchNorm2d {

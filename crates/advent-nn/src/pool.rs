@@ -1,7 +1,8 @@
 //! 2-D pooling with PyTorch's semantics and correct gradients, built only from candle's own
 //! differentiable ops (so it runs wherever candle runs): max pooling with any kernel, stride
 //! and padding (with indices), max unpooling, average pooling with `count_include_pad = true`,
-//! and global average pooling. It does not implement `ceil_mode` or dilation.
+//! global average pooling, and adaptive average pooling to any output size (PyTorch's window
+//! rule). It does not implement `ceil_mode` or dilation.
 //!
 //! Why not candle's pools (re-checked in candle-core 0.11.1, `src/backprop.rs`,
 //! `Tensor::backward`):
@@ -283,4 +284,35 @@ pub fn avg_pool2d_portable(x: &Tensor, kernel: usize, stride: usize, padding: us
 pub fn global_avg_pool2d(x: &Tensor) -> Result<Tensor> {
     x.dims4()?;
     x.mean_keepdim(D::Minus1)?.mean_keepdim(D::Minus2)
+}
+
+/// The `(out, in)` averaging matrix of PyTorch's adaptive average pooling along one axis
+/// (row-major, f64): output cell `i` averages input cells `floor(i·in/out)` up to
+/// `ceil((i + 1)·in/out)` (exclusive), so windows may overlap when `out` does not divide `in`
+/// (ATen's `start_index` and `end_index` in `AdaptiveAveragePooling.cpp`).
+pub fn adaptive_avg_weights(in_len: usize, out_len: usize) -> Vec<f64> {
+    let mut m = vec![0.0; out_len * in_len];
+    for i in 0..out_len {
+        let start = i * in_len / out_len;
+        let end = ((i + 1) * in_len).div_ceil(out_len);
+        for j in start..end {
+            m[i * in_len + j] = 1.0 / (end - start) as f64;
+        }
+    }
+    m
+}
+
+/// Adaptive average pooling of `x` `(B, C, H, W)` to `(B, C, out_h, out_w)`, PyTorch's
+/// `F.adaptive_avg_pool2d(x, (out_h, out_w))` (TopFormer's pyramid pooling): each output cell
+/// the mean of its window ([`adaptive_avg_weights`] per axis; a window is a rectangle, so the
+/// mean is separable). Two matmuls, differentiable on every device; an axis whose size does
+/// not change is left as is.
+pub fn adaptive_avg_pool2d(x: &Tensor, (out_h, out_w): (usize, usize)) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    if out_h == 0 || out_w == 0 || out_h > h || out_w > w {
+        bail!("adaptive_avg_pool2d: cannot pool {h}×{w} to {out_h}×{out_w} (an output larger than the input is not supported)")
+    }
+    let rows = (out_h != h).then(|| adaptive_avg_weights(h, out_h));
+    let cols = (out_w != w).then(|| adaptive_avg_weights(w, out_w));
+    crate::resize::separable(x, (out_h, rows), (out_w, cols))
 }

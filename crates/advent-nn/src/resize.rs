@@ -87,30 +87,59 @@ fn check_sizes((h, w): (usize, usize), (out_h, out_w): (usize, usize)) -> Result
 /// [`resize_bilinear`] from candle ops only (what non-CPU devices run): `Mh · X · Mwᵀ` by two
 /// matmuls; an axis whose size does not change is left as is.
 pub fn resize_bilinear_portable(x: &Tensor, (out_h, out_w): (usize, usize), align_corners: bool) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
+    let (_, _, h, w) = x.dims4()?;
     check_sizes((h, w), (out_h, out_w))?;
-    let matrix = |n_in: usize, n_out: usize| -> Result<Tensor> {
-        Tensor::from_vec(linear_weights(n_in, n_out, align_corners), (n_out, n_in), x.device())?.to_dtype(x.dtype())
+    let rows = (out_h != h).then(|| linear_weights(h, out_h, align_corners));
+    let cols = (out_w != w).then(|| linear_weights(w, out_w, align_corners));
+    separable(x, (out_h, rows), (out_w, cols))
+}
+
+/// `Mh · X · Mwᵀ` for every plane of `x` (B, C, H, W), the matrices given row-major (f64) as
+/// `(Ho, Some(Mh (Ho, H)))` and `(Wo, Some(Mw (Wo, W)))`; `None` leaves that axis as it is
+/// (then its size must not change). Two matmuls, differentiable on every device: the linear
+/// resampling behind bilinear resizing and adaptive average pooling.
+pub(crate) fn separable(
+    x: &Tensor,
+    (out_h, rows): (usize, Option<Vec<f64>>),
+    (out_w, cols): (usize, Option<Vec<f64>>),
+) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let matrix = |m: Vec<f64>, n_out: usize, n_in: usize| -> Result<Tensor> {
+        Tensor::from_vec(m, (n_out, n_in), x.device())?.to_dtype(x.dtype())
     };
     let n = b * c;
     // (N, H, W)
     let x = x.reshape((n, h, w))?;
     // Along H: Mh (Ho, H) copied per image (small) times X (N, H, W) → (N, Ho, W), a batched
     // gemm with no transposed copy of the data.
-    let x = if out_h != h {
-        let mh = matrix(h, out_h)?.unsqueeze(0)?.broadcast_as((n, out_h, h))?.contiguous()?;
-        mh.matmul(&x.contiguous()?)?
-    } else {
-        x
+    let x = match rows {
+        Some(m) => {
+            let mh = matrix(m, out_h, h)?.unsqueeze(0)?.broadcast_as((n, out_h, h))?.contiguous()?;
+            mh.matmul(&x.contiguous()?)?
+        }
+        None => x,
     };
     // Along W: (N·Ho, W) · Mwᵀ (W, Wo) → (N·Ho, Wo), one gemm.
-    let x = if out_w != w {
-        let mw = matrix(w, out_w)?; // (Wo, W)
-        x.contiguous()?.reshape((n * out_h, w))?.matmul(&mw.t()?)?
-    } else {
-        x
+    let x = match cols {
+        Some(m) => x.contiguous()?.reshape((n * out_h, w))?.matmul(&matrix(m, out_w, w)?.t()?)?,
+        None => x,
     };
     x.reshape((b, c, out_h, out_w))
+}
+
+/// Linear resize of `x` `(B, C, L)` to `(B, C, out)`, PyTorch's
+/// `F.interpolate(x, size=out, mode="linear", align_corners=..)` (SeaFormer's positional
+/// embeddings): `X · Mᵀ` with the matrix of [`linear_weights`]. Differentiable on every device.
+pub fn resize_linear(x: &Tensor, out: usize, align_corners: bool) -> Result<Tensor> {
+    let (b, c, l) = x.dims3()?;
+    if out == 0 || l == 0 {
+        bail!("resize_linear: cannot resize {l} samples to {out}")
+    }
+    if out == l {
+        return Ok(x.clone());
+    }
+    let m = Tensor::from_vec(linear_weights(l, out, align_corners), (out, l), x.device())?.to_dtype(x.dtype())?;
+    x.contiguous()?.reshape((b * c, l))?.matmul(&m.t()?)?.reshape((b, c, out))
 }
 
 /// Nearest upsampling of `x` `(B, C, H, W)` by integer factors to `(B, C, fh·H, fw·W)`,

@@ -89,7 +89,28 @@ fn case_adamw_decays_everything(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// candle-nn's `softmax_last_dim` and `layer_norm` are custom ops without a backward
+/// (`apply_op*_no_bwd`): the input gets no gradient at all. Workarounds:
+/// `advent_nn::attention::softmax`, `advent_nn::norm::layer_norm`.
+fn case_softmax_last_dim_and_layer_norm_no_gradient(dev: &Device) -> Result<()> {
+    let x = rand_tensor(&[2, 5], 5, dev)?.to_dtype(DType::F32)?;
+    let (w, b) = (Tensor::ones(5, DType::F32, dev)?, Tensor::zeros(5, DType::F32, dev)?);
+    // A weighted sum, so that a true gradient would not vanish by symmetry.
+    let r = rand_tensor(&[2, 5], 6, dev)?.to_dtype(DType::F32)?;
+    let v = Var::from_tensor(&x)?;
+    let ys = [
+        ("softmax_last_dim", candle_nn::ops::softmax_last_dim(v.as_tensor())?),
+        ("layer_norm", candle_nn::ops::layer_norm(v.as_tensor(), &w, &b, 1e-5)?),
+    ];
+    for (name, y) in ys {
+        let grads = (y * &r)?.sum_all()?.backward()?;
+        assert!(grads.get(v.as_tensor()).is_none(), "candle-nn's {name} has a backward now");
+    }
+    Ok(())
+}
+
 device_tests!(
+    case_softmax_last_dim_and_layer_norm_no_gradient,
     case_max_pool_gradient_scaled,
     case_pool_kernel_ne_stride,
     case_upsample_nearest_overwrites,
