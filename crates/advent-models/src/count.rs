@@ -17,6 +17,7 @@ use crate::bisenetv2::{BiSeNetV2Config, AUX_CHANNELS, EXPANSION, HEAD_CHANNELS};
 use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
 use crate::resnet::ResNetConfig;
 use crate::segnet::SegNetConfig;
+use crate::topformer::{TopFormerConfig, TOPFORMER_ATTN_RATIO, TOPFORMER_DEPTH, TOPFORMER_HEADS, TOPFORMER_MLP_RATIO};
 
 /// Parameters and FLOPs of a model on one image of a given size.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -216,6 +217,57 @@ pub fn bisenetv2(cfg: &BiSeNetV2Config, hw: (usize, usize)) -> Counts {
     c
 }
 
+/// Counts of TopFormer on one `(h, w)` image: the token pyramid, the four attention blocks on
+/// the 1/64 grid with their two products each as `FlopCounterMode` counts them (2·heads·n²·d
+/// for q·kᵀ and 2·heads·n²·dv for attention·v, n the grid's cells), the injections and the
+/// head. Pooling,
+/// ReLU6, h_sigmoid and resizing cost nothing.
+pub fn topformer(cfg: &TopFormerConfig, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    let one = ConvParams::default();
+    let mut cur = c.conv_bn(
+        cfg.in_channels,
+        cfg.scaled(crate::TOPFORMER_STEM),
+        3,
+        ConvParams { stride: 2, padding: 1, dilation: 1 },
+        hw,
+    );
+    for (cin, hidden, cout, k, stride) in cfg.blocks() {
+        if hidden != cin {
+            c.conv_bn(cin, hidden, 1, one, cur);
+        }
+        cur = c.conv(hidden, hidden, k, hidden, false, ConvParams { stride, padding: k / 2, dilation: 1 }, cur);
+        c.bn(hidden);
+        c.conv_bn(hidden, cout, 1, one, cur);
+    }
+    let (dim, kd) = (cfg.token_channels(), cfg.key_dim());
+    let (heads, dv) = (TOPFORMER_HEADS, TOPFORMER_ATTN_RATIO * kd);
+    let grid = cfg.token_grid(hw);
+    let n = (grid.0 * grid.1) as u64;
+    for _ in 0..TOPFORMER_DEPTH {
+        c.conv_bn(dim, heads * kd, 1, one, grid);
+        c.conv_bn(dim, heads * kd, 1, one, grid);
+        c.conv_bn(dim, heads * dv, 1, one, grid);
+        c.flops += 2 * heads as u64 * n * n * (kd + dv) as u64;
+        c.conv_bn(heads * dv, dim, 1, one, grid);
+        let hidden = TOPFORMER_MLP_RATIO * dim;
+        c.conv_bn(dim, hidden, 1, one, grid);
+        c.conv(hidden, hidden, 3, hidden, true, ConvParams { stride: 1, padding: 1, dilation: 1 }, grid);
+        c.conv_bn(hidden, dim, 1, one, grid);
+    }
+    let head = cfg.scaled(cfg.head_channels);
+    let (taps, sizes) = (cfg.tap_channels(), cfg.tap_sizes(hw));
+    for i in 1..4 {
+        // The local embedding on the tap; the two global ones on the tokens' grid.
+        c.conv_bn(taps[i], head, 1, one, sizes[i]);
+        c.conv_bn(taps[i], head, 1, one, grid);
+        c.conv_bn(taps[i], head, 1, one, grid);
+    }
+    c.conv_bn(head, head, 1, one, sizes[1]);
+    c.conv(head, cfg.num_classes, 1, 1, true, one, sizes[1]);
+    c
+}
+
 /// Counts of AttaNet's inference network (encoder, fusion, strip attention and the main
 /// output) on one `(h, w)` image (`h`, `w` multiples of 32). The strip attention's two batched
 /// products count as `FlopCounterMode` counts them: 2·W·K·HW for q·k and 2·C·W·HW for
@@ -314,6 +366,13 @@ impl ResNetConfig {
     /// [`resnet`] of this configuration.
     pub fn counts(&self, hw: (usize, usize)) -> Counts {
         resnet(self, hw)
+    }
+}
+
+impl TopFormerConfig {
+    /// [`topformer`] of this configuration.
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        topformer(self, hw)
     }
 }
 

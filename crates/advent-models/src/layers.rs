@@ -249,8 +249,24 @@ impl Unit {
         init: WeightInit,
         vb: VarBuilder,
     ) -> Result<Self> {
+        Self::named(cin, cout, k, stride, groups, after, init, vb.pp("conv"), vb.pp("bn"))
+    }
+
+    /// [`Unit::new`] with the conv's weight under `cvb` and the BatchNorm under `bn_vb`
+    /// (TopFormer's `Conv2d_BN` names them `c` and `bn`).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn named(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        groups: Groups,
+        after: After,
+        init: WeightInit,
+        cvb: VarBuilder,
+        bn_vb: VarBuilder,
+    ) -> Result<Self> {
         let p = ConvParams { stride, padding: k / 2, dilation: 1 };
-        let cvb = vb.pp("conv");
         let conv = match groups {
             Groups::Dense => Conv::Dense(Conv2d::new(cin, cout, k, p, after == After::Bias, init, cvb)?),
             Groups::Depthwise(m) => {
@@ -258,7 +274,7 @@ impl Unit {
                 Conv::Depthwise(DepthwiseConv2d::with_multiplier(cin, m, k, p, init, cvb)?)
             }
         };
-        let bn = if after == After::Bias { None } else { Some(batch_norm(cout, vb.pp("bn"))?) };
+        let bn = if after == After::Bias { None } else { Some(batch_norm(cout, bn_vb)?) };
         Ok(Unit { conv, bn, relu: after == After::BnRelu })
     }
 

@@ -66,6 +66,7 @@ mod layers;
 pub mod pretrained;
 mod resnet;
 mod segnet;
+mod topformer;
 
 pub use attanet::{
     strip_attention, AttaNet, AttaNetConfig, ATTANET_CHANNELS, ATTANET_STRIDE, AUX_OUT_CHANNELS, OUT_DROPOUT,
@@ -83,6 +84,11 @@ pub use deeplab::{
 pub use layers::ConvBnRelu;
 pub use resnet::{Backbone, BlockSpec, ResNet, ResNetConfig};
 pub use segnet::{SegNet, SegNetConfig, SEGNET_STRIDE};
+pub use topformer::{
+    drop_path_rate, TopFormer, TopFormerConfig, TOPFORMER_ATTN_RATIO, TOPFORMER_BLOCKS, TOPFORMER_DEPTH,
+    TOPFORMER_DROP_PATH, TOPFORMER_HEADS, TOPFORMER_HEAD_CHANNELS, TOPFORMER_HEAD_DROPOUT, TOPFORMER_KEY_DIM,
+    TOPFORMER_MLP_RATIO, TOPFORMER_STEM, TOPFORMER_STRIDE, TOPFORMER_TAPS,
+};
 
 /// A model configuration that cannot be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -96,6 +102,9 @@ pub enum ConfigError {
     /// No classes.
     #[error("num_classes must be at least 1")]
     NumClasses,
+    /// No head channels.
+    #[error("head_channels must be at least 1")]
+    HeadChannels,
     /// An output stride other than 8, 16 or 32.
     #[error("output_stride must be 8, 16 or 32, is {0}")]
     OutputStride(usize),

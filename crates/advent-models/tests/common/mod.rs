@@ -131,8 +131,12 @@ pub struct CountRow {
     pub w: usize,
     /// Parameters of the inference network.
     pub params: u64,
-    /// Parameters of the auxiliary heads.
+    /// Parameters of the auxiliary heads (0 for a model without them).
+    #[serde(default)]
     pub aux_params: u64,
+    /// Channels of the head, for a model whose fixture varies them (TopFormer's).
+    #[serde(default)]
+    pub head: Option<usize>,
     /// FLOPs of the inference network on one image.
     pub flops: u64,
 }
