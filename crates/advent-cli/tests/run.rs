@@ -554,7 +554,8 @@ fn segnet_trains_and_evaluates_with_and_without_advents_parts() {
     let o = cli(cwd, &args);
     let t = text(&o);
     assert!(
-        !o.status.success() && ["deeplabv3plus", "segnet", "bisenetv2", "attanet"].iter().all(|a| t.contains(a)),
+        !o.status.success()
+            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer"].iter().all(|a| t.contains(a)),
         "{t}"
     );
 }
@@ -575,6 +576,33 @@ fn attanet_trains_and_evaluates_with_and_without_advents_parts() {
     let dir = tempfile::tempdir().unwrap();
     let (run, _) = baseline_trains_and_evaluates(dir.path(), "attanet", true);
     assert!(!run.join("class-weights.json").exists());
+}
+
+/// TopFormer: [`baseline_trains_and_evaluates`] (plain cross-entropy, no auxiliary heads,
+/// FI refused), then `predict` of its LSM-CE + URs run on a test drive writes one label image
+/// per frame at the data size.
+#[test]
+fn topformer_trains_evaluates_and_predicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let (run, _) = baseline_trains_and_evaluates(cwd, "topformer", false);
+    assert!(!run.join("class-weights.json").exists());
+    let world = cwd.join("data/weather-world-smoke");
+    let seq = std::fs::read_dir(&world).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("rgb").is_dir()).unwrap();
+    let o = cli(
+        cwd,
+        &["predict", "--run", run.to_str().unwrap(), "--input", seq.to_str().unwrap(), "--out", "pred", "--ids"],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let mut written: Vec<PathBuf> = std::fs::read_dir(cwd.join("pred"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "png"))
+        .collect();
+    written.sort();
+    assert_eq!(written.len(), std::fs::read_dir(seq.join("rgb")).unwrap().count(), "one label image per frame");
+    let first = image::open(&written[0]).unwrap();
+    assert_eq!((first.width(), first.height()), (64, 32));
 }
 
 /// A device the machine does not have (CUDA, on a CPU build or without a GPU) is an error

@@ -345,6 +345,33 @@ fn bisenetv2_takes_ce_gives_aux_and_refuses_fi() -> Result<()> {
     Ok(())
 }
 
+/// TopFormer under LSM-CE: the stem takes the 9 channels, training gives no auxiliary logits,
+/// the counts are the 9-channel network's and cover every variable; FI is refused.
+#[test]
+fn topformer_takes_ce_and_refuses_fi() -> Result<()> {
+    let cfg = advent_models::TopFormerConfig::base(3, CLASSES, 0.25);
+    let vm = VarMap::new();
+    let model = LsmModel::topformer(&cfg, lsm(2, Policy::Ce), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    assert_eq!(names_and_shapes(&vm)["backbone.tpm.stem.0.c.weight"], [4, 9, 3, 3]);
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 64, 96], i, &Device::Cpu)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    let (main, aux) = model.forward_with_aux(&window, Mode::Train { dropout_seed: 1 }, true)?;
+    assert_eq!(main.dims(), [2, CLASSES, 64, 96]);
+    assert!(aux.is_empty());
+    assert_eq!(model.forward(&window, Mode::Eval)?.dims(), [2, CLASSES, 64, 96]);
+    let nine = advent_models::TopFormerConfig { in_channels: 9, ..cfg.clone() };
+    assert_eq!(model.counts((64, 96)), count::topformer(&nine, (64, 96)));
+    assert_eq!(model.counts((64, 96)).params, trainable_params(&vm));
+    let fi = LsmModel::topformer(
+        &cfg,
+        lsm(2, Policy::Fi),
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+    );
+    let msg = fi.expect_err("FI is refused").to_string();
+    assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("TopFormer"), "{msg}");
+    Ok(())
+}
+
 /// AttaNet under the LSM: CE (9-channel stem, two auxiliary outputs in training) and FI (two
 /// more ResNet-18 encoders fused at layer2, layer3 and layer4, whose gradients reach all three
 /// encoders); the counts are the inference network's (the variables add the auxiliary

@@ -143,6 +143,11 @@ pub enum Arch {
     /// and layer4); `model.backbone` must stay at its default.
     #[serde(rename = "attanet")]
     AttaNet,
+    /// TopFormer-Base as its authors' code builds it (token pyramid, four attention blocks on
+    /// the 1/64 grid, semantic injection, the Cityscapes config's 128-channel head), trained
+    /// with plain cross-entropy. LSM off or CE; `model.backbone` must stay at its default.
+    #[serde(rename = "topformer")]
+    TopFormer,
 }
 
 impl Arch {
@@ -153,6 +158,7 @@ impl Arch {
             Arch::SegNet => "segnet",
             Arch::BiSeNetV2 => "bisenetv2",
             Arch::AttaNet => "attanet",
+            Arch::TopFormer => "topformer",
         }
     }
 
@@ -167,7 +173,8 @@ impl Arch {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
-    /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"` or `"attanet"`.
+    /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"`, `"attanet"` or
+    /// `"topformer"`.
     pub arch: Arch,
     /// `"resnet18"`, `"resnet34"` or `"resnet50"`.
     pub backbone: Backbone,
@@ -727,6 +734,12 @@ impl Config {
     /// The AttaNet config of `model.*`, for `num_classes` classes.
     pub fn attanet_config(&self, num_classes: usize) -> advent_models::AttaNetConfig {
         advent_models::AttaNetConfig { in_channels: 3, num_classes, width: self.model.width }
+    }
+
+    /// The TopFormer-Base config of `model.*` (the Cityscapes head), for `num_classes`
+    /// classes.
+    pub fn topformer_config(&self, num_classes: usize) -> advent_models::TopFormerConfig {
+        advent_models::TopFormerConfig::base(3, num_classes, self.model.width)
     }
 
     /// The BiSeNetV2 config of `model.*`, for `num_classes` classes.

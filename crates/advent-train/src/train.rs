@@ -362,7 +362,10 @@ impl<'a> Trainer<'a> {
                 net.set_class_weights(Some(t));
                 Some(w)
             }
-            crate::config::Arch::DeepLabV3Plus | crate::config::Arch::BiSeNetV2 | crate::config::Arch::AttaNet => None,
+            crate::config::Arch::DeepLabV3Plus
+            | crate::config::Arch::BiSeNetV2
+            | crate::config::Arch::AttaNet
+            | crate::config::Arch::TopFormer => None,
         };
         let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
         let adam = match cfg.train.optimizer {
