@@ -30,7 +30,8 @@ The weight formula, for the tensor called `name` with n elements in row-major or
            z ^= z >> 31                               (SplitMix64's finaliser)
   u_i    = (z_i >> 11) * 2^-53 * 2 - 1                (in [-1, 1), exact in f64)
   value  = running_var: 1 + u/4; running_mean: u/10; rank-1 *.weight: 1 + u/4;
-           rank-1 *.bias: u/10; rank-4 conv weight (Cout, Cin/g, kh, kw): u * sqrt(4.5 / (Cin/g*kh*kw))
+           rank-1 *.bias: u/10; rank-4 conv weight (Cout, Cin/g, kh, kw): u * sqrt(4.5 / (Cin/g*kh*kw));
+           rank-3 (a positional embedding (1, C, L)): u
 and each value is rounded to float32 (the Rust model holds f32 weights; the f64 reference
 model is the f32 one converted with .double()).
 """
@@ -88,6 +89,8 @@ def value(name: str, shape) -> np.ndarray:
     elif len(shape) == 4:
         fan_in = shape[1] * shape[2] * shape[3]
         v = u * np.sqrt(4.5 / fan_in)
+    elif len(shape) == 3:
+        v = u  # positional embeddings (1, C, L)
     else:
         raise ValueError(f"no formula for {name} {shape}")
     return v.astype(np.float32).reshape(shape)
@@ -106,14 +109,16 @@ def fill_by_formula(m: torch.nn.Module, skip=lambda name: False) -> list:
     return names
 
 
-def write_fixture(out: str, tensors: dict, versions: dict, names: list, table: list) -> None:
+def write_fixture(out: str, tensors: dict, versions: dict, names: list, table: list, extra: dict = None) -> None:
     """Prints a summary of `tensors` and the counts `table`, then saves the tensors to `out` with
-    the metadata `versions`, `state_dict` (`names`) and `counts` (`table`), each as JSON."""
+    the metadata `versions`, `state_dict` (`names`) and `counts` (`table`), and any `extra` keys,
+    each as JSON."""
     for k, t in tensors.items():
         print(k, tuple(t.shape), "max |v|", float(t.abs().max()), "std", float(t.std()))
     for row in table:
         print(row)
     meta = {"versions": json.dumps(versions), "state_dict": json.dumps(names), "counts": json.dumps(table)}
+    meta.update({k: json.dumps(v) for k, v in (extra or {}).items()})
     os.makedirs(os.path.dirname(out), exist_ok=True)
     save_file({k: t.contiguous() for k, t in tensors.items()}, out, metadata=meta)
     print("wrote", out, os.path.getsize(out), "bytes")

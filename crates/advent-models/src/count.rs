@@ -16,6 +16,7 @@ use crate::attanet::{AttaNetConfig, ATTANET_CHANNELS, AUX_OUT_CHANNELS, STRIP_KE
 use crate::bisenetv2::{BiSeNetV2Config, AUX_CHANNELS, EXPANSION, HEAD_CHANNELS};
 use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
 use crate::resnet::ResNetConfig;
+use crate::seaformer::{SeaFormerConfig, SEAFORMER_ATTN_RATIO, SEAFORMER_POS_LEN};
 use crate::segnet::SegNetConfig;
 use crate::topformer::{TopFormerConfig, TOPFORMER_ATTN_RATIO, TOPFORMER_DEPTH, TOPFORMER_HEADS, TOPFORMER_MLP_RATIO};
 
@@ -74,6 +75,30 @@ impl Counts {
         let out = self.conv(cin, cout, k, 1, false, p, hw);
         self.bn(cout);
         out
+    }
+
+    /// Adds TopFormer's and SeaFormer's inverted residual blocks (input, hidden, output
+    /// channels, kernel, stride) from an `(h, w)` input; returns the output size.
+    fn inverted_residuals(&mut self, blocks: &[crate::MbBlock], mut cur: (usize, usize)) -> (usize, usize) {
+        let one = ConvParams::default();
+        for &(cin, hidden, cout, k, stride) in blocks {
+            if hidden != cin {
+                self.conv_bn(cin, hidden, 1, one, cur);
+            }
+            cur = self.conv(hidden, hidden, k, hidden, false, ConvParams { stride, padding: k / 2, dilation: 1 }, cur);
+            self.bn(hidden);
+            self.conv_bn(hidden, cout, 1, one, cur);
+        }
+        cur
+    }
+
+    /// Adds a transformer block's MLP (1×1 conv-BN, depthwise 3×3 with bias, 1×1 conv-BN) on
+    /// an `(h, w)` map.
+    fn mlp(&mut self, dim: usize, hidden: usize, hw: (usize, usize)) {
+        let one = ConvParams::default();
+        self.conv_bn(dim, hidden, 1, one, hw);
+        self.conv(hidden, hidden, 3, hidden, true, ConvParams { stride: 1, padding: 1, dilation: 1 }, hw);
+        self.conv_bn(hidden, dim, 1, one, hw);
     }
 
     /// Adds smp's `SeparableConv2d` (depthwise 3×3 at `dilation`, pointwise 1×1, no bias)
@@ -225,21 +250,14 @@ pub fn bisenetv2(cfg: &BiSeNetV2Config, hw: (usize, usize)) -> Counts {
 pub fn topformer(cfg: &TopFormerConfig, hw: (usize, usize)) -> Counts {
     let mut c = Counts::default();
     let one = ConvParams::default();
-    let mut cur = c.conv_bn(
+    let stem = c.conv_bn(
         cfg.in_channels,
         cfg.scaled(crate::TOPFORMER_STEM),
         3,
         ConvParams { stride: 2, padding: 1, dilation: 1 },
         hw,
     );
-    for (cin, hidden, cout, k, stride) in cfg.blocks() {
-        if hidden != cin {
-            c.conv_bn(cin, hidden, 1, one, cur);
-        }
-        cur = c.conv(hidden, hidden, k, hidden, false, ConvParams { stride, padding: k / 2, dilation: 1 }, cur);
-        c.bn(hidden);
-        c.conv_bn(hidden, cout, 1, one, cur);
-    }
+    c.inverted_residuals(&cfg.blocks(), stem);
     let (dim, kd) = (cfg.token_channels(), cfg.key_dim());
     let (heads, dv) = (TOPFORMER_HEADS, TOPFORMER_ATTN_RATIO * kd);
     let grid = cfg.token_grid(hw);
@@ -250,10 +268,7 @@ pub fn topformer(cfg: &TopFormerConfig, hw: (usize, usize)) -> Counts {
         c.conv_bn(dim, heads * dv, 1, one, grid);
         c.flops += 2 * heads as u64 * n * n * (kd + dv) as u64;
         c.conv_bn(heads * dv, dim, 1, one, grid);
-        let hidden = TOPFORMER_MLP_RATIO * dim;
-        c.conv_bn(dim, hidden, 1, one, grid);
-        c.conv(hidden, hidden, 3, hidden, true, ConvParams { stride: 1, padding: 1, dilation: 1 }, grid);
-        c.conv_bn(hidden, dim, 1, one, grid);
+        c.mlp(dim, TOPFORMER_MLP_RATIO * dim, grid);
     }
     let head = cfg.scaled(cfg.head_channels);
     let (taps, sizes) = (cfg.tap_channels(), cfg.tap_sizes(hw));
@@ -265,6 +280,57 @@ pub fn topformer(cfg: &TopFormerConfig, hw: (usize, usize)) -> Counts {
     }
     c.conv_bn(head, head, 1, one, sizes[1]);
     c.conv(head, cfg.num_classes, 1, 1, true, one, sizes[1]);
+    c
+}
+
+/// Counts of SeaFormer on one `(h, w)` image: the stages, the two transformer stages (the
+/// squeeze-enhanced axial attention's products as `FlopCounterMode` counts them,
+/// 2·heads·n²·(key + dv) along each axis of length n, its positional embeddings as
+/// parameters) and the light head. Means, pooling, resizing and the gates cost nothing.
+pub fn seaformer(cfg: &SeaFormerConfig, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    let one = ConvParams::default();
+    let mut cur =
+        c.conv_bn(cfg.in_channels, cfg.stem_channels(), 3, ConvParams { stride: 2, padding: 1, dilation: 1 }, hw);
+    let (ch, sizes) = (cfg.stage_channels(), cfg.stage_sizes(hw));
+    let (v, keys) = (cfg.variant, cfg.key_dims());
+    for (i, stage) in cfg.stages().iter().enumerate() {
+        cur = c.inverted_residuals(stage, cur);
+        if i < 3 {
+            continue;
+        }
+        let t = i - 3;
+        let (dim, kd, heads) = (ch[i], keys[t], v.heads());
+        let (nh_kd, dv) = (heads * kd, SEAFORMER_ATTN_RATIO * kd);
+        let dh = heads * dv;
+        let (h, w) = sizes[i];
+        for _ in 0..v.depths()[t] {
+            c.conv_bn(dim, nh_kd, 1, one, cur);
+            c.conv_bn(dim, nh_kd, 1, one, cur);
+            c.conv_bn(dim, dh, 1, one, cur);
+            let qkv = 2 * nh_kd + dh;
+            c.conv(qkv, qkv, 3, qkv, false, ConvParams { stride: 1, padding: 1, dilation: 1 }, cur);
+            c.bn(qkv);
+            c.conv_bn(qkv, dim, 1, one, cur);
+            c.params += 4 * (nh_kd * SEAFORMER_POS_LEN) as u64;
+            for n in [h, w] {
+                c.flops += 2 * (heads * n * n * (kd + dv)) as u64;
+            }
+            c.conv_bn(dh, dh, 1, one, (h, 1));
+            c.conv_bn(dh, dh, 1, one, (1, w));
+            c.conv_bn(dh, dim, 1, one, cur);
+            c.mlp(dim, v.mlp_ratios()[t] * dim, cur);
+        }
+    }
+    let (embed, head) = cfg.head_widths();
+    let s8 = sizes[1];
+    c.conv_bn(ch[1], embed[0], 1, one, s8);
+    c.conv_bn(ch[3], embed[0], 1, one, sizes[3]);
+    c.conv_bn(embed[0], embed[1], 1, one, s8);
+    c.conv_bn(ch[4], embed[1], 1, one, sizes[4]);
+    c.conv(head, head, 1, head, false, one, s8);
+    c.bn(head);
+    c.conv(head, cfg.num_classes, 1, 1, true, one, s8);
     c
 }
 
@@ -366,6 +432,13 @@ impl ResNetConfig {
     /// [`resnet`] of this configuration.
     pub fn counts(&self, hw: (usize, usize)) -> Counts {
         resnet(self, hw)
+    }
+}
+
+impl SeaFormerConfig {
+    /// [`seaformer`] of this configuration.
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        seaformer(self, hw)
     }
 }
 

@@ -42,14 +42,16 @@
 
 use advent_nn::act::{hard_sigmoid, relu6};
 use advent_nn::attention::attention;
-use advent_nn::conv::{depthwise_conv2d, ConvParams};
-use advent_nn::dropout::{drop_path, dropout2d};
+use advent_nn::conv::ConvParams;
+use advent_nn::dropout::dropout2d;
 use advent_nn::pool::adaptive_avg_pool2d;
 use advent_nn::resize::resize_bilinear;
 use candle_core::{Result, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 
 use crate::layers::{After, Conv2d, Groups, Unit, WeightInit};
+use crate::mobile::drop_path_rate;
+use crate::mobile::{conv_bn, conv_bn_init, conv_module, Block, InvertedResidual, Mixer, Mlp};
 use crate::resnet::scale;
 use crate::{ConfigError, Mode};
 
@@ -177,83 +179,6 @@ impl TopFormerConfig {
         taps
     }
 }
-
-/// The standard deviation of a depthwise k×k conv's initialisation, √(2/k²) (the reference
-/// divides the fan-out by the groups).
-fn depthwise_std(k: usize) -> f64 {
-    (2.0 / (k * k) as f64).sqrt()
-}
-
-/// The reference's `Conv2d_BN` (conv without bias named `c`, BatchNorm `bn`), then what `after`
-/// says.
-fn conv_bn(
-    cin: usize,
-    cout: usize,
-    k: usize,
-    stride: usize,
-    groups: Groups,
-    after: After,
-    vb: VarBuilder,
-) -> Result<Unit> {
-    let init =
-        if groups == Groups::Dense { WeightInit::KaimingNormalFanOut } else { WeightInit::Normal(depthwise_std(k)) };
-    Unit::named(cin, cout, k, stride, groups, after, init, vb.pp("c"), vb.pp("bn"))
-}
-
-/// A 1×1 mmcv `ConvModule` with BatchNorm (weight at `conv`, BatchNorm at `bn`).
-fn conv_module(cin: usize, cout: usize, after: After, vb: VarBuilder) -> Result<Unit> {
-    Unit::new(cin, cout, 1, 1, Groups::Dense, after, WeightInit::KaimingNormalFanOut, vb)
-}
-
-/// An inverted residual block (`tpm.layer{i}`).
-#[derive(Clone, Debug)]
-struct InvertedResidual {
-    /// The 1×1 expansion (absent at expansion 1), the depthwise conv, the 1×1 projection.
-    expand: Option<Unit>,
-    depthwise: Unit,
-    project: Unit,
-    residual: bool,
-}
-
-impl InvertedResidual {
-    fn new((cin, hidden, cout, k, stride): (usize, usize, usize, usize, usize), vb: VarBuilder) -> Result<Self> {
-        let conv = vb.pp("conv");
-        let (expand, at) = if hidden != cin {
-            (Some(conv_bn(cin, hidden, 1, 1, Groups::Dense, After::BnRelu, conv.pp("0"))?), 2)
-        } else {
-            (None, 0)
-        };
-        Ok(InvertedResidual {
-            expand,
-            depthwise: conv_bn(hidden, hidden, k, stride, Groups::Depthwise(1), After::BnRelu, conv.pp(at))?,
-            project: conv_bn(hidden, cout, 1, 1, Groups::Dense, After::Bn, conv.pp(at + 2))?,
-            residual: stride == 1 && cin == cout,
-        })
-    }
-
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = match &self.expand {
-            Some(e) => e.forward(x, train)?,
-            None => x.clone(),
-        };
-        let y = self.project.forward(&self.depthwise.forward(&h, train)?, train)?;
-        if self.residual {
-            x + y
-        } else {
-            Ok(y)
-        }
-    }
-}
-
-/// A 1×1 conv-BN whose BatchNorm weight starts at `bn_weight` (the reference's
-/// `Conv2d_BN(bn_weight_init=…)`).
-fn conv_bn_init(cin: usize, cout: usize, bn_weight: f64, vb: VarBuilder) -> Result<Unit> {
-    // Creating the weight first makes the BatchNorm built below find it (a VarMap hands out
-    // an existing variable); a loading VarBuilder reads it either way.
-    vb.pp("bn").get_with_hints(cout, "weight", Init::Const(bn_weight))?;
-    conv_bn(cin, cout, 1, 1, Groups::Dense, After::Bn, vb)
-}
-
 /// The attention of one block (`attn`).
 #[derive(Clone, Debug)]
 struct Attention {
@@ -280,8 +205,9 @@ impl Attention {
             value_dim,
         })
     }
+}
 
-    /// (B, C, H, W) → (B, C, H, W).
+impl Mixer for Attention {
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let (b, _, h, w) = x.dims4()?;
         let heads = |t: Tensor, d: usize| t.reshape((b, self.heads, d, h * w))?.transpose(2, 3); // (B, heads, HW, d)
@@ -291,53 +217,6 @@ impl Attention {
         let y = attention(&q, &k, &v, 1.0)?; // (B, heads, HW, dv)
         let y = y.transpose(2, 3)?.reshape((b, self.heads * self.value_dim, h, w))?;
         self.proj.forward(&relu6(&y)?, train)
-    }
-}
-
-/// The MLP of one block (`mlp`).
-#[derive(Clone, Debug)]
-struct Mlp {
-    fc1: Unit,
-    dw_weight: Tensor,
-    dw_bias: Tensor,
-    fc2: Unit,
-}
-
-impl Mlp {
-    fn new(dim: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
-        let dw = vb.pp("dwconv");
-        let std = depthwise_std(3);
-        Ok(Mlp {
-            fc1: conv_bn(dim, hidden, 1, 1, Groups::Dense, After::Bn, vb.pp("fc1"))?,
-            dw_weight: dw.get_with_hints((hidden, 1, 3, 3), "weight", Init::Randn { mean: 0.0, stdev: std })?,
-            dw_bias: dw.get_with_hints(hidden, "bias", Init::Const(0.0))?,
-            fc2: conv_bn(hidden, dim, 1, 1, Groups::Dense, After::Bn, vb.pp("fc2"))?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.fc1.forward(x, train)?;
-        let p = ConvParams { stride: 1, padding: 1, dilation: 1 };
-        let h = depthwise_conv2d(&h, &self.dw_weight, p)?.broadcast_add(&self.dw_bias.reshape((1, (), 1, 1))?)?;
-        self.fc2.forward(&relu6(&h)?, train)
-    }
-}
-
-/// One attention block (`trans.transformer_blocks.{i}`).
-#[derive(Clone, Debug)]
-struct Block {
-    attn: Attention,
-    mlp: Mlp,
-    drop_path: f32,
-}
-
-impl Block {
-    /// `seed` draws the two drop path masks (`seed` and `seed + 1`) in training.
-    fn forward(&self, x: &Tensor, mode: Mode, seed: u64) -> Result<Tensor> {
-        let train = mode.is_train();
-        let path = |y: Tensor, s: u64| if train { drop_path(&y, self.drop_path, s) } else { Ok(y) };
-        let x = (x + path(self.attn.forward(x, train)?, seed)?)?;
-        &x + path(self.mlp.forward(&x, train)?, seed.wrapping_add(1))?
     }
 }
 
@@ -372,7 +251,7 @@ pub struct TopFormer {
     cfg: TopFormerConfig,
     stem: Unit,
     layers: Vec<InvertedResidual>,
-    blocks: Vec<Block>,
+    blocks: Vec<Block<Attention>>,
     /// Taps 1, 2 and 3 (1/8, 1/16, 1/32).
     injections: Vec<Injection>,
     linear_fuse: Unit,
@@ -398,7 +277,7 @@ impl TopFormer {
                 Ok(Block {
                     attn: Attention::new(dim, key_dim, vb.pp("attn"))?,
                     mlp: Mlp::new(dim, TOPFORMER_MLP_RATIO * dim, vb.pp("mlp"))?,
-                    drop_path: drop_path_rate(i),
+                    drop_path: drop_path_rate(i, TOPFORMER_DEPTH, TOPFORMER_DROP_PATH),
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -486,9 +365,4 @@ impl TopFormer {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         self.forward_mode(x, if train { Mode::Train { dropout_seed: 0 } } else { Mode::Eval })
     }
-}
-
-/// Drop path rate of attention block `i`: `linspace(0, 0.1, 4)[i]`, as the reference.
-pub fn drop_path_rate(i: usize) -> f32 {
-    TOPFORMER_DROP_PATH * i as f32 / (TOPFORMER_DEPTH - 1) as f32
 }

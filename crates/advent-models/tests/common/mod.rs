@@ -82,6 +82,9 @@ pub fn value(name: &str, shape: &[usize]) -> Vec<f32> {
     } else if shape.len() == 4 {
         let fan_in = (shape[1] * shape[2] * shape[3]) as f64;
         Box::new(move |u| u * (4.5 / fan_in).sqrt())
+    } else if shape.len() == 3 {
+        // Positional embeddings (1, C, L).
+        Box::new(|u| u)
     } else {
         panic!("no formula for {name} {shape:?}")
     };
@@ -115,8 +118,13 @@ pub fn parity_fixture(file: &str) -> std::path::PathBuf {
 
 /// The `state_dict` names and shapes a fixture's metadata records.
 pub fn fixture_names(path: &std::path::Path) -> std::collections::BTreeMap<String, Vec<usize>> {
+    fixture_names_at(path, "state_dict")
+}
+
+/// The names and shapes a fixture's metadata records under `key` (a list like `state_dict`).
+pub fn fixture_names_at(path: &std::path::Path, key: &str) -> std::collections::BTreeMap<String, Vec<usize>> {
     let meta = advent_testkit::safetensors_metadata(path);
-    let names: Vec<(String, Vec<usize>)> = serde_json::from_str(&meta["state_dict"]).expect("state_dict list");
+    let names: Vec<(String, Vec<usize>)> = serde_json::from_str(&meta[key]).expect("a list of names and shapes");
     names.into_iter().collect()
 }
 
@@ -137,6 +145,9 @@ pub struct CountRow {
     /// Channels of the head, for a model whose fixture varies them (TopFormer's).
     #[serde(default)]
     pub head: Option<usize>,
+    /// The variant, for a model whose fixture has several (SeaFormer's "base", "small").
+    #[serde(default)]
+    pub variant: Option<String>,
     /// FLOPs of the inference network on one image.
     pub flops: u64,
 }
