@@ -555,7 +555,9 @@ fn segnet_trains_and_evaluates_with_and_without_advents_parts() {
     let t = text(&o);
     assert!(
         !o.status.success()
-            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer"].iter().all(|a| t.contains(a)),
+            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer", "seaformer"]
+                .iter()
+                .all(|a| t.contains(a)),
         "{t}"
     );
 }
@@ -603,6 +605,24 @@ fn topformer_trains_evaluates_and_predicts() {
     assert_eq!(written.len(), std::fs::read_dir(seq.join("rgb")).unwrap().count(), "one label image per frame");
     let first = image::open(&written[0]).unwrap();
     assert_eq!((first.width(), first.height()), (64, 32));
+}
+
+/// SeaFormer: [`baseline_trains_and_evaluates`] (Base, plain cross-entropy, FI refused), then
+/// the Small variant by `model.variant` trains, with fewer parameters in its checkpoint.
+#[test]
+fn seaformer_base_and_small_train_and_evaluate() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    baseline_trains_and_evaluates(cwd, "seaformer", false);
+    let mut args = vec!["train"];
+    args.extend_from_slice(TINY);
+    let small = ["--set", "model.arch=seaformer", "--set", "model.variant=small", "--set", "train.epochs=1"];
+    args.extend_from_slice(&small);
+    args.extend_from_slice(&["--out", "runs/small"]);
+    let o = cli(cwd, &args);
+    assert!(o.status.success(), "{}", text(&o));
+    let size = |run: &str| std::fs::metadata(cwd.join(run).join("checkpoint.safetensors")).unwrap().len();
+    assert!(size("runs/small") < size("runs/advent-seaformer"), "Small is smaller");
 }
 
 /// A device the machine does not have (CUDA, on a CPU build or without a GPU) is an error

@@ -11,10 +11,10 @@
 //! AttaNet (`LsmModel::attanet`) has the same split, a ResNet-18 encoder and a decoder: under
 //! FI the three encoders' maps are fused at each map its decoder reads, layer2, layer3 and
 //! layer4 (`fusion.layer{2,3,4}`). SegNet (`LsmModel::segnet`), BiSeNetV2
-//! (`LsmModel::bisenetv2`) and TopFormer (`LsmModel::topformer`) take the LSM off or CE's
-//! 9-channel input; FI needs an encoder and decoder split with a ResNet to triple, which none
-//! of them has (TopFormer's token pyramid feeds its attention blocks and its injections
-//! alike), so it is refused there by name. A model with auxiliary
+//! (`LsmModel::bisenetv2`), TopFormer (`LsmModel::topformer`) and SeaFormer
+//! (`LsmModel::seaformer`) take the LSM off or CE's 9-channel input; FI needs an encoder and
+//! decoder split with a ResNet to triple, which none of them has (the mobile transformers'
+//! stages feed their attention and their heads alike), so it is refused there by name. A model with auxiliary
 //! heads (BiSeNetV2, AttaNet) gives their logits to training through
 //! [`LsmModel::forward_with_aux`]; every other forward is the main head's alone.
 //!
@@ -24,8 +24,8 @@
 use advent_models::count::{self, Counts};
 use advent_models::{
     AttaNet, AttaNetConfig, BiSeNetV2, BiSeNetV2Config, ConvBnRelu, DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ResNet,
-    ResNetConfig, SegNet, SegNetConfig, TopFormer, TopFormerConfig, ATTANET_STRIDE, BISENET_STRIDE, OUTPUT_STRIDE,
-    SEGNET_STRIDE, TOPFORMER_STRIDE,
+    ResNetConfig, SeaFormer, SeaFormerConfig, SegNet, SegNetConfig, TopFormer, TopFormerConfig, ATTANET_STRIDE,
+    BISENET_STRIDE, OUTPUT_STRIDE, SEAFORMER_STRIDE, SEGNET_STRIDE, TOPFORMER_STRIDE,
 };
 use advent_nn::conv::ConvParams;
 use candle_core::{Result, Tensor};
@@ -147,6 +147,8 @@ enum Head {
     AttaNet(Box<AttaNet>),
     /// TopFormer (9 input channels under CE).
     TopFormer(Box<TopFormer>),
+    /// SeaFormer (9 input channels under CE).
+    SeaFormer(Box<SeaFormer>),
 }
 
 impl Head {
@@ -158,6 +160,7 @@ impl Head {
             Head::BiSeNet(m) => m.forward_with_aux(x, mode, aux),
             Head::AttaNet(m) => m.forward_with_aux(x, mode, aux),
             Head::TopFormer(m) => Ok((m.forward_mode(x, mode)?, Vec::new())),
+            Head::SeaFormer(m) => Ok((m.forward_mode(x, mode)?, Vec::new())),
         }
     }
 
@@ -169,11 +172,12 @@ impl Head {
             Head::BiSeNet(_) => BISENET_STRIDE,
             Head::AttaNet(_) => ATTANET_STRIDE,
             Head::TopFormer(_) => TOPFORMER_STRIDE,
+            Head::SeaFormer(_) => SEAFORMER_STRIDE,
         }
     }
 }
 
-/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet, TopFormer) segmentation model with the LSM off, CE or FI.
+/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer) segmentation model with the LSM off, CE or FI.
 #[derive(Clone, Debug)]
 pub struct LsmModel {
     lsm: Option<LsmConfig>,
@@ -223,6 +227,14 @@ impl LsmModel {
         Ok(Self { lsm, head: Head::TopFormer(Box::new(net)), fi: None })
     }
 
+    /// SeaFormer with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
+    /// [`LsmError::FiUnsupported`].
+    pub fn seaformer(cfg: &SeaFormerConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
+        let in_channels = network_input(cfg.in_channels, lsm, Some("SeaFormer"))?;
+        let net = SeaFormer::new(&SeaFormerConfig { in_channels, ..cfg.clone() }, vb)?;
+        Ok(Self { lsm, head: Head::SeaFormer(Box::new(net)), fi: None })
+    }
+
     /// AttaNet with the LSM off, CE (`cfg` with 3 input channels; CE makes them 9) or FI
     /// (three ResNet-18 encoders fused at layer2, layer3 and layer4, then the one decoder).
     pub fn attanet(cfg: &AttaNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
@@ -250,7 +262,7 @@ impl LsmModel {
     pub fn config(&self) -> Option<&DeepLabV3PlusConfig> {
         match &self.head {
             Head::DeepLab(d) => Some(&d.1),
-            Head::SegNet(_) | Head::BiSeNet(_) | Head::AttaNet(_) | Head::TopFormer(_) => None,
+            Head::SegNet(_) | Head::BiSeNet(_) | Head::AttaNet(_) | Head::TopFormer(_) | Head::SeaFormer(_) => None,
         }
     }
 
@@ -313,7 +325,7 @@ impl LsmModel {
                 let (_, _, h, w) = u.instant.dims4()?;
                 net.outputs(&net.decode(&f, train)?, (h, w), mode, aux)
             }
-            Head::SegNet(_) | Head::BiSeNet(_) | Head::TopFormer(_) => {
+            Head::SegNet(_) | Head::BiSeNet(_) | Head::TopFormer(_) | Head::SeaFormer(_) => {
                 unreachable!("FI is refused for networks without an encoder")
             }
         }
@@ -338,6 +350,7 @@ impl LsmModel {
             Head::SegNet(net) => (count::segnet(net.config(), hw), None),
             Head::BiSeNet(net) => (count::bisenetv2(net.config(), hw), None),
             Head::TopFormer(net) => (count::topformer(net.config(), hw), None),
+            Head::SeaFormer(net) => (count::seaformer(net.config(), hw), None),
             Head::DeepLab(d) => (d.0.config().counts(hw), Some(d.0.config().encoder())),
             Head::AttaNet(net) => (count::attanet(net.config(), hw), Some(net.config().encoder())),
         };

@@ -372,6 +372,36 @@ fn topformer_takes_ce_and_refuses_fi() -> Result<()> {
     Ok(())
 }
 
+/// SeaFormer (Small) under LSM-CE: the stem takes the 9 channels, the counts are the
+/// 9-channel network's and cover every variable; FI is refused.
+#[test]
+fn seaformer_takes_ce_and_refuses_fi() -> Result<()> {
+    let cfg = advent_models::SeaFormerConfig {
+        in_channels: 3,
+        num_classes: CLASSES,
+        variant: advent_models::SeaFormerVariant::Small,
+        width: 0.25,
+    };
+    let vm = VarMap::new();
+    let model = LsmModel::seaformer(&cfg, lsm(2, Policy::Ce), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    assert_eq!(names_and_shapes(&vm)["backbone.smb1.stem_block.0.c.weight"], [4, 9, 3, 3]);
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 64, 96], i, &Device::Cpu)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    let (main, aux) = model.forward_with_aux(&window, Mode::Train { dropout_seed: 1 }, true)?;
+    assert!(main.dims() == [2, CLASSES, 64, 96] && aux.is_empty());
+    let nine = advent_models::SeaFormerConfig { in_channels: 9, ..cfg.clone() };
+    assert_eq!(model.counts((64, 96)), count::seaformer(&nine, (64, 96)));
+    assert_eq!(model.counts((64, 96)).params, trainable_params(&vm));
+    let fi = LsmModel::seaformer(
+        &cfg,
+        lsm(2, Policy::Fi),
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+    );
+    let msg = fi.expect_err("FI is refused").to_string();
+    assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("SeaFormer"), "{msg}");
+    Ok(())
+}
+
 /// AttaNet under the LSM: CE (9-channel stem, two auxiliary outputs in training) and FI (two
 /// more ResNet-18 encoders fused at layer2, layer3 and layer4, whose gradients reach all three
 /// encoders); the counts are the inference network's (the variables add the auxiliary

@@ -148,6 +148,11 @@ pub enum Arch {
     /// with plain cross-entropy. LSM off or CE; `model.backbone` must stay at its default.
     #[serde(rename = "topformer")]
     TopFormer,
+    /// SeaFormer (Base by default, Small with `model.variant = "small"`) as its authors' code
+    /// builds it (squeeze-enhanced axial attention at 1/32 and 1/64, the light head), trained
+    /// with plain cross-entropy. LSM off or CE; `model.backbone` must stay at its default.
+    #[serde(rename = "seaformer")]
+    SeaFormer,
 }
 
 impl Arch {
@@ -159,6 +164,7 @@ impl Arch {
             Arch::BiSeNetV2 => "bisenetv2",
             Arch::AttaNet => "attanet",
             Arch::TopFormer => "topformer",
+            Arch::SeaFormer => "seaformer",
         }
     }
 
@@ -169,13 +175,27 @@ impl Arch {
     }
 }
 
+/// `model.variant`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// The paper's size of every model.
+    #[default]
+    Base,
+    /// SeaFormer-Small.
+    Small,
+}
+
 /// `model.*`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
-    /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"`, `"attanet"` or
-    /// `"topformer"`.
+    /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"`, `"attanet"`,
+    /// `"topformer"` or `"seaformer"`.
     pub arch: Arch,
+    /// The size of a model that comes in several: `"base"` (the default, the paper's) or
+    /// `"small"` (SeaFormer-Small; no other model has it).
+    pub variant: Variant,
     /// `"resnet18"`, `"resnet34"` or `"resnet50"`.
     pub backbone: Backbone,
     /// Width multiplier of the whole network (1.0 is the real one).
@@ -191,7 +211,13 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { arch: Arch::DeepLabV3Plus, backbone: Backbone::ResNet18, width: 1.0, init: None }
+        ModelConfig {
+            arch: Arch::DeepLabV3Plus,
+            variant: Variant::Base,
+            backbone: Backbone::ResNet18,
+            width: 1.0,
+            init: None,
+        }
     }
 }
 
@@ -655,6 +681,13 @@ impl Config {
                 b.check(v)?;
             }
         }
+        if self.model.variant == Variant::Small && self.model.arch != Arch::SeaFormer {
+            let arch = self.model.arch.as_str();
+            return bad(
+                "model.variant",
+                format!("only seaformer comes in \"small\"; {arch} has one size: leave it at \"base\""),
+            );
+        }
         if self.model.arch != Arch::DeepLabV3Plus {
             let arch = self.model.arch.as_str();
             if self.model.backbone != ModelConfig::default().backbone {
@@ -740,6 +773,15 @@ impl Config {
     /// classes.
     pub fn topformer_config(&self, num_classes: usize) -> advent_models::TopFormerConfig {
         advent_models::TopFormerConfig::base(3, num_classes, self.model.width)
+    }
+
+    /// The SeaFormer config of `model.*` (its variant), for `num_classes` classes.
+    pub fn seaformer_config(&self, num_classes: usize) -> advent_models::SeaFormerConfig {
+        let variant = match self.model.variant {
+            Variant::Base => advent_models::SeaFormerVariant::Base,
+            Variant::Small => advent_models::SeaFormerVariant::Small,
+        };
+        advent_models::SeaFormerConfig { in_channels: 3, num_classes, variant, width: self.model.width }
     }
 
     /// The BiSeNetV2 config of `model.*`, for `num_classes` classes.

@@ -90,6 +90,7 @@ impl Network {
             Arch::BiSeNetV2 => LsmModel::bisenetv2(&cfg.bisenetv2_config(num_classes), cfg.lsm_config(), vb.clone())?,
             Arch::AttaNet => LsmModel::attanet(&cfg.attanet_config(num_classes), cfg.lsm_config(), vb.clone())?,
             Arch::TopFormer => LsmModel::topformer(&cfg.topformer_config(num_classes), cfg.lsm_config(), vb.clone())?,
+            Arch::SeaFormer => LsmModel::seaformer(&cfg.seaformer_config(num_classes), cfg.lsm_config(), vb.clone())?,
         };
         let unfold = match cfg.reg.kind {
             RegKind::Urs => Some(Unfolding::new(&cfg.unfold_config(), vb.pp(UNFOLD_PREFIX))?),
@@ -98,7 +99,9 @@ impl Network {
         let vrs = (cfg.reg.kind == RegKind::Vrs).then(|| cfg.vrs_config());
         let pixel_loss = match cfg.model.arch {
             Arch::AttaNet => PixelLoss::Ohem,
-            Arch::DeepLabV3Plus | Arch::SegNet | Arch::BiSeNetV2 | Arch::TopFormer => PixelLoss::CrossEntropy,
+            Arch::DeepLabV3Plus | Arch::SegNet | Arch::BiSeNetV2 | Arch::TopFormer | Arch::SeaFormer => {
+                PixelLoss::CrossEntropy
+            }
         };
         Ok(Network { vars, model, unfold, vrs, num_classes, seed: cfg.train.seed, class_weights: None, pixel_loss })
     }

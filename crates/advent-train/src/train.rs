@@ -365,7 +365,8 @@ impl<'a> Trainer<'a> {
             crate::config::Arch::DeepLabV3Plus
             | crate::config::Arch::BiSeNetV2
             | crate::config::Arch::AttaNet
-            | crate::config::Arch::TopFormer => None,
+            | crate::config::Arch::TopFormer
+            | crate::config::Arch::SeaFormer => None,
         };
         let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
         let adam = match cfg.train.optimizer {

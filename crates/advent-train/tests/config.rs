@@ -30,6 +30,12 @@ fn impossible_values_name_their_key() {
     check_rejected(&["reg.kind=vrs", "reg.tau=0"], "reg.tau");
     check_rejected(&["eval.batch_size=0"], "eval.batch_size");
     check_rejected(&["data.synth.sequences=2"], "data.synth.sequences");
+    check_rejected(&["model.variant=small"], "model.variant");
+    check_rejected(&["model.arch=topformer", "model.variant=small"], "model.variant");
+    check_rejected(&["model.variant=tiny"], "model.variant");
+    let small =
+        Config::load(Some(Preset::Quick), None, &sets(&["model.arch=seaformer", "model.variant=small"])).unwrap();
+    assert_eq!(small.seaformer_config(5).variant, advent_models::SeaFormerVariant::Small);
 }
 
 /// Every numeric key with values it must refuse, the key the error must name and a piece of
