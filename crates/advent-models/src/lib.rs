@@ -1,12 +1,13 @@
 //! The networks: ResNet-18/34/50 backbones with torchvision's layout and parameter names, and
 //! DeepLabv3+ exactly as segmentation_models.pytorch (smp 0.6.0) builds `DeepLabV3Plus`, with
 //! its state_dict names, so that a state_dict exported from smp to safetensors loads as it is
-//! (`shared/design/SPEC.md` §4); and four of the paper's baselines, each with its reference's
+//! (`shared/design/SPEC.md` §4); and five of the paper's baselines, each with its reference's
 //! state_dict names, its parameter and FLOP counts equal to the reference's, and (where the
 //! reference runs) its logits checked against it: SegNet (VGG-16 with index unpooling),
 //! BiSeNetV2 (mmsegmentation's, with its four auxiliary heads), AttaNet (the authors',
-//! ResNet-18 with attention fusion and strip attention, two auxiliary outputs) and TopFormer-Base
-//! (the authors', token pyramid and unscaled attention on the 1/64 grid). All take a
+//! ResNet-18 with attention fusion and strip attention, two auxiliary outputs), TopFormer-Base
+//! (the authors', token pyramid and unscaled attention on the 1/64 grid) and SeaFormer Base and
+//! Small (the authors', squeeze-enhanced axial attention). All take a
 //! width multiplier and any number of input channels; [`count`] gives parameters and FLOPs
 //! of any configuration without building it.
 //! Training ops come from `advent-nn` (max pool, bilinear resize, gemm-backward convs,
@@ -85,11 +86,11 @@ pub use deeplab::{
     OUTPUT_STRIDE,
 };
 pub use layers::ConvBnRelu;
-pub use mobile::drop_path_rate;
+pub use mobile::{drop_path_rate, MbBlock};
 pub use resnet::{Backbone, BlockSpec, ResNet, ResNetConfig};
 pub use seaformer::{
-    MbBlock, SeaFormer, SeaFormerConfig, SeaFormerVariant, SEAFORMER_ATTN_RATIO, SEAFORMER_DROP_PATH,
-    SEAFORMER_HEAD_DROPOUT, SEAFORMER_POS_LEN, SEAFORMER_STRIDE,
+    SeaFormer, SeaFormerConfig, SeaFormerVariant, SEAFORMER_ATTN_RATIO, SEAFORMER_DROP_PATH, SEAFORMER_HEAD_DROPOUT,
+    SEAFORMER_POS_LEN, SEAFORMER_STRIDE,
 };
 pub use segnet::{SegNet, SegNetConfig, SEGNET_STRIDE};
 pub use topformer::{

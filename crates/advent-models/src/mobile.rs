@@ -14,7 +14,25 @@ use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::layers::{After, Groups, Unit, WeightInit};
+use crate::resnet::scale;
 use crate::Mode;
+
+/// One inverted residual block at a width: (input, hidden, output channels, kernel, stride).
+pub type MbBlock = (usize, usize, usize, usize, usize);
+
+/// The blocks of `spec` ([kernel, expansion, output channels, stride] each) at `width`, from
+/// `*cin` input channels (left at the last block's output): the hidden width is
+/// `round(input · expansion)`, as the references compute it.
+pub(crate) fn mb_blocks(cin: &mut usize, spec: &[[usize; 4]], width: f64) -> Vec<MbBlock> {
+    spec.iter()
+        .map(|&[k, t, c, s]| {
+            let cout = scale(c, width);
+            let block = (*cin, *cin * t, cout, k, s);
+            *cin = cout;
+            block
+        })
+        .collect()
+}
 
 /// The standard deviation of a depthwise k×k conv's initialisation, √(2/k²) (the reference
 /// divides the fan-out by the groups).

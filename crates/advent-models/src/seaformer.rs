@@ -47,7 +47,9 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use crate::layers::{After, Conv2d, Groups, Unit, WeightInit};
-use crate::mobile::{conv_bn, conv_bn_init, conv_module, drop_path_rate, Block, InvertedResidual, Mixer, Mlp};
+use crate::mobile::{
+    conv_bn, conv_bn_init, conv_module, drop_path_rate, mb_blocks, Block, InvertedResidual, MbBlock, Mixer, Mlp,
+};
 use crate::resnet::scale;
 use crate::{ConfigError, Mode};
 
@@ -158,9 +160,6 @@ pub struct SeaFormerConfig {
     pub width: f64,
 }
 
-/// One inverted residual block at a width: (input, hidden, output channels, kernel, stride).
-pub type MbBlock = (usize, usize, usize, usize, usize);
-
 impl SeaFormerConfig {
     /// An error unless the width is positive and finite and there are input channels and
     /// classes.
@@ -182,19 +181,7 @@ impl SeaFormerConfig {
     /// `round(input · expansion)` as the reference's.
     pub fn stages(&self) -> Vec<Vec<MbBlock>> {
         let mut cin = self.stem_channels();
-        (self.variant.spec().stages.iter())
-            .map(|stage| {
-                stage
-                    .iter()
-                    .map(|&[k, t, c, s]| {
-                        let cout = self.scaled(c);
-                        let block = (cin, cin * t, cout, k, s);
-                        cin = cout;
-                        block
-                    })
-                    .collect()
-            })
-            .collect()
+        (self.variant.spec().stages.iter()).map(|stage| mb_blocks(&mut cin, stage, self.width)).collect()
     }
 
     /// Channels at the end of each stage (32, 64, 128, 192, 256 for Base at width 1).

@@ -51,7 +51,7 @@ use candle_nn::VarBuilder;
 
 use crate::layers::{After, Conv2d, Groups, Unit, WeightInit};
 use crate::mobile::drop_path_rate;
-use crate::mobile::{conv_bn, conv_bn_init, conv_module, Block, InvertedResidual, Mixer, Mlp};
+use crate::mobile::{conv_bn, conv_bn_init, conv_module, mb_blocks, Block, InvertedResidual, MbBlock, Mixer, Mlp};
 use crate::resnet::scale;
 use crate::{ConfigError, Mode};
 
@@ -128,17 +128,8 @@ impl TopFormerConfig {
 
     /// The inverted residual blocks as (input, hidden, output channels, kernel, stride) at
     /// this width, the hidden width `round(input · expansion)` as the reference's.
-    pub fn blocks(&self) -> Vec<(usize, usize, usize, usize, usize)> {
-        let mut cin = self.scaled(TOPFORMER_STEM);
-        TOPFORMER_BLOCKS
-            .iter()
-            .map(|&[k, t, c, s]| {
-                let cout = self.scaled(c);
-                let block = (cin, cin * t, cout, k, s);
-                cin = cout;
-                block
-            })
-            .collect()
+    pub fn blocks(&self) -> Vec<MbBlock> {
+        mb_blocks(&mut self.scaled(TOPFORMER_STEM), &TOPFORMER_BLOCKS, self.width)
     }
 
     /// Channels of the four taps (32, 64, 128, 160 at width 1).

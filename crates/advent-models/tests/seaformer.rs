@@ -17,11 +17,10 @@ use std::path::PathBuf;
 
 use advent_models::count;
 use advent_models::{Mode, SeaFormer, SeaFormerConfig, SeaFormerVariant};
-use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};
 use advent_testkit::{max_abs_diff, names_and_shapes, trainable_params};
 use candle_core::{DType, Device, Result};
 use candle_nn::{VarBuilder, VarMap};
-use common::{adam_losses, check_close, fill_by_formula, fixed_batch, formula_input, rand_tensor, reseed};
+use common::{check_close, fill_by_formula, formula_input, rand_tensor};
 
 fn fixture() -> PathBuf {
     common::parity_fixture("seaformer.safetensors")
@@ -147,11 +146,7 @@ fn shapes_and_seeded_training() -> Result<()> {
     assert_eq!(net.forward_mode(&rand_tensor(&[2, 9, 32, 64], 1, &dev)?, Mode::Eval)?.dims(), [2, 4, 32, 64]);
     let err = net.forward_mode(&rand_tensor(&[1, 9, 48, 64], 1, &dev)?, Mode::Eval).expect_err("48");
     assert!(err.to_string().contains("multiples of 32"), "{err}");
-    let x = rand_tensor(&[8, 9, 64, 64], 2, &dev)?;
-    let run = |seed| net.forward_mode(&x, Mode::Train { dropout_seed: seed });
-    assert_eq!(max_abs_diff(&run(3)?, &run(3)?)?, 0.0, "the same seed, the same step");
-    assert!(max_abs_diff(&run(3)?, &run(4)?)? > 0.0, "another seed, other masks");
-    Ok(())
+    common::training_is_seeded(9, |x, mode| net.forward_mode(x, mode))
 }
 
 /// Forty Adam steps on one batch with the reference's loss (cross-entropy) take it below 30 %
@@ -160,13 +155,5 @@ fn shapes_and_seeded_training() -> Result<()> {
 fn loss_falls_on_a_fixed_batch() -> Result<()> {
     let dev = Device::Cpu;
     let (vm, net) = build(&cfg(SeaFormerVariant::Base, 3, 4, 0.5), DType::F32, &dev)?;
-    reseed(&vm, &dev)?;
-    let (x, y) = fixed_batch(&dev)?;
-    let losses = adam_losses(&vm, 40, |step| {
-        let logits = net.forward_mode(&x, Mode::Train { dropout_seed: step })?;
-        let loss = cross_entropy2d(&logits, &y, IGNORE_INDEX, None)?;
-        Ok((loss.clone(), loss))
-    })?;
-    assert!(losses[39] < 0.3 * losses[0], "loss {} → {}", losses[0], losses[39]);
-    Ok(())
+    common::cross_entropy_falls(&vm, |x, mode| net.forward_mode(x, mode))
 }

@@ -193,3 +193,37 @@ pub fn adam_losses(vm: &VarMap, steps: u64, mut step: impl FnMut(u64) -> Result<
     }
     Ok(losses)
 }
+
+/// Forty Adam steps of cross-entropy on the [`fixed_batch`] through `forward` (training mode,
+/// the step as the dropout seed), after [`reseed`]ing `vm`, take the loss below 30 % of its
+/// start.
+pub fn cross_entropy_falls(
+    vm: &VarMap,
+    forward: impl Fn(&Tensor, advent_models::Mode) -> Result<Tensor>,
+) -> Result<()> {
+    use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};
+    let dev = Device::Cpu;
+    reseed(vm, &dev)?;
+    let (x, y) = fixed_batch(&dev)?;
+    let losses = adam_losses(vm, 40, |step| {
+        let logits = forward(&x, advent_models::Mode::Train { dropout_seed: step })?;
+        let loss = cross_entropy2d(&logits, &y, IGNORE_INDEX, None)?;
+        Ok((loss.clone(), loss))
+    })?;
+    assert!(losses[39] < 0.3 * losses[0], "loss {} → {}", losses[0], losses[39]);
+    Ok(())
+}
+
+/// A training forward of 8 images (B, `in_channels`, 64, 64) through `forward` is the same
+/// for the same seed and differs for another (drop path needs a batch whose samples can be
+/// dropped).
+pub fn training_is_seeded(
+    in_channels: usize,
+    forward: impl Fn(&Tensor, advent_models::Mode) -> Result<Tensor>,
+) -> Result<()> {
+    let x = rand_tensor(&[8, in_channels, 64, 64], 2, &Device::Cpu)?;
+    let run = |seed| forward(&x, advent_models::Mode::Train { dropout_seed: seed });
+    assert_eq!(advent_testkit::max_abs_diff(&run(3)?, &run(3)?)?, 0.0, "the same seed, the same step");
+    assert!(advent_testkit::max_abs_diff(&run(3)?, &run(4)?)? > 0.0, "another seed, other masks");
+    Ok(())
+}
