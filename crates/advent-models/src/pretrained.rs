@@ -6,13 +6,14 @@
 //! is torchvision's ResNet under smp's prefix, then `decoder.*` and `segmentation_head.*`),
 //! so three kinds of file load by name:
 //! - **torchvision ResNet** (`resnet18-f37072fd.pth`: `conv1.weight`,
-//!   `layer1.0.bn1.running_mean`, ...): every name gets smp's `encoder.` prefix, as smp's
-//!   `ResNetEncoder` loads it; `fc.*` is ignored.
+//!   `layer1.0.bn1.running_mean`, ...): every name gets the prefix of the model's ResNet
+//!   (one of [`ENCODER_ROOTS`]: smp's `encoder.`, as smp's `ResNetEncoder` loads it, or
+//!   AttaNet's `head.resnet.`, as its reference loads ImageNet weights); `fc.*` is ignored.
 //! - **smp model** (`DeepLabV3Plus(...).state_dict()`): names as they are.
 //! - **a model of this project** (a checkpoint's weights, handed over by advent-train).
 //!
-//! A model variable is *in scope* when its first name component (`encoder`, `decoder`, ...)
-//! is one the file has: every variable in scope must be in the file, with its shape, or the
+//! A model variable is *in scope* when its group is one the file has: its encoder root if it
+//! lies under one, else its first name component (`encoder`, `decoder`, `head`, ...): every variable in scope must be in the file, with its shape, or the
 //! load fails naming it; variables out of scope keep their initial value and are listed.
 //! Two adaptations are made, each listed in the [`Report`]:
 //! - **a first conv of other input channels** (LSM-CE's 9-channel stem): a file's 3-channel
@@ -20,8 +21,8 @@
 //!   makes it for pretrained weights: for C = 1 the sum over the three channels, otherwise
 //!   channel i is the file's channel i mod 3, all scaled by 3/C.
 //! - **extra encoders** (LSM-FI's `encoder_integral.*` and `encoder_derivative.*`): when the
-//!   file has no tensor under such a prefix but has `encoder.*`, each gets a copy of the
-//!   file's encoder.
+//!   file has no tensor under such a prefix but has the model's main encoder (`encoder.*` or
+//!   `head.resnet.*`), each gets a copy of the file's encoder.
 //!
 //! BatchNorm's `num_batches_tracked` counters (which no forward reads) are ignored. Tensors
 //! are converted to the variable's dtype and device.
@@ -102,7 +103,8 @@ pub type Result<T> = std::result::Result<T, PretrainedError>;
 /// How a file's names were read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Naming {
-    /// torchvision's ResNet names, put under `encoder.`.
+    /// torchvision's ResNet names, put under the model's encoder root (`encoder.` or
+    /// `head.resnet.`).
     Torchvision,
     /// The model's own names (an smp state_dict or a checkpoint of this project).
     Model,
@@ -117,7 +119,7 @@ pub struct Report {
     pub loaded: Vec<String>,
     /// First convs widened from the file's 3 input channels: (variable, its input channels).
     pub expanded: Vec<(String, usize)>,
-    /// Variables of an extra encoder set from the file's `encoder.*` tensor: (variable, source).
+    /// Variables of an extra encoder set from the file's main-encoder tensor: (variable, source).
     pub copied: Vec<(String, String)>,
     /// Variables left at their initial value (out of the file's scope).
     pub untouched: Vec<String>,
@@ -130,7 +132,7 @@ impl Report {
     /// their first two components.
     pub fn summary(&self) -> String {
         let names = match self.naming {
-            Naming::Torchvision => "torchvision ResNet names, put under `encoder.`",
+            Naming::Torchvision => "torchvision ResNet names, put under the model's ResNet",
             Naming::Model => "the model's own names",
         };
         let mut out = format!("loaded {} tensors ({names})", self.loaded.len() + self.expanded.len());
@@ -203,12 +205,19 @@ fn pickle(path: &Path, key: Option<&str>) -> Result<candle_core::Result<Vec<(Str
         })
 }
 
-/// The first component of a dotted name.
+/// The group of a dotted name: the encoder root it lies under, else its first component.
 fn prefix(name: &str) -> &str {
-    name.split('.').next().unwrap_or(name)
+    ENCODER_ROOTS
+        .into_iter()
+        .find(|r| name.strip_prefix(r).is_some_and(|rest| rest.starts_with('.')))
+        .unwrap_or_else(|| name.split('.').next().unwrap_or(name))
 }
 
-/// Encoders that get a copy of the file's `encoder.*` when the file has none of their own.
+/// Where a model keeps its main ResNet: smp's `encoder` (DeepLabv3+), AttaNet's
+/// `head.resnet`.
+pub const ENCODER_ROOTS: [&str; 2] = ["encoder", "head.resnet"];
+
+/// Encoders that get a copy of the file's main encoder when the file has none of their own.
 pub const EXTRA_ENCODERS: [&str; 2] = ["encoder_integral", "encoder_derivative"];
 
 /// Sets the variables of `varmap` from `tensors` (read from `path`, named in the error
@@ -223,12 +232,14 @@ pub fn apply(varmap: &VarMap, tensors: Vec<(String, Tensor)>, path: &Path) -> Re
         } else {
             Naming::Torchvision
         };
+    // The model's main ResNet (smp's `encoder` unless only AttaNet's root is there).
+    let root = ENCODER_ROOTS.into_iter().find(|r| vars.contains_key(&format!("{r}.conv1.weight"))).unwrap_or("encoder");
     // Model name → (file name, tensor).
     let mut file: BTreeMap<String, (String, Tensor)> = BTreeMap::new();
     let mut ignored = Vec::new();
     for (name, t) in tensors {
         let model_name = match naming {
-            Naming::Torchvision => format!("encoder.{name}"),
+            Naming::Torchvision => format!("{root}.{name}"),
             Naming::Model => name.clone(),
         };
         if name.ends_with("num_batches_tracked") || !vars.contains_key(&model_name) {
@@ -244,7 +255,7 @@ pub fn apply(varmap: &VarMap, tensors: Vec<(String, Tensor)>, path: &Path) -> Re
     let scope: BTreeSet<&str> = file.keys().map(|n| prefix(n)).collect();
     let copies: Vec<&str> = EXTRA_ENCODERS
         .into_iter()
-        .filter(|e| !scope.contains(e) && scope.contains("encoder") && vars.keys().any(|n| prefix(n) == *e))
+        .filter(|e| !scope.contains(e) && scope.contains(root) && vars.keys().any(|n| prefix(n) == *e))
         .collect();
 
     let names: BTreeSet<&String> = vars.keys().collect();
@@ -256,7 +267,7 @@ pub fn apply(varmap: &VarMap, tensors: Vec<(String, Tensor)>, path: &Path) -> Re
         let source = if scope.contains(p) {
             name.clone()
         } else if copies.contains(&p) {
-            format!("encoder{}", &name[p.len()..])
+            format!("{root}{}", &name[p.len()..])
         } else {
             report.untouched.push(name.clone());
             continue;
@@ -300,11 +311,12 @@ fn set_var(var: &Var, t: &Tensor, name: &str, path: &Path) -> Result<()> {
     var.set(&t).map_err(err)
 }
 
-/// For a first conv (`*.conv1.weight` directly under an encoder: `encoder.conv1.weight`,
-/// not a block's) of shape (O, C, k, k) and a file tensor (O, 3, k, k), the widened
-/// weight of smp's `patch_first_conv`; `None` for any other pair of shapes.
+/// For a first conv (`conv1.weight` directly under an encoder: `encoder.conv1.weight` or
+/// `head.resnet.conv1.weight`, not a block's) of shape (O, C, k, k) and a file tensor
+/// (O, 3, k, k), the widened weight of smp's `patch_first_conv`; `None` for any other pair
+/// of shapes.
 fn widen_first_conv(name: &str, t: &Tensor, want: &[usize]) -> Option<candle_core::Result<Tensor>> {
-    let first_conv = name.split('.').collect::<Vec<_>>()[1..] == ["conv1", "weight"];
+    let first_conv = name.strip_prefix(prefix(name)) == Some(".conv1.weight");
     let have = t.dims();
     let widenable = first_conv && have.len() == 4 && want.len() == 4 && have[1] == 3 && want[1] != 3;
     if !(widenable && have[0] == want[0] && have[2..] == want[2..]) {

@@ -9,7 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use advent_models::pretrained::{self, Naming, PretrainedError};
-use advent_models::{Backbone, DeepLabV3Plus, Mode, ResNet, ResNetConfig};
+use advent_models::{AttaNet, AttaNetConfig, Backbone, DeepLabV3Plus, Mode, ResNet, ResNetConfig};
 use advent_testkit::max_abs_diff;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -126,6 +126,45 @@ fn extra_encoders_get_copies() -> Result<()> {
         let name = format!("{p}.layer3.1.bn2.running_var");
         assert_eq!(max_abs_diff(vars[&name].as_tensor(), vars["encoder.layer3.1.bn2.running_var"].as_tensor())?, 0.0);
     }
+    Ok(())
+}
+
+/// AttaNet keeps its ResNet-18 at `head.resnet`: a torchvision file loads there (as the
+/// reference loads ImageNet weights), gives torchvision's layer4, leaves the attention modules
+/// and outputs at their initial values, and is copied into FI's extra encoders.
+#[test]
+fn torchvision_resnet_loads_into_attanets_encoder_and_its_copies() -> Result<()> {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let net = AttaNet::new(&AttaNetConfig { in_channels: 3, num_classes: 5, width: 0.125 }, vb.clone())?;
+    let cfg = ResNetConfig { width: 0.125, ..ResNetConfig::new(Backbone::ResNet18) };
+    for p in pretrained::EXTRA_ENCODERS {
+        ResNet::new(&cfg, vb.pp(p))?;
+    }
+    let report = load(&vm, &fixture("resnet18_w8.pth")).expect("the torchvision file loads");
+    assert_eq!(report.naming, Naming::Torchvision);
+    assert_eq!(report.loaded.len(), 100);
+    assert!(report.loaded.iter().all(|n| n.starts_with("head.resnet.")), "{:?}", report.loaded);
+    assert_eq!(report.copied.len(), 200);
+    assert!(
+        report.untouched.iter().any(|n| n.starts_with("head.afm."))
+            && report.untouched.iter().any(|n| n.starts_with("conv_out."))
+    );
+    assert!(!report.untouched.iter().any(|n| n.starts_with("head.resnet.")));
+    let feats = net.encoder().forward_features(&reference("input"), false)?;
+    let d = max_abs_diff(&feats[5], &reference("layer4"))?;
+    assert!(d < 1e-4, "max |ours − torchvision| at layer4 = {d}");
+    let vars = vm.data().lock().unwrap();
+    let copy = vars["encoder_derivative.layer2.0.conv1.weight"].as_tensor();
+    assert_eq!(max_abs_diff(copy, vars["head.resnet.layer2.0.conv1.weight"].as_tensor())?, 0.0);
+    // LSM-CE's 9-channel stem is widened there too.
+    let vm = VarMap::new();
+    AttaNet::new(
+        &AttaNetConfig { in_channels: 9, num_classes: 5, width: 0.125 },
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+    )?;
+    let report = load(&vm, &fixture("resnet18_w8.pth")).expect("loads");
+    assert_eq!(report.expanded, [("head.resnet.conv1.weight".to_string(), 9)]);
     Ok(())
 }
 
