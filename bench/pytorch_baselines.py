@@ -7,7 +7,13 @@ lsm.enabled=false --set reg.kind=none` for the convolutional baselines, at batch
   label), weight 1 each;
 - `attanet`: the authors' AttaNet (songqi-github/AttaNet, a checkout given by --attanet; its
   ResNet-18 built without ImageNet weights), trained with OHEM cross-entropy (threshold 0.7, at
-  least H*W/2 pixels, as its train.py) on its three outputs.
+  least H*W/2 pixels, as its train.py) on its three outputs;
+- `topformer`: the authors' TopFormer-Base (hustvl/TopFormer, a checkout given by --topformer),
+  with the Cityscapes config's 128-channel SimpleHead, as data-fixtures/make_topformer_parity.py
+  builds it, trained with cross-entropy;
+- `seaformer`: the authors' SeaFormer-Base (fudan-zvg/SeaFormer, a checkout given by
+  --seaformer) with its light head, as data-fixtures/make_seaformer_parity.py builds it, trained
+  with cross-entropy.
 The training step is a train-mode forward, the loss, backward, Adam lr 3e-4 with weight decay
 1e-4 off BatchNorm and biases; inference is the main output alone in eval mode on one image, at
 the input size. CPU, as many threads as cores; median of the timed repetitions after one
@@ -16,6 +22,8 @@ warm-up. Peak memory: run it under `/usr/bin/time -f %M`.
     pip install torch mmsegmentation==1.2.2 mmcv-lite==2.1.0 mmengine ftfy regex scipy
     python bench/pytorch_baselines.py bisenetv2 [batch] [steps] [infer_reps]
     python bench/pytorch_baselines.py attanet --attanet /tmp/AttaNet [batch] [steps] [infer_reps]
+    python bench/pytorch_baselines.py topformer --topformer /tmp/TopFormer [batch] [steps] [infer_reps]
+    python bench/pytorch_baselines.py seaformer --seaformer /tmp/SeaFormer [batch] [steps] [infer_reps]
 """
 import argparse
 import math
@@ -72,6 +80,30 @@ def attanet(checkout):
     return model, train_loss, lambda x: inference(model, x)
 
 
+def topformer(checkout):
+    sys.path.insert(0, FIXTURES)
+    from make_topformer_parity import EncoderDecoder, load_topformer
+
+    model = EncoderDecoder(load_topformer(checkout), 128, 23)
+
+    def train_loss(x, y):
+        return F.cross_entropy(model(x), y, ignore_index=IGNORE)
+
+    return model, train_loss, model
+
+
+def seaformer(checkout):
+    sys.path.insert(0, FIXTURES)
+    from make_seaformer_parity import EncoderDecoder, load
+
+    model = EncoderDecoder(*load(checkout), "base", 23)
+
+    def train_loss(x, y):
+        return F.cross_entropy(model(x), y, ignore_index=IGNORE)
+
+    return model, train_loss, model
+
+
 def median_seconds(fn, reps):
     """Median wall time of `reps` calls of `fn` after one warm-up call."""
     times = []
@@ -85,17 +117,24 @@ def median_seconds(fn, reps):
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("arch", choices=["bisenetv2", "attanet"])
+    p.add_argument("arch", choices=["bisenetv2", "attanet", "topformer", "seaformer"])
     p.add_argument("batch", type=int, nargs="?", default=8)
     p.add_argument("steps", type=int, nargs="?", default=5)
     p.add_argument("reps", type=int, nargs="?", default=10)
     p.add_argument("--attanet", help="a checkout of songqi-github/AttaNet")
+    p.add_argument("--topformer", help="a checkout of hustvl/TopFormer")
+    p.add_argument("--seaformer", help="a checkout of fudan-zvg/SeaFormer")
     a = p.parse_intermixed_args()
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)
     if a.arch == "attanet" and not a.attanet:
         p.error("attanet needs --attanet DIR, a checkout of songqi-github/AttaNet")
-    model, train_loss, infer = bisenetv2() if a.arch == "bisenetv2" else attanet(a.attanet)
+    for arch, repo in [("topformer", "hustvl/TopFormer"), ("seaformer", "fudan-zvg/SeaFormer")]:
+        if a.arch == arch and not getattr(a, arch):
+            p.error(f"{arch} needs --{arch} DIR, a checkout of {repo}")
+    builders = {"bisenetv2": bisenetv2, "attanet": lambda: attanet(a.attanet),
+                "topformer": lambda: topformer(a.topformer), "seaformer": lambda: seaformer(a.seaformer)}
+    model, train_loss, infer = builders[a.arch]()
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     opt = torch.optim.Adam([{"params": decay, "weight_decay": 1e-4}, {"params": no_decay, "weight_decay": 0.0}], lr=3e-4)

@@ -243,8 +243,8 @@ pub struct Model {
 }
 
 /// The models `cargo xtask compare` trains: Advent (the base) and every baseline the project
-/// can train (DeepLabv3+, SegNet, BiSeNetV2 and AttaNet: LSM off, each with its own loss, no
-/// regularizer).
+/// can train (DeepLabv3+, SegNet, BiSeNetV2, AttaNet, TopFormer and SeaFormer: LSM off, each
+/// with its own loss, no regularizer).
 pub fn models() -> Vec<Model> {
     vec![
         Model {
@@ -284,6 +284,24 @@ pub fn models() -> Vec<Model> {
             paper_cost: (23.91, 506.40),
         },
         Model {
+            name: "TopFormer",
+            sets: &["model.arch=topformer", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(20.41, 0.00), (25.19, 0.45), (25.20, 0.22), (24.28, 0.20)],
+                [(29.84, 1.73), (38.09, 2.72), (34.29, 1.75), (35.41, 2.08)],
+            ],
+            paper_cost: (3.56, 490.38),
+        },
+        Model {
+            name: "SeaFormer",
+            sets: &["model.arch=seaformer", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(20.34, 0.16), (25.33, 0.21), (25.03, 0.13), (24.26, 0.16)],
+                [(27.85, 0.64), (35.80, 0.55), (32.58, 0.58), (33.48, 0.56)],
+            ],
+            paper_cost: (13.77, 234.00),
+        },
+        Model {
             name: "Advent",
             sets: &[],
             paper: [
@@ -309,7 +327,7 @@ pub struct Untrained {
 /// The baselines of the paper this comparison does not train, with their paper rows, so the
 /// comparison shows the whole published table (marked "not trained here").
 pub fn untrained_baselines() -> Vec<Untrained> {
-    let rows: [(&'static str, PaperPerf, (f64, f64)); 4] = [
+    let rows: [(&'static str, PaperPerf, (f64, f64)); 2] = [
         (
             "BASeg",
             [
@@ -325,22 +343,6 @@ pub fn untrained_baselines() -> Vec<Untrained> {
                 [(33.66, 0.14), (50.87, 1.04), (39.23, 1.30), (41.57, 1.23)],
             ],
             (823.57, 9.69),
-        ),
-        (
-            "SeaFormer",
-            [
-                [(20.34, 0.16), (25.33, 0.21), (25.03, 0.13), (24.26, 0.16)],
-                [(27.85, 0.64), (35.80, 0.55), (32.58, 0.58), (33.48, 0.56)],
-            ],
-            (13.77, 234.00),
-        ),
-        (
-            "TopFormer",
-            [
-                [(20.41, 0.00), (25.19, 0.45), (25.20, 0.22), (24.28, 0.20)],
-                [(29.84, 1.73), (38.09, 2.72), (34.29, 1.75), (35.41, 2.08)],
-            ],
-            (3.56, 490.38),
         ),
     ];
     rows.into_iter().map(|(name, paper, paper_cost)| Untrained { name, paper, paper_cost }).collect()
