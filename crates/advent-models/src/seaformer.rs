@@ -28,6 +28,9 @@
 //! N(0, 2/(k²·Cout/groups)), zero biases, the positional embeddings N(0, 1)), mmcv's
 //! `kaiming_init` for the head's `ConvModule`s (N(0, 2/(Cout·k²))), `conv_seg` N(0, 0.01²);
 //! BatchNorm weight 1 (0 in the attention's three projections) and bias 0.
+//! Training follows the project's one recipe for every model (`advent-train`'s Adam with weight
+//! decay on every weight of rank above 1), so the positional embeddings are decayed too, where
+//! the reference's configs exempt them (`pos_emb`, decay_mult 0).
 //!
 //! Size, against the reference code run by PyTorch (the fixture
 //! `data-fixtures/parity/seaformer.safetensors` records its counts) and BASELINES.md: Base

@@ -137,7 +137,9 @@ fn shapes_and_seeded_training() -> Result<()> {
     assert_eq!(net.forward_mode(&x, Mode::Eval)?.dims(), [2, 4, 96, 160]);
     let err = net.forward_mode(&rand_tensor(&[1, 9, 48, 64], 1, &dev)?, Mode::Eval).expect_err("48");
     assert!(err.to_string().contains("multiples of 32"), "{err}");
-    common::training_is_seeded(9, |x, mode| net.forward_mode(x, mode))
+    common::training_is_seeded(9, |x, mode| net.forward_mode(x, mode))?;
+    // The tokens differ across seeds by drop path alone (no dropout before them).
+    common::training_is_seeded(9, |x, mode| net.tokens(&net.pyramid(x, true)?, mode))
 }
 
 /// Forty Adam steps on one batch with the reference's loss (cross-entropy) take it below 30 %

@@ -38,7 +38,7 @@ pub fn keep_mask(n: usize, p: f32, seed: u64) -> Vec<bool> {
 /// error. The mask is one constant tensor on `x`'s device and dtype, so the gradient with
 /// respect to `x` is `mask / (1 − p)`.
 pub fn dropout(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
-    if check_p(p)? {
+    if check_p("dropout", p)? {
         return Ok(x.clone());
     }
     x.mul(&mask(x, x.dims(), p, seed)?)
@@ -50,7 +50,7 @@ pub fn dropout(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
 /// the mask is [`dropout`]'s on a `(B, C)` tensor, broadcast over each plane.
 pub fn dropout2d(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
     let (b, c, _, _) = x.dims4()?;
-    if check_p(p)? {
+    if check_p("dropout2d", p)? {
         return Ok(x.clone());
     }
     x.broadcast_mul(&mask(x, &[b, c, 1, 1], p, seed)?)
@@ -66,7 +66,7 @@ pub fn drop_path(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
     if dims.is_empty() {
         bail!("drop_path: wants a batch dimension, got a scalar")
     }
-    if check_p(p)? {
+    if check_p("drop_path", p)? {
         return Ok(x.clone());
     }
     let mut shape = vec![1; dims.len()];
@@ -74,10 +74,10 @@ pub fn drop_path(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
     x.broadcast_mul(&mask(x, &shape, p, seed)?)
 }
 
-/// An error unless `p` is in `[0, 1)`; `true` when it is 0 (nothing is dropped).
-fn check_p(p: f32) -> Result<bool> {
+/// An error naming the op unless `p` is in `[0, 1)`; `true` when it is 0 (nothing is dropped).
+fn check_p(op: &str, p: f32) -> Result<bool> {
     if !(0.0..1.0).contains(&p) {
-        bail!("dropout: drop probability must be in [0, 1), is {p}")
+        bail!("{op}: drop probability must be in [0, 1), is {p}")
     }
     Ok(p == 0.0)
 }

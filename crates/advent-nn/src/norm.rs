@@ -195,7 +195,9 @@ impl LayerNorm {
     }
 }
 
-/// `F.layer_norm(x, (C,), weight, bias, eps)` over the last dimension of `x`, from candle ops.
+/// `F.layer_norm(x, (C,), weight, bias, eps)` over the last dimension of `x`, from candle ops;
+/// half-precision inputs are normalised in f32 (as PyTorch accumulates them) and returned in
+/// their dtype.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     let c = x.dim(candle_core::D::Minus1)?;
     if weight.dims() != [c] || bias.dims() != [c] {
@@ -206,9 +208,13 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
             bias.dims()
         )
     }
+    let dtype = x.dtype();
+    let inner = if matches!(dtype, DType::F16 | DType::BF16) { DType::F32 } else { dtype };
+    let x = x.to_dtype(inner)?;
     let centred = x.broadcast_sub(&x.mean_keepdim(candle_core::D::Minus1)?)?;
     let var = centred.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
-    centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(weight)?.broadcast_add(bias)
+    let normed = centred.broadcast_div(&(var + eps)?.sqrt()?)?.to_dtype(dtype)?;
+    normed.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
 impl ModuleT for BatchNorm2d {

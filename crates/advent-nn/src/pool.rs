@@ -1,8 +1,8 @@
 //! 2-D pooling with PyTorch's semantics and correct gradients, built only from candle's own
 //! differentiable ops (so it runs wherever candle runs): max pooling with any kernel, stride
 //! and padding (with indices), max unpooling, average pooling with `count_include_pad = true`,
-//! global average pooling, and adaptive average pooling to any output size (PyTorch's window
-//! rule). It does not implement `ceil_mode` or dilation.
+//! global average pooling, and adaptive average pooling to any output size up to the input's
+//! (PyTorch's window rule). It does not implement `ceil_mode` or dilation.
 //!
 //! Why not candle's pools (re-checked in candle-core 0.11.1, `src/backprop.rs`,
 //! `Tensor::backward`):
@@ -306,7 +306,9 @@ pub fn adaptive_avg_weights(in_len: usize, out_len: usize) -> Vec<f64> {
 /// `F.adaptive_avg_pool2d(x, (out_h, out_w))` (TopFormer's pyramid pooling): each output cell
 /// the mean of its window ([`adaptive_avg_weights`] per axis; a window is a rectangle, so the
 /// mean is separable). Two matmuls, differentiable on every device; an axis whose size does
-/// not change is left as is.
+/// not change is left as is. Because the matmuls multiply every cell by every weight, one
+/// infinite input gives NaN over its whole row and column of the output (PyTorch keeps it to
+/// the windows that hold it); finite inputs are exact.
 pub fn adaptive_avg_pool2d(x: &Tensor, (out_h, out_w): (usize, usize)) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     if out_h == 0 || out_w == 0 || out_h > h || out_w > w {

@@ -1,7 +1,8 @@
 //! Differentiable resizing of `(B, C, H, W)` maps: bilinear to any size with PyTorch's
 //! `F.interpolate(mode="bilinear", antialias=False)` semantics (both `align_corners`
-//! conventions), and nearest upsampling by integer factors whose gradient accumulates.
-//! It does not do antialiasing, bicubic or area modes.
+//! conventions), 1-D linear resizing of `(B, C, L)` ([`resize_linear`]), and nearest upsampling
+//! by integer factors whose gradient accumulates. It does not do antialiasing, bicubic or area
+//! modes.
 //!
 //! Why not candle's (re-checked in candle-core 0.11.1, `src/backprop.rs`,
 //! `Tensor::backward`):

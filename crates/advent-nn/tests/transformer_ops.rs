@@ -91,6 +91,14 @@ fn case_layer_norm_by_hand_and_gradients(dev: &Device) -> Result<()> {
     let names: Vec<String> = common::names_and_shapes(&vm).into_keys().collect();
     assert_eq!(names, ["bias", "weight"]);
     assert!(layer_norm(&x, &Tensor::ones(5, DType::F64, dev)?, &b, eps).is_err());
+    // bf16 in, bf16 out, normalised in f32: within bf16's rounding of the f64 result. The rows
+    // have a large mean and a small spread, where statistics taken in bf16 would lose them.
+    let shifted = (&x + 100.0)?;
+    let half = |t: &Tensor| t.to_dtype(DType::BF16);
+    let got = layer_norm(&half(&shifted)?, &half(&w)?, &half(&b)?, eps)?;
+    assert_eq!(got.dtype(), DType::BF16);
+    let want = layer_norm(&half(&shifted)?.to_dtype(DType::F64)?, &w, &b, eps)?;
+    assert_close(&to_vec(&got)?, &to_vec(&want)?, 2e-2, "bf16 layer_norm");
     Ok(())
 }
 
