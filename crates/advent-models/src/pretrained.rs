@@ -115,6 +115,8 @@ pub enum Naming {
 pub struct Report {
     /// How the file's names were read.
     pub naming: Naming,
+    /// The model's main ResNet, one of [`ENCODER_ROOTS`] (where torchvision names go).
+    pub root: &'static str,
     /// Variables set from the tensor of the same name (after the prefix of `naming`).
     pub loaded: Vec<String>,
     /// First convs widened from the file's 3 input channels: (variable, its input channels).
@@ -132,8 +134,8 @@ impl Report {
     /// their first two components.
     pub fn summary(&self) -> String {
         let names = match self.naming {
-            Naming::Torchvision => "torchvision ResNet names, put under the model's ResNet",
-            Naming::Model => "the model's own names",
+            Naming::Torchvision => format!("torchvision ResNet names, put under `{}.`", self.root),
+            Naming::Model => "the model's own names".to_string(),
         };
         let mut out = format!("loaded {} tensors ({names})", self.loaded.len() + self.expanded.len());
         if !self.copied.is_empty() {
@@ -259,8 +261,15 @@ pub fn apply(varmap: &VarMap, tensors: Vec<(String, Tensor)>, path: &Path) -> Re
         .collect();
 
     let names: BTreeSet<&String> = vars.keys().collect();
-    let mut report =
-        Report { naming, loaded: Vec::new(), expanded: Vec::new(), copied: Vec::new(), untouched: Vec::new(), ignored };
+    let mut report = Report {
+        naming,
+        root,
+        loaded: Vec::new(),
+        expanded: Vec::new(),
+        copied: Vec::new(),
+        untouched: Vec::new(),
+        ignored,
+    };
     for name in names {
         let var = &vars[name];
         let p = prefix(name);

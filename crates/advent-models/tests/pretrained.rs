@@ -145,6 +145,7 @@ fn torchvision_resnet_loads_into_attanets_encoder_and_its_copies() -> Result<()>
     assert_eq!(report.naming, Naming::Torchvision);
     assert_eq!(report.loaded.len(), 100);
     assert!(report.loaded.iter().all(|n| n.starts_with("head.resnet.")), "{:?}", report.loaded);
+    assert!(report.summary().starts_with("loaded 100 tensors (torchvision ResNet names, put under `head.resnet.`)"));
     assert_eq!(report.copied.len(), 200);
     assert!(
         report.untouched.iter().any(|n| n.starts_with("head.afm."))
