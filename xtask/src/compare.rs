@@ -310,27 +310,30 @@ pub const SWEEP_DRIVES: usize = 4;
 /// into `RUNS/robustness/AXIS.json`, unless that file is there (the rendered levels are
 /// cached beside the data, not here).
 pub fn robustness(bin: &Path, per_model: &[Vec<Run>], runs_root: &Path, threads: usize) -> Result<()> {
+    use advent_train::robustness::Sweep;
     let out = runs_root.join(ROBUSTNESS);
-    let want: Vec<&Path> = per_model.iter().flatten().map(|r| r.dir.as_path()).collect();
+    let want: Vec<PathBuf> = per_model.iter().flatten().map(|r| r.dir.clone()).collect();
     for axis in advent_data::sweep::Axis::ALL {
-        // An axis is swept again, every run of it, when a run of the grid is missing from it
-        // (a model added to the grid).
+        // Runs of the grid missing from an axis's sweep (a model added to the grid) are swept
+        // alone and merged into it; an axis without a readable sweep is swept whole.
         let path = out.join(format!("{}.json", axis.as_str()));
-        let done = std::fs::read_to_string(&path)
-            .ok()
-            .and_then(|t| serde_json::from_str::<advent_train::robustness::Sweep>(&t).ok())
-            .is_some_and(|s| want.iter().all(|w| s.runs.iter().any(|r| r.run == *w)));
-        if done {
+        let earlier: Option<Sweep> = std::fs::read_to_string(&path).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let has = |w: &PathBuf| earlier.as_ref().is_some_and(|s| s.runs.iter().any(|r| r.run == *w));
+        let missing: Vec<PathBuf> = want.iter().filter(|w| !has(w)).cloned().collect();
+        if missing.is_empty() {
             continue;
         }
+        let partial = earlier.is_some() && missing.len() < want.len();
+        let dest = if partial { out.join(".partial") } else { out.clone() };
         eprintln!(
-            "sweeping {} severity over {} runs (advent-cli robustness)",
+            "sweeping {} severity over {} runs (advent-cli robustness){}",
             axis.as_str(),
-            per_model.iter().flatten().count()
+            missing.len(),
+            if partial { ", merged into the earlier sweep of the others" } else { "" }
         );
         let mut args = vec!["robustness".to_string()];
-        for r in per_model.iter().flatten() {
-            args.extend(["--run".to_string(), r.dir.display().to_string()]);
+        for r in &missing {
+            args.extend(["--run".to_string(), r.display().to_string()]);
         }
         args.extend([
             "--axis".into(),
@@ -338,9 +341,19 @@ pub fn robustness(bin: &Path, per_model: &[Vec<Run>], runs_root: &Path, threads:
             "--sequences".into(),
             SWEEP_DRIVES.to_string(),
             "--out".into(),
-            out.display().to_string(),
+            dest.display().to_string(),
         ]);
         crate::runs::run_cli(bin, &args, threads, &out.join(format!("{}.log", axis.as_str())), &mut |_| {})?;
+        if let (true, Some(earlier)) = (partial, earlier) {
+            let new_path = dest.join(format!("{}.json", axis.as_str()));
+            let new: Sweep = serde_json::from_str(&std::fs::read_to_string(&new_path)?)
+                .with_context(|| format!("reading {}", new_path.display()))?;
+            let merged = earlier
+                .merge(new, &want)
+                .with_context(|| format!("merging into {} (delete it to sweep every run again)", path.display()))?;
+            merged.write(&out)?;
+            std::fs::remove_dir_all(&dest).with_context(|| format!("removing {}", dest.display()))?;
+        }
     }
     Ok(())
 }

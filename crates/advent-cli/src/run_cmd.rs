@@ -481,20 +481,9 @@ pub fn robustness(args: &RobustnessArgs) -> Result<()> {
         args.cache.as_deref(),
         &mut console,
     )?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let base = args.out.join(axis.as_str());
-    let md = sweep.markdown();
-    let write = |ext: &str, bytes: &[u8]| advent_train::checkpoint::atomic_write(&base.with_extension(ext), bytes);
-    write("json", (serde_json::to_string_pretty(&sweep)? + "\n").as_bytes())?;
-    write("md", md.as_bytes())?;
-    let header = format!(
-        "advent robustness: {} sweep of {}",
-        axis.as_str(),
-        args.runs.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
-    );
-    write("png", &sweep.png(&header)?)?;
+    let base = sweep.write(&args.out)?;
     println!("\n## {} severity, {} test drives a run, label-free\n", axis.as_str(), args.sequences);
-    print!("{md}");
+    print!("{}", sweep.markdown());
     println!("wrote {}.json, .md and .png", base.display());
     Ok(())
 }

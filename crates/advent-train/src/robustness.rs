@@ -2,7 +2,9 @@
 //! run's weather world re-rendered at every level of one axis (advent-data's `sweep`: fog,
 //! rain, snow, night or sensor noise, everything but the weather fixed), each run evaluated
 //! at each level as `eval` evaluates (label-free, its own LSM window), and the results as
-//! JSON, a Markdown table and a figure of mIoU against severity, one line a run.
+//! JSON, a Markdown table and a figure of mIoU against severity, one line a run. A sweep of
+//! some runs merges into an earlier one of others ([`Sweep::merge`]), so that adding runs to a
+//! comparison sweeps only them.
 
 use std::path::{Path, PathBuf};
 
@@ -194,5 +196,110 @@ impl Sweep {
     /// [`Sweep::figure`] as PNG bytes with `header` in its text chunk.
     pub fn png(&self, header: &str) -> advent_plot::Result<Vec<u8>> {
         advent_plot::encode_png(&self.figure()?, header)
+    }
+
+    /// The sweep of exactly the runs of `order`, in that order, from this one and `other`
+    /// (each run taken from whichever has it, this one first), with the runs' names as a
+    /// sweep of `order` gives them. An error unless both sweep the same axis at the same
+    /// levels with the same labels and every run of `order` is in one of them.
+    pub fn merge(self, other: Sweep, order: &[PathBuf]) -> Result<Sweep> {
+        if (self.axis.as_str(), &self.levels, self.labels.as_str())
+            != (other.axis.as_str(), &other.levels, other.labels.as_str())
+        {
+            return Err(TrainError::config(
+                "robustness",
+                format!(
+                    "cannot merge a {} sweep at levels {:?} ({}) with a {} sweep at levels {:?} ({})",
+                    self.axis, self.levels, self.labels, other.axis, other.levels, other.labels
+                ),
+            ));
+        }
+        let pool: Vec<(RunSweep, Vec<String>)> =
+            (self.runs.into_iter().zip(self.drives)).chain(other.runs.into_iter().zip(other.drives)).collect();
+        let mut runs = Vec::with_capacity(order.len());
+        let mut drives = Vec::with_capacity(order.len());
+        for (path, name) in order.iter().zip(RunDir::legend_names(order)) {
+            let Some((r, d)) = pool.iter().find(|(r, _)| r.run == *path) else {
+                return Err(TrainError::config("robustness", format!("{}: in neither sweep", path.display())));
+            };
+            runs.push(RunSweep { name, ..r.clone() });
+            drives.push(d.clone());
+        }
+        Ok(Sweep { axis: self.axis, levels: self.levels, drives, labels: self.labels, runs })
+    }
+
+    /// Writes `{axis}.json`, `.md` and `.png` into `out` (atomically, the figure's header
+    /// naming the runs as given), as `advent-cli robustness` does; returns `out/{axis}`.
+    pub fn write(&self, out: &Path) -> Result<PathBuf> {
+        std::fs::create_dir_all(out)
+            .map_err(|e| TrainError::Output { path: out.to_path_buf(), message: e.to_string() })?;
+        let base = out.join(&self.axis);
+        let json = serde_json::to_string_pretty(self)
+            .map_err(|e| TrainError::Output { path: base.with_extension("json"), message: e.to_string() })?;
+        crate::checkpoint::atomic_write(&base.with_extension("json"), (json + "\n").as_bytes())?;
+        crate::checkpoint::atomic_write(&base.with_extension("md"), self.markdown().as_bytes())?;
+        let shown: Vec<String> = self.runs.iter().map(|r| r.run.display().to_string()).collect();
+        let header = format!("advent robustness: {} sweep of {}", self.axis, shown.join(", "));
+        let png = self
+            .png(&header)
+            .map_err(|e| TrainError::Output { path: base.with_extension("png"), message: e.to_string() })?;
+        crate::checkpoint::atomic_write(&base.with_extension("png"), &png)?;
+        Ok(base)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(path: &str, miou: f64) -> RunSweep {
+        let score =
+            |level| LevelScore { level, frames: 4, miou: Some(miou + level), mf1: None, mvc8: None, mvc16: None };
+        RunSweep { name: String::new(), run: PathBuf::from(path), levels: vec![score(0.0), score(1.0)] }
+    }
+
+    fn sweep(runs: Vec<RunSweep>) -> Sweep {
+        let drives = runs.iter().map(|r| vec![format!("drive of {}", r.run.display())]).collect();
+        Sweep { axis: "fog".into(), levels: vec![0.0, 1.0], drives, labels: "label-free".into(), runs }
+    }
+
+    /// The merge holds the runs of the order, in it, each with its own scores and drives, named
+    /// as a sweep of that order names them (by path, since two share a folder name); it is the
+    /// same as the sweep a single call over those runs would have written.
+    #[test]
+    fn merge_orders_names_and_keeps_each_runs_scores() {
+        let earlier = sweep(vec![run("x/seed-0", 10.0), run("gone/seed-0", 99.0)]);
+        let new = sweep(vec![run("y/seed-0", 20.0)]);
+        let order = [PathBuf::from("y/seed-0"), PathBuf::from("x/seed-0")];
+        let m = earlier.clone().merge(new.clone(), &order).unwrap();
+        let names: Vec<&str> = m.runs.iter().map(|r| r.name.as_str()).collect();
+        assert_eq!(names, ["y/seed-0", "x/seed-0"]);
+        assert_eq!(m.runs[0].levels[1].miou, Some(21.0));
+        assert_eq!(m.runs[1].levels[0].miou, Some(10.0));
+        assert_eq!(m.drives, [vec!["drive of y/seed-0".to_string()], vec!["drive of x/seed-0".to_string()]]);
+        assert_eq!(m.markdown().lines().next().unwrap(), "| fog level | y/seed-0 mIoU (mF1) | x/seed-0 mIoU (mF1) |");
+        // One run alone keeps its folder name.
+        let one = earlier.clone().merge(new.clone(), &order[1..]).unwrap();
+        assert_eq!(one.runs[0].name, "seed-0");
+        // A run in neither, or another axis or levels, is an error naming it.
+        let err = earlier.clone().merge(new.clone(), &[PathBuf::from("z/seed-1")]).unwrap_err().to_string();
+        assert!(err.contains("z/seed-1"), "{err}");
+        let other = Sweep { levels: vec![0.0, 0.5], ..new };
+        let err = earlier.merge(other, &order).unwrap_err().to_string();
+        assert!(err.contains("[0.0, 0.5]"), "{err}");
+    }
+
+    /// `write` puts the three files where `advent-cli robustness` does, the JSON reading back
+    /// as the sweep.
+    #[test]
+    fn write_gives_json_markdown_and_figure() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = sweep(vec![run("x/seed-0", 10.0)]).merge(sweep(vec![]), &[PathBuf::from("x/seed-0")]).unwrap();
+        let base = s.write(dir.path()).unwrap();
+        assert_eq!(base, dir.path().join("fog"));
+        let back: Sweep = serde_json::from_str(&std::fs::read_to_string(base.with_extension("json")).unwrap()).unwrap();
+        assert_eq!(back, s);
+        assert_eq!(std::fs::read_to_string(base.with_extension("md")).unwrap(), s.markdown());
+        assert!(image::open(base.with_extension("png")).is_ok());
     }
 }
