@@ -307,8 +307,9 @@ pub const ROBUSTNESS: &str = "robustness";
 pub const SWEEP_DRIVES: usize = 4;
 
 /// Sweeps every run of every model along each weather axis with `advent-cli robustness`
-/// into `RUNS/robustness/AXIS.json`, unless that file is there (the rendered levels are
-/// cached beside the data, not here).
+/// into `RUNS/robustness/AXIS.json`: the runs that file does not hold yet, all of them when
+/// there is no such file, none when it holds them all (the rendered levels are cached beside
+/// the data, not here). A partial sweep goes to `RUNS/robustness/.partial` and is merged in.
 pub fn robustness(bin: &Path, per_model: &[Vec<Run>], runs_root: &Path, threads: usize) -> Result<()> {
     use advent_train::robustness::Sweep;
     let out = runs_root.join(ROBUSTNESS);
