@@ -5,11 +5,14 @@
 //! - [`InvertedResidual`]: MobileNetV2's block with ReLU;
 //! - [`Mlp`]: 1×1 conv-BN, depthwise 3×3 conv with bias, ReLU6, 1×1 conv-BN;
 //! - [`Block`]: `x + drop_path(mixer(x))`, then `x + drop_path(mlp(x))`, over any token mixer
-//!   (TopFormer's attention, SeaFormer's squeeze-enhanced axial attention).
+//!   (TopFormer's attention, SeaFormer's squeeze-enhanced axial attention);
+//! - [`GatedFusion`]: `BN(1×1(local)) · up(h_sigmoid(BN(1×1(global))))`, SeaFormer's
+//!   `Fusion_block` and the gated half of TopFormer's `InjectionMultiSum`.
 
-use advent_nn::act::relu6;
+use advent_nn::act::{hard_sigmoid, relu6};
 use advent_nn::conv::{depthwise_conv2d, ConvParams};
 use advent_nn::dropout::drop_path;
+use advent_nn::resize::resize_bilinear;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
@@ -163,6 +166,32 @@ impl<M: Mixer> Block<M> {
         let path = |y: Tensor, s: u64| if train { drop_path(&y, self.drop_path, s) } else { Ok(y) };
         let x = (x + path(self.attn.forward(x, train)?, seed)?)?;
         &x + path(self.mlp.forward(&x, train)?, seed.wrapping_add(1))?
+    }
+}
+
+/// A local map gated by a global one (`local_embedding`, `global_act`, both 1×1 conv-BN):
+/// `BN(1×1(local)) · up(h_sigmoid(BN(1×1(global))))`, `up` bilinear (align_corners = false)
+/// to the local map's size.
+#[derive(Clone, Debug)]
+pub(crate) struct GatedFusion {
+    local_embedding: Unit,
+    global_act: Unit,
+}
+
+impl GatedFusion {
+    /// `local` and `global` input channels to `out`, variables under `vb`.
+    pub(crate) fn new(local: usize, global: usize, out: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(GatedFusion {
+            local_embedding: conv_module(local, out, After::Bn, vb.pp("local_embedding"))?,
+            global_act: conv_module(global, out, After::Bn, vb.pp("global_act"))?,
+        })
+    }
+
+    /// (B, local, H, W) and (B, global, h, w) → (B, out, H, W).
+    pub(crate) fn forward(&self, local: &Tensor, global: &Tensor, train: bool) -> Result<Tensor> {
+        let (_, _, h, w) = local.dims4()?;
+        let gate = resize_bilinear(&hard_sigmoid(&self.global_act.forward(global, train)?)?, (h, w), false)?;
+        self.local_embedding.forward(local, train)? * gate
     }
 }
 

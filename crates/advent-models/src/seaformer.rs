@@ -51,7 +51,7 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::layers::{After, Conv2d, Groups, Unit, WeightInit};
 use crate::mobile::{
-    conv_bn, conv_bn_init, conv_module, drop_path_rate, mb_blocks, Block, InvertedResidual, MbBlock, Mixer, Mlp,
+    conv_bn, conv_bn_init, drop_path_rate, mb_blocks, Block, GatedFusion, InvertedResidual, MbBlock, Mixer, Mlp,
 };
 use crate::resnet::scale;
 use crate::{ConfigError, Mode};
@@ -297,21 +297,6 @@ impl Mixer for SeaAttention {
     }
 }
 
-/// One fusion of the light head (`fuse{i}`).
-#[derive(Clone, Debug)]
-struct Fusion {
-    local_embedding: Unit,
-    global_act: Unit,
-}
-
-impl Fusion {
-    fn forward(&self, local: &Tensor, global: &Tensor, train: bool) -> Result<Tensor> {
-        let (_, _, h, w) = local.dims4()?;
-        let gate = resize_bilinear(&hard_sigmoid(&self.global_act.forward(global, train)?)?, (h, w), false)?;
-        self.local_embedding.forward(local, train)? * gate
-    }
-}
-
 /// SeaFormer (see the module documentation).
 #[derive(Clone, Debug)]
 pub struct SeaFormer {
@@ -321,7 +306,8 @@ pub struct SeaFormer {
     stages: Vec<Vec<InvertedResidual>>,
     /// `trans1`, `trans2`.
     trans: [Vec<Block<SeaAttention>>; 2],
-    fuse: [Fusion; 2],
+    /// The light head's `fuse1`, `fuse2`.
+    fuse: [GatedFusion; 2],
     linear_fuse: Unit,
     conv_seg: Conv2d,
 }
@@ -360,12 +346,8 @@ impl SeaFormer {
         let trans = [stage(0)?, stage(1)?];
         let dh = vb.pp("decode_head");
         let (embed, head) = cfg.head_widths();
-        let fusion = |i: usize, local: usize, global: usize| -> Result<Fusion> {
-            let fvb = dh.pp(format!("fuse{}", i + 1));
-            Ok(Fusion {
-                local_embedding: conv_module(local, embed[i], After::Bn, fvb.pp("local_embedding"))?,
-                global_act: conv_module(global, embed[i], After::Bn, fvb.pp("global_act"))?,
-            })
+        let fusion = |i: usize, local: usize, global: usize| {
+            GatedFusion::new(local, global, embed[i], dh.pp(format!("fuse{}", i + 1)))
         };
         let init = WeightInit::KaimingNormalFanOut;
         Ok(SeaFormer {

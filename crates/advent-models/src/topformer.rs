@@ -40,7 +40,7 @@
 //! gives these without building the model. A width multiplier below 1 scales every channel
 //! count, the attention's key width included (8 heads always), for tests and the smoke preset.
 
-use advent_nn::act::{hard_sigmoid, relu6};
+use advent_nn::act::relu6;
 use advent_nn::attention::attention;
 use advent_nn::conv::ConvParams;
 use advent_nn::dropout::dropout2d;
@@ -51,7 +51,9 @@ use candle_nn::VarBuilder;
 
 use crate::layers::{After, Conv2d, Groups, Unit, WeightInit};
 use crate::mobile::drop_path_rate;
-use crate::mobile::{conv_bn, conv_bn_init, conv_module, mb_blocks, Block, InvertedResidual, MbBlock, Mixer, Mlp};
+use crate::mobile::{
+    conv_bn, conv_bn_init, conv_module, mb_blocks, Block, GatedFusion, InvertedResidual, MbBlock, Mixer, Mlp,
+};
 use crate::resnet::scale;
 use crate::{ConfigError, Mode};
 
@@ -151,7 +153,7 @@ impl TopFormerConfig {
     /// The 1/64 token grid of an `(h, w)` input: the 1/32 tap's size halved, rounded up.
     pub fn token_grid(&self, hw: (usize, usize)) -> (usize, usize) {
         let s32 = self.tap_sizes(hw)[3];
-        ((s32.0 - 1) / 2 + 1, (s32.1 - 1) / 2 + 1)
+        grid_of(s32)
     }
 
     /// Sizes of the four taps of an `(h, w)` input (each stride-2 conv rounds up, as PyTorch's
@@ -211,28 +213,26 @@ impl Mixer for Attention {
     }
 }
 
-/// The semantic injection of one tap (`SIM.{i}`, the reference's `InjectionMultiSum`).
+/// The semantic injection of one tap (`SIM.{i}`, the reference's `InjectionMultiSum`): the
+/// gated fusion SeaFormer's head also uses, plus the upsampled global embedding.
 #[derive(Clone, Debug)]
 struct Injection {
-    local_embedding: Unit,
+    gated: GatedFusion,
     global_embedding: Unit,
-    global_act: Unit,
 }
 
 impl Injection {
     fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Injection {
-            local_embedding: conv_module(cin, cout, After::Bn, vb.pp("local_embedding"))?,
+            gated: GatedFusion::new(cin, cin, cout, vb.clone())?,
             global_embedding: conv_module(cin, cout, After::Bn, vb.pp("global_embedding"))?,
-            global_act: conv_module(cin, cout, After::Bn, vb.pp("global_act"))?,
         })
     }
 
     fn forward(&self, local: &Tensor, global: &Tensor, train: bool) -> Result<Tensor> {
         let (_, _, h, w) = local.dims4()?;
-        let gate = resize_bilinear(&hard_sigmoid(&self.global_act.forward(global, train)?)?, (h, w), false)?;
         let feat = resize_bilinear(&self.global_embedding.forward(global, train)?, (h, w), false)?;
-        (self.local_embedding.forward(local, train)? * gate)? + feat
+        self.gated.forward(local, global, train)? + feat
     }
 }
 
@@ -312,7 +312,7 @@ impl TopFormer {
     /// for block i).
     pub fn tokens(&self, taps: &[Tensor], mode: Mode) -> Result<Tensor> {
         let (_, _, h32, w32) = taps[3].dims4()?;
-        let grid = ((h32 - 1) / 2 + 1, (w32 - 1) / 2 + 1);
+        let grid = grid_of((h32, w32));
         let pooled = taps.iter().map(|t| adaptive_avg_pool2d(t, grid)).collect::<Result<Vec<_>>>()?;
         let mut x = Tensor::cat(&pooled, 1)?;
         let seed = mode.dropout_seed().unwrap_or(0);
@@ -356,4 +356,10 @@ impl TopFormer {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         self.forward_mode(x, if train { Mode::Train { dropout_seed: 0 } } else { Mode::Eval })
     }
+}
+
+/// The 1/64 token grid of a 1/32 map of `(h, w)`: each side halved, rounded up (the
+/// reference's `(H − 1) // 2 + 1`).
+fn grid_of((h, w): (usize, usize)) -> (usize, usize) {
+    ((h - 1) / 2 + 1, (w - 1) / 2 + 1)
 }
