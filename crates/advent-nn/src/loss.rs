@@ -1,7 +1,8 @@
 //! Pixel-wise cross-entropy for segmentation: logits `(B, C, H, W)`, u32 targets `(B, H, W)`,
 //! an ignore index and optional class weights, with PyTorch's `F.cross_entropy` reduction
-//! `"mean"`; and its online hard-example-mining form (OHEM, the loss of BiSeNet and AttaNet).
-//! It does not do label smoothing or probabilistic targets.
+//! `"mean"`; its online hard-example-mining form (OHEM, the loss of BiSeNet and AttaNet); and
+//! BASeg's two losses, cross-entropy with per-image class weights and a class-balanced binary
+//! cross-entropy on edge logits. It does not do label smoothing or probabilistic targets.
 //!
 //! Why not candle's: `candle_nn::loss::cross_entropy` (candle-nn 0.11.1, `src/loss.rs`) takes
 //! rank-2 logits only, has no ignore index and no class weights.
@@ -140,4 +141,86 @@ pub fn ohem_cross_entropy2d(
     };
     let mask = Tensor::from_vec(mask, n, loss.device())?.to_dtype(loss.dtype())?;
     (loss * mask)?.sum_all()? / keep.len() as f64
+}
+
+/// BASeg's per-image class weights (its `ImageBasedCrossEntropyLoss2d.calculateWeights` with
+/// `norm = False`): `1 + upper_bound · (1 − p_c)` for each class `c` present in `targets` (one
+/// image's labels), where `p_c` is its share of the pixels labelled `0..num_classes`, and 1 for
+/// an absent class. Pixels of other values (the ignore index) are not counted; an image
+/// without a labelled pixel gets weight 1 everywhere (the reference divides by zero there).
+pub fn image_class_weights(targets: &[u32], num_classes: usize, upper_bound: f64) -> Vec<f64> {
+    let mut count = vec![0usize; num_classes];
+    for &t in targets {
+        if let Some(c) = count.get_mut(t as usize) {
+            *c += 1;
+        }
+    }
+    let total: usize = count.iter().sum();
+    count.iter().map(|&n| if n == 0 { 1.0 } else { 1.0 + upper_bound * (1.0 - n as f64 / total as f64) }).collect()
+}
+
+/// BASeg's segmentation loss (`ImageBasedCrossEntropyLoss2d`, upper bound 1): for each image the
+/// weighted mean cross-entropy ([`cross_entropy2d`]) with that image's [`image_class_weights`],
+/// **summed** over the batch's images, as the reference sums them (so the loss grows with the
+/// batch). The weights are computed on the host and carry no gradient.
+pub fn image_weighted_cross_entropy2d(logits: &Tensor, targets: &Tensor, ignore_index: u32) -> Result<Tensor> {
+    check(logits, targets, None)?;
+    let (b, c, _, _) = logits.dims4()?;
+    let mut total: Option<Tensor> = None;
+    for i in 0..b {
+        let t = targets.narrow(0, i, 1)?;
+        let host: Vec<u32> = t.flatten_all()?.to_vec1()?;
+        let w = image_class_weights(&host, c, 1.0);
+        let w = Tensor::from_vec(w, c, logits.device())?.to_dtype(logits.dtype())?;
+        let loss = cross_entropy2d(&logits.narrow(0, i, 1)?, &t, ignore_index, Some(&w))?;
+        total = Some(match total {
+            None => loss,
+            Some(s) => (s + loss)?,
+        });
+    }
+    match total {
+        Some(t) => Ok(t),
+        None => bail!("image_weighted_cross_entropy2d: an empty batch"),
+    }
+}
+
+/// BASeg's edge loss (`bce2d`): binary cross-entropy with logits, each element weighted by the
+/// share of the *other* kind in the whole batch (a target of 1 by `n₀ / (n₀ + n₁)`, of 0 by
+/// `n₁ / (n₀ + n₁)`; any other target value weighs 0), averaged over **all** elements, ignored
+/// ones included, as `F.binary_cross_entropy_with_logits(.., weight, reduction="mean")` does.
+/// `logits` and `targets` have the same shape, `targets` float (0, 1, or above 1 to ignore).
+/// Stable for large logits: `max(x, 0) − x·t + ln(1 + e^{−|x|})`. A batch with no 0 and no 1
+/// returns 0.
+pub fn balanced_bce_with_logits(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    if logits.dims() != targets.dims() {
+        bail!("balanced_bce_with_logits: logits {:?} and targets {:?} differ in shape", logits.dims(), targets.dims())
+    }
+    let n = logits.elem_count();
+    if n == 0 {
+        bail!("balanced_bce_with_logits: empty input")
+    }
+    let t: Vec<f64> = targets.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+    let pos = t.iter().filter(|&&v| v == 1.0).count() as f64;
+    let neg = t.iter().filter(|&&v| v == 0.0).count() as f64;
+    let sum = pos + neg;
+    let weights: Vec<f64> = t
+        .iter()
+        .map(|&v| {
+            if sum == 0.0 {
+                0.0
+            } else if v == 1.0 {
+                neg / sum
+            } else if v == 0.0 {
+                pos / sum
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let dtype = logits.dtype();
+    let w = Tensor::from_vec(weights, logits.dims(), logits.device())?.to_dtype(dtype)?;
+    let t = targets.to_dtype(dtype)?;
+    let softplus = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    let loss = ((logits.relu()? - logits.mul(&t)?)? + softplus)?;
+    loss.mul(&w)?.sum_all()? / n as f64
 }

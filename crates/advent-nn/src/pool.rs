@@ -2,7 +2,8 @@
 //! differentiable ops (so it runs wherever candle runs): max pooling with any kernel, stride
 //! and padding (with indices), max unpooling, average pooling with `count_include_pad = true`,
 //! global average pooling, and adaptive average pooling to any output size up to the input's
-//! (PyTorch's window rule). It does not implement `ceil_mode` or dilation.
+//! (PyTorch's window rule). Max pooling also has PyTorch's `ceil_mode` ([`max_pool2d_ceil`]);
+//! nothing here has dilation.
 //!
 //! Why not candle's pools (re-checked in candle-core 0.11.1, `src/backprop.rs`,
 //! `Tensor::backward`):
@@ -169,6 +170,41 @@ fn windows(x: &Tensor, kernel: usize, stride: usize, padding: usize, value: f64)
 /// arg-max (the first one in row-major window order on ties).
 pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
     Ok(max_pool2d_with_indices(x, kernel, stride, padding)?.0)
+}
+
+/// PyTorch's output length in `ceil_mode`: `ceil((len + 2p − k) / s) + 1`, one less when the
+/// last window would start past the input and its left padding (ATen's `pooling_output_shape`).
+pub fn ceil_out_len(len: usize, kernel: usize, stride: usize, padding: usize) -> Result<usize> {
+    out_len(len, kernel, stride, padding)?;
+    let mut n = (len + 2 * padding - kernel).div_ceil(stride) + 1;
+    if (n - 1) * stride >= len + padding {
+        n -= 1;
+    }
+    Ok(n)
+}
+
+/// [`max_pool2d`] in PyTorch's `ceil_mode = True` (BASeg's stem pool): the last window of an
+/// axis may run past the right padding, over cells that never win. Done as [`max_pool2d`] on the
+/// input extended by −∞ rows and columns at the bottom and right, so gradients reach only real
+/// cells.
+pub fn max_pool2d_ceil(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    // The cells past the input (beyond `padding`) that the last window of an axis reads.
+    let extra = |len: usize| -> Result<usize> {
+        let n = ceil_out_len(len, kernel, stride, padding)?;
+        Ok(((n - 1) * stride + kernel).saturating_sub(len + 2 * padding))
+    };
+    let (eh, ew) = (extra(h)?, extra(w)?);
+    let mut y = x.clone();
+    if eh > 0 {
+        let fill = Tensor::full(f32::NEG_INFINITY, (b, c, eh, w), x.device())?.to_dtype(x.dtype())?;
+        y = Tensor::cat(&[&y, &fill], 2)?;
+    }
+    if ew > 0 {
+        let fill = Tensor::full(f32::NEG_INFINITY, (b, c, h + eh, ew), x.device())?.to_dtype(x.dtype())?;
+        y = Tensor::cat(&[&y, &fill], 3)?;
+    }
+    max_pool2d(&y, kernel, stride, padding)
 }
 
 /// Max pooling that also returns, like `F.max_pool2d(.., return_indices=True)`, the flat index

@@ -6,7 +6,8 @@ use advent_testkit as common;
 use advent_testkit::device_tests;
 
 use advent_nn::loss::{
-    cross_entropy2d, cross_entropy2d_portable, ohem_cross_entropy2d, pixel_cross_entropy, IGNORE_INDEX,
+    balanced_bce_with_logits, cross_entropy2d, cross_entropy2d_portable, image_class_weights,
+    image_weighted_cross_entropy2d, ohem_cross_entropy2d, pixel_cross_entropy, IGNORE_INDEX,
 };
 
 type Ce = fn(&Tensor, &Tensor, u32, Option<&Tensor>) -> Result<Tensor>;
@@ -162,7 +163,52 @@ fn case_ohem(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// BASeg's per-image weights by hand: labels {0, 0, 0, 1, ignored} of 3 classes give shares
+/// 3/4 and 1/4, so weights 1 + 1/4, 1 + 3/4 and 1 for the absent class; no label, all 1.
+#[test]
+fn image_class_weights_by_hand() {
+    assert_eq!(image_class_weights(&[0, 0, 0, 1, IGNORE_INDEX], 3, 1.0), vec![1.25, 1.75, 1.0]);
+    assert_eq!(image_class_weights(&[IGNORE_INDEX; 4], 3, 1.0), vec![1.0; 3]);
+}
+
+/// Two images of the round logits. Image A has targets (2, 1, 1): shares 1/3 and 2/3, weights
+/// 5/3 (class 2) and 4/3 (class 1); its losses ln 2, ln 9 and, for pixel 2 (logits 5, −3, 0.5),
+/// lse(5, −3, 0.5) + 3; the weighted mean of those. Image B has (2, 1, ignored): equal weights,
+/// so ln(18)/2. The loss is the sum of the two, and its gradient matches finite differences.
+fn case_image_weighted(dev: &Device) -> Result<()> {
+    let one = logits(dev)?;
+    let x = Tensor::cat(&[&one, &one], 0)?;
+    let y = Tensor::new(&[[[2u32, 1, 1]], [[2, 1, IGNORE_INDEX]]], dev)?;
+    let lse = (5f64.exp() + (-3f64).exp() + 0.5f64.exp()).ln();
+    let a = (5.0 / 3.0 * 2f64.ln() + 4.0 / 3.0 * 9f64.ln() + 4.0 / 3.0 * (lse + 3.0)) / (5.0 / 3.0 + 8.0 / 3.0);
+    let want = a + 18f64.ln() / 2.0;
+    let got = scalar(&image_weighted_cross_entropy2d(&x, &y, IGNORE_INDEX)?)?;
+    assert_close(&[got], &[want], 1e-13, "image-weighted CE");
+    check_grad(|t| image_weighted_cross_entropy2d(t, &y, IGNORE_INDEX), &x, 1e-6)?;
+    Ok(())
+}
+
+/// Logits (0.5, −1, 2, 3) against targets (1, 0, 0, ignored): one positive and two negatives,
+/// so weights 2/3, 1/3, 1/3, 0, and the mean over all four elements of the weighted
+/// ln(1 + e^{∓x}); logits ±1000 stay finite; no 0 or 1 target gives 0; finite differences.
+fn case_balanced_bce(dev: &Device) -> Result<()> {
+    let x = Tensor::new(&[0.5f64, -1.0, 2.0, 3.0], dev)?.reshape((1, 1, 1, 4))?;
+    let t = Tensor::new(&[1.0f64, 0.0, 0.0, 2.0], dev)?.reshape((1, 1, 1, 4))?;
+    let sp = |v: f64| (1.0 + v.exp()).ln();
+    let want = (2.0 / 3.0 * sp(-0.5) + 1.0 / 3.0 * sp(-1.0) + 1.0 / 3.0 * sp(2.0)) / 4.0;
+    assert_close(&[scalar(&balanced_bce_with_logits(&x, &t)?)?], &[want], 1e-14, "balanced BCE");
+    let big = Tensor::new(&[1000.0f64, -1000.0, 1000.0, 0.0], dev)?.reshape((1, 1, 1, 4))?;
+    // Only the third (target 0, logit 1000) costs: 1000 · 1/3, over 4.
+    assert_close(&[scalar(&balanced_bce_with_logits(&big, &t)?)?], &[1000.0 / 3.0 / 4.0], 1e-12, "large logits");
+    assert_eq!(scalar(&balanced_bce_with_logits(&x, &t.affine(0.0, 2.0)?)?)?, 0.0, "all ignored");
+    check_grad(|v| balanced_bce_with_logits(v, &t), &x, 1e-6)?;
+    assert!(balanced_bce_with_logits(&x, &t.reshape((1, 1, 4, 1))?).is_err(), "shapes differ");
+    Ok(())
+}
+
 device_tests!(
+    case_image_weighted,
+    case_balanced_bce,
     case_ohem,
     case_value,
     case_weighted,

@@ -5,8 +5,8 @@ use advent_testkit as common;
 use advent_testkit::device_tests;
 
 use advent_nn::pool::{
-    avg_pool2d, avg_pool2d_portable, global_avg_pool2d, max_pool2d, max_pool2d_with_indices,
-    max_pool2d_with_indices_portable, max_unpool2d,
+    avg_pool2d, avg_pool2d_portable, ceil_out_len, global_avg_pool2d, max_pool2d, max_pool2d_ceil,
+    max_pool2d_with_indices, max_pool2d_with_indices_portable, max_unpool2d,
 };
 use candle_core::{Device, Result, Tensor, Var};
 use common::{assert_close, check_grad, distinct_tensor, rand_tensor, to_vec};
@@ -193,6 +193,31 @@ fn case_paths_agree(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// 3×3/s2/p1 in ceil mode on 4×6 (BASeg's stem pool): ceil(3/2) + 1 = 3 rows and
+/// ceil(5/2) + 1 = 4 columns (floor mode gives 2×3). Windows start at −1, 1, 3 (rows) and −1,
+/// 1, 3, 5 (columns) and clip to the real cells {0, 1}, {1..3}, {3} and {0, 1}, {1..3}, {3..5},
+/// {5}. On a rising ramp each maximum is the window's bottom-right real cell, on a falling one
+/// its top-left (the −∞ cells past the input never win). Also the rule that drops a window
+/// starting past the input and its padding: k 2, s 2, p 1 on 3 cells gives 2, not 3.
+fn case_max_pool_ceil_mode(dev: &Device) -> Result<()> {
+    let rising = ramp(4, 6, 1.0, 0.0, dev)?;
+    let y = max_pool2d_ceil(&rising, 3, 2, 1)?;
+    assert_eq!(y.dims(), &[1, 1, 3, 4]);
+    let want = [7.0, 9.0, 11.0, 11.0, 19.0, 21.0, 23.0, 23.0, 19.0, 21.0, 23.0, 23.0];
+    assert_close(&to_vec(&y)?, &want, 0.0, "rising");
+    let falling = ramp(4, 6, -1.0, -1.0, dev)?;
+    let want = [-1.0, -2.0, -4.0, -6.0, -7.0, -8.0, -10.0, -12.0, -19.0, -20.0, -22.0, -24.0];
+    assert_close(&to_vec(&max_pool2d_ceil(&falling, 3, 2, 1)?)?, &want, 0.0, "falling");
+    assert_eq!((ceil_out_len(4, 3, 2, 1)?, ceil_out_len(64, 3, 2, 1)?, ceil_out_len(3, 2, 2, 1)?), (3, 33, 2));
+    // Where floor and ceil agree, so do the pools.
+    let x = distinct_tensor(&[1, 2, 5, 7], 3, dev)?;
+    assert_close(&to_vec(&max_pool2d_ceil(&x, 3, 2, 1)?)?, &to_vec(&max_pool2d(&x, 3, 2, 1)?)?, 0.0, "odd");
+    for shape in [[1, 2, 4, 6], [2, 1, 6, 3]] {
+        check_grad(|t| max_pool2d_ceil(t, 3, 2, 1), &distinct_tensor(&shape, 5, dev)?, 1e-6)?;
+    }
+    Ok(())
+}
+
 /// Bad arguments are errors, not panics.
 fn case_errors(dev: &Device) -> Result<()> {
     let x = rand_tensor(&[1, 1, 4, 4], 1, dev)?;
@@ -207,6 +232,7 @@ device_tests!(
     case_max_pool_stem_padding_never_wins,
     case_max_pool_2x2_full_gradient,
     case_max_pool_ties,
+    case_max_pool_ceil_mode,
     case_unpool_forward,
     case_avg_pool_stride_ne_kernel,
     case_global_avg,
