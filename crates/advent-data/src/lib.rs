@@ -18,11 +18,13 @@
 
 pub mod apollo;
 pub mod batch;
+pub mod boundary;
 pub mod carla;
 pub mod check;
 pub mod cityscapes;
 pub mod classes;
 pub mod dataset;
+pub mod edges;
 pub mod error;
 mod loader;
 pub mod manifest;
