@@ -13,6 +13,7 @@
 use advent_nn::conv::ConvParams;
 
 use crate::attanet::{AttaNetConfig, ATTANET_CHANNELS, AUX_OUT_CHANNELS, STRIP_KEY_CHANNELS};
+use crate::baseg::{BaSegConfig, BASEG_EMBED, BASEG_HEAD_CHANNELS};
 use crate::bisenetv2::{BiSeNetV2Config, AUX_CHANNELS, EXPANSION, HEAD_CHANNELS};
 use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
 use crate::resnet::ResNetConfig;
@@ -127,7 +128,20 @@ fn resnet_walk(cfg: &ResNetConfig, hw: (usize, usize)) -> (Counts, [(usize, usiz
     // The 3×3/s2/p1 max pool: no FLOPs.
     let pool = ConvParams { stride: 2, padding: 1, dilation: 1 };
     cur = (out_len(cur.0, 3, pool), out_len(cur.1, 3, pool));
-    for block in cfg.blocks() {
+    stages_walk(&mut c, cfg, stem, cur, &mut sizes);
+    (c, sizes)
+}
+
+/// Adds the stages `layer1..layer4` of `cfg` after a stem of `cin` channels whose pooled output
+/// is `cur`, writing their output sizes into `sizes[2..6]`.
+fn stages_walk(
+    c: &mut Counts,
+    cfg: &ResNetConfig,
+    cin: usize,
+    mut cur: (usize, usize),
+    sizes: &mut [(usize, usize); 6],
+) {
+    for block in cfg.blocks_from(cin) {
         let input = cur;
         for (name, cin, cout, k, p) in block.convs() {
             if name == "downsample.0" {
@@ -138,7 +152,77 @@ fn resnet_walk(cfg: &ResNetConfig, hw: (usize, usize)) -> (Counts, [(usize, usiz
         }
         sizes[block.stage + 2] = cur;
     }
+}
+
+/// The encoder's counts and the sizes of BASeg's feature maps (input, stem, layer1..layer4)
+/// on an `(h, w)` input: the deep stem and the ceil-mode pool, then ResNet-101's stages.
+fn baseg_encoder(cfg: &BaSegConfig, hw: (usize, usize)) -> (Counts, [(usize, usize); 6]) {
+    let (mut c, mut sizes) = (Counts::default(), [hw; 6]);
+    let [s1, s2, s3] = cfg.stem();
+    let k3 = |stride| ConvParams { stride, padding: 1, dilation: 1 };
+    let mut cur = c.conv_bn(cfg.in_channels, s1, 3, k3(2), hw);
+    cur = c.conv_bn(s1, s2, 3, k3(1), cur);
+    cur = c.conv_bn(s2, s3, 3, k3(1), cur);
+    sizes[1] = cur;
+    // The 3×3/s2/p1 max pool in ceil mode (0 where it does not fit).
+    let pooled = |n| advent_nn::pool::ceil_out_len(n, 3, 2, 1).unwrap_or(0);
+    stages_walk(&mut c, &cfg.encoder(), s3, (pooled(cur.0), pooled(cur.1)), &mut sizes);
     (c, sizes)
+}
+
+/// Counts of BASeg's inference network (encoder, edge detection, edge and segmentation
+/// outputs, context aggregation with its product; not the auxiliary output) on one `(h, w)`
+/// image. Resizing, the sigmoids and the softmax cost nothing here, as in FlopCounterMode.
+pub fn baseg(cfg: &BaSegConfig, hw: (usize, usize)) -> Counts {
+    let (mut c, sizes) = baseg_encoder(cfg, hw);
+    let enc = cfg.encoder();
+    let ch = [0, 1, 2, 3].map(|i| enc.stage_channels(i));
+    let k = cfg.num_classes;
+    let (one, k3) = (ConvParams::default(), ConvParams { stride: 1, padding: 1, dilation: 1 });
+    let s8 = sizes[3];
+    // edge_detect: edge_conv1..4, cann_conv1..3, edge_fuse1..3, fuse.
+    for (i, &cin) in ch.iter().enumerate() {
+        c.conv(cin, if i == 3 { k } else { 1 }, 1, 1, true, one, s8);
+        c.bn(if i == 3 { k } else { 1 });
+    }
+    for &mid in &ch[..3] {
+        c.conv(1, mid, 3, 1, true, k3, s8);
+        c.bn(mid);
+        c.conv(mid, 1, 3, 1, true, k3, s8);
+        c.bn(1);
+        for _ in 0..3 {
+            c.conv_bn(1, 1, 1, one, s8);
+        }
+    }
+    c.conv(4 * k, k, 1, 1, true, one, s8);
+    c.bn(k);
+    // edge_sege
+    c.conv_bn(k, 1, 3, k3, s8);
+    c.conv(1, 1, 1, 1, true, one, s8);
+    // cont_aggreg: a, k, v on the map, m on the pooled vector, and V·k.
+    let mid = cfg.scaled(BASEG_EMBED);
+    c.conv(ch[3], 1, 1, 1, true, one, s8);
+    c.conv(k, 1, 1, 1, true, one, s8);
+    c.conv(ch[3], mid, 1, 1, true, one, s8);
+    c.conv(mid, ch[3], 1, 1, true, one, (1, 1));
+    c.flops += 2 * (mid * s8.0 * s8.1) as u64;
+    // conv_sege
+    c += baseg_head(ch[3], cfg.scaled(BASEG_HEAD_CHANNELS), k, sizes[5]);
+    c
+}
+
+/// Counts of BASeg's auxiliary output on layer3 (training only) on one `(h, w)` image.
+pub fn baseg_aux(cfg: &BaSegConfig, hw: (usize, usize)) -> Counts {
+    let (_, sizes) = baseg_encoder(cfg, hw);
+    baseg_head(cfg.encoder().stage_channels(2), cfg.scaled(BASEG_HEAD_CHANNELS), cfg.num_classes, sizes[4])
+}
+
+/// BASeg's output head: 3×3 conv-BN `cin → mid`, 1×1 with bias to the classes.
+fn baseg_head(cin: usize, mid: usize, classes: usize, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    c.conv_bn(cin, mid, 3, ConvParams { stride: 1, padding: 1, dilation: 1 }, hw);
+    c.conv(mid, classes, 1, 1, true, ConvParams::default(), hw);
+    c
 }
 
 /// The `(height, width)` of the six feature maps [`crate::ResNet::forward_features`] returns on

@@ -29,6 +29,10 @@ pub(crate) enum WeightInit {
     /// `kaiming_normal_(a=1)` (fan_in, leaky-ReLU gain 1): N(0, 1 / (Cin/groups·k²)),
     /// AttaNet's convs outside its ResNet.
     NormalFanIn,
+    /// PyTorch's own `Conv2d.reset_parameters` (BASeg's heads, which set none):
+    /// `kaiming_uniform_(a=√5)`, U(±1/sqrt(Cin/groups·k²)), and the bias U(±1/sqrt(fan_in))
+    /// too.
+    TorchDefault,
 }
 
 impl WeightInit {
@@ -47,6 +51,22 @@ impl WeightInit {
             }
             WeightInit::Normal(stdev) => Init::Randn { mean: 0.0, stdev },
             WeightInit::NormalFanIn => Init::Randn { mean: 0.0, stdev: (1.0 / (cin_per_group as f64 * k2)).sqrt() },
+            WeightInit::TorchDefault => {
+                let bound = (1.0 / (cin_per_group as f64 * k2)).sqrt();
+                Init::Uniform { lo: -bound, up: bound }
+            }
+        }
+    }
+
+    /// The candle initialiser for a conv's bias: 0 (what every model but PyTorch's default
+    /// sets), or PyTorch's default U(±1/sqrt(fan_in)).
+    fn bias(self, cin_per_group: usize, k: usize) -> Init {
+        match self {
+            WeightInit::TorchDefault => {
+                let bound = (1.0 / (cin_per_group * k * k) as f64).sqrt();
+                Init::Uniform { lo: -bound, up: bound }
+            }
+            _ => Init::Const(0.0),
         }
     }
 }
@@ -61,7 +81,8 @@ pub(crate) struct Conv2d {
 }
 
 impl Conv2d {
-    /// A square conv; a bias (initialised to 0, as smp does) when `bias`.
+    /// A square conv; a bias when `bias` (initialised to 0, as smp does, except under
+    /// [`WeightInit::TorchDefault`]).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn new(
         cin: usize,
@@ -73,7 +94,7 @@ impl Conv2d {
         vb: VarBuilder,
     ) -> Result<Self> {
         let weight = vb.get_with_hints((cout, cin, k, k), "weight", init.init(cout, cin, k))?;
-        let bias = if bias { Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?) } else { None };
+        let bias = if bias { Some(vb.get_with_hints(cout, "bias", init.bias(cin, k))?) } else { None };
         Ok(Self { weight, bias, params })
     }
 

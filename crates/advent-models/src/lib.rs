@@ -61,6 +61,7 @@
 //! ```
 
 mod attanet;
+mod baseg;
 mod bisenetv2;
 pub mod count;
 mod deeplab;
@@ -75,6 +76,10 @@ mod topformer;
 pub use attanet::{
     strip_attention, AttaNet, AttaNetConfig, ATTANET_CHANNELS, ATTANET_STRIDE, AUX_OUT_CHANNELS, OUT_DROPOUT,
     STRIP_KEY_CHANNELS,
+};
+pub use baseg::{
+    BaSeg, BaSegConfig, BaSegOutputs, EdgeSource, BASEG_CANNY, BASEG_EMBED, BASEG_FUSE_DROPOUT, BASEG_HEAD_CHANNELS,
+    BASEG_STEM, BASEG_STRIDE,
 };
 pub use bisenetv2::{
     BiSeNetV2, BiSeNetV2Config, HeadOutputs, AUX_CHANNELS, BISENET_STRIDE, DETAIL_CHANNELS, EXPANSION, HEAD_CHANNELS,

@@ -31,6 +31,8 @@ pub enum Backbone {
     ResNet34,
     /// `Bottleneck` (expansion 4), layers [3, 4, 6, 3].
     ResNet50,
+    /// `Bottleneck` (expansion 4), layers [3, 4, 23, 3] (BASeg's).
+    ResNet101,
 }
 
 impl Backbone {
@@ -39,12 +41,13 @@ impl Backbone {
         match self {
             Backbone::ResNet18 => [2, 2, 2, 2],
             Backbone::ResNet34 | Backbone::ResNet50 => [3, 4, 6, 3],
+            Backbone::ResNet101 => [3, 4, 23, 3],
         }
     }
 
     /// Whether the blocks are bottlenecks (1×1, 3×3, 1×1) rather than two 3×3.
     pub fn bottleneck(self) -> bool {
-        matches!(self, Backbone::ResNet50)
+        matches!(self, Backbone::ResNet50 | Backbone::ResNet101)
     }
 
     /// Output channels of a block over its `planes` (torchvision's `expansion`).
@@ -62,6 +65,7 @@ impl Backbone {
             Backbone::ResNet18 => "resnet18",
             Backbone::ResNet34 => "resnet34",
             Backbone::ResNet50 => "resnet50",
+            Backbone::ResNet101 => "resnet101",
         }
     }
 }
@@ -70,7 +74,7 @@ impl Backbone {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ResNetConfig {
-    /// ResNet-18, -34 or -50.
+    /// ResNet-18, -34, -50 or -101.
     pub backbone: Backbone,
     /// Channels of the input image (3 for RGB, 9 for three stacked frames).
     pub in_channels: usize,
@@ -154,8 +158,12 @@ impl ResNetConfig {
     /// The blocks in order, with their geometry (what [`ResNet::new`] builds and
     /// [`crate::count`] counts).
     pub fn blocks(&self) -> Vec<BlockSpec> {
+        self.blocks_from(self.stem_channels())
+    }
+
+    /// [`ResNetConfig::blocks`] after a stem of `cin` channels (BASeg's deep stem ends in 128).
+    pub fn blocks_from(&self, mut cin: usize) -> Vec<BlockSpec> {
         let mut out = Vec::new();
-        let mut cin = self.stem_channels();
         let dil = self.dilations();
         for (stage, &n) in self.backbone.layers().iter().enumerate() {
             let planes = self.planes(stage);
@@ -279,6 +287,36 @@ impl Block {
     }
 }
 
+/// The four stages `layer1..layer4` of a ResNet, after any stem.
+#[derive(Clone, Debug)]
+pub(crate) struct Stages {
+    layers: [Vec<Block>; 4],
+}
+
+impl Stages {
+    /// The stages of `cfg` after a stem of `cin` channels, variables `layer{1..4}.{i}.*` under
+    /// `vb`.
+    pub(crate) fn new(cfg: &ResNetConfig, cin: usize, vb: &VarBuilder) -> Result<Self> {
+        let mut layers: [Vec<Block>; 4] = Default::default();
+        for spec in cfg.blocks_from(cin) {
+            let block_vb = vb.pp(format!("layer{}", spec.stage + 1)).pp(spec.index.to_string());
+            layers[spec.stage].push(Block::new(&spec, block_vb)?);
+        }
+        Ok(Self { layers })
+    }
+
+    /// Runs the stages on `y`, pushing each stage's output onto `feats`.
+    pub(crate) fn forward(&self, mut y: Tensor, train: bool, feats: &mut Vec<Tensor>) -> Result<()> {
+        for layer in &self.layers {
+            for block in layer {
+                y = block.forward_t(&y, train)?;
+            }
+            feats.push(y.clone());
+        }
+        Ok(())
+    }
+}
+
 /// A ResNet encoder (torchvision layout, smp's forward). Usable alone (fusion and the
 /// baselines build several) or as DeepLabv3+'s `encoder`.
 #[derive(Clone, Debug)]
@@ -286,7 +324,7 @@ pub struct ResNet {
     cfg: ResNetConfig,
     conv1: Conv2d,
     bn1: BatchNorm,
-    layers: [Vec<Block>; 4],
+    stages: Stages,
 }
 
 impl ResNet {
@@ -299,12 +337,8 @@ impl ResNet {
         let p = ConvParams { stride: 2, padding: 3, dilation: 1 };
         let conv1 = Conv2d::new(cfg.in_channels, stem, 7, p, false, WeightInit::KaimingNormalFanOut, vb.pp("conv1"))?;
         let bn1 = batch_norm(stem, vb.pp("bn1"))?;
-        let mut layers: [Vec<Block>; 4] = Default::default();
-        for spec in cfg.blocks() {
-            let block_vb = vb.pp(format!("layer{}", spec.stage + 1)).pp(spec.index.to_string());
-            layers[spec.stage].push(Block::new(&spec, block_vb)?);
-        }
-        Ok(Self { cfg: cfg.clone(), conv1, bn1, layers })
+        let stages = Stages::new(cfg, stem, &vb)?;
+        Ok(Self { cfg: cfg.clone(), conv1, bn1, stages })
     }
 
     /// The configuration it was built from.
@@ -326,12 +360,7 @@ impl ResNet {
         feats.push(y.clone());
         // (B, stem, H/4, W/4): nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
         y = advent_nn::pool::max_pool2d(&y, 3, 2, 1)?;
-        for layer in &self.layers {
-            for block in layer {
-                y = block.forward_t(&y, train)?;
-            }
-            feats.push(y.clone());
-        }
+        self.stages.forward(y, train, &mut feats)?;
         Ok(feats)
     }
 }
