@@ -555,7 +555,7 @@ fn segnet_trains_and_evaluates_with_and_without_advents_parts() {
     let t = text(&o);
     assert!(
         !o.status.success()
-            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer", "seaformer"]
+            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer", "seaformer", "baseg"]
                 .iter()
                 .all(|a| t.contains(a)),
         "{t}"
@@ -605,6 +605,26 @@ fn topformer_trains_evaluates_and_predicts() {
     assert_eq!(written.len(), std::fs::read_dir(seq.join("rgb")).unwrap().count(), "one label image per frame");
     let first = image::open(&written[0]).unwrap();
     assert_eq!((first.width(), first.height()), (64, 32));
+}
+
+/// BASeg: [`baseline_trains_and_evaluates`] (its edge and auxiliary losses, Canny edges of the
+/// current frame, FI refused), then `predict` of its LSM-CE + URs run on a test drive, where
+/// the streaming path computes the edges of each frame.
+#[test]
+fn baseg_trains_evaluates_and_predicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let (run, _) = baseline_trains_and_evaluates(cwd, "baseg", false);
+    let world = cwd.join("data/weather-world-smoke");
+    let seq = std::fs::read_dir(&world).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("rgb").is_dir()).unwrap();
+    let o = cli(cwd, &["predict", "--run", run.to_str().unwrap(), "--input", seq.to_str().unwrap(), "--out", "pred"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let frames = std::fs::read_dir(seq.join("rgb")).unwrap().count();
+    let written = std::fs::read_dir(cwd.join("pred"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|e| e == "png"))
+        .count();
+    assert_eq!(written, frames + 1, "one image per frame and the legend");
 }
 
 /// SeaFormer: [`baseline_trains_and_evaluates`] (Base, plain cross-entropy, FI refused), then

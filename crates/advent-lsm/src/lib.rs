@@ -41,7 +41,7 @@ mod model;
 mod stream;
 mod units;
 
-pub use model::{LsmConfig, LsmModel, Policy};
+pub use model::{LsmConfig, LsmModel, Outputs, Policy};
 pub use stream::Stream;
 pub use units::{units, Derivative, Units};
 
@@ -92,6 +92,9 @@ pub enum LsmError {
     /// FI asked of a model without a ResNet encoder and decoder split.
     #[error("lsm.policy = \"fi\" fuses three ResNet encoders at the maps the decoder reads, and {0} has no such encoder: use \"ce\" (or model.arch = \"deeplabv3plus\" or \"attanet\")")]
     FiUnsupported(&'static str),
+    /// FI asked of a model with an encoder that FI's fusion is not built for.
+    #[error("lsm.policy = \"fi\" is not built for {0}, whose heads read every stage of an encoder with its own stem: use \"ce\" (or model.arch = \"deeplabv3plus\" or \"attanet\" for FI)")]
+    FiNotBuilt(&'static str),
     /// Units of different shapes.
     #[error("units differ in shape: instant {instant:?}, integral {integral:?}, derivative {derivative:?}")]
     UnitShapes {

@@ -14,23 +14,28 @@
 //! (`LsmModel::bisenetv2`), TopFormer (`LsmModel::topformer`) and SeaFormer
 //! (`LsmModel::seaformer`) take the LSM off or CE's 9-channel input; FI needs an encoder and
 //! decoder split with a ResNet to triple, which none of them has (the mobile transformers'
-//! stages feed their attention and their heads alike), so it is refused there by name. A model with auxiliary
-//! heads (BiSeNetV2, AttaNet) gives their logits to training through
-//! [`LsmModel::forward_with_aux`]; every other forward is the main head's alone.
+//! stages feed their attention and their heads alike), so it is refused there by name. BASeg
+//! (`LsmModel::baseg`) takes the LSM off or CE too (its edge map drawn from the current frame, the
+//! first three channels); FI is not built for it, because its heads read every stage of an
+//! encoder with its own deep stem. A model with auxiliary heads (BiSeNetV2, AttaNet, BASeg)
+//! gives their logits to training through [`LsmModel::forward_with_aux`], and BASeg its edge
+//! logits through [`LsmModel::forward_outputs`]; every other forward is the main head's alone.
 //!
 //! Invariant: every forward takes an `advent_models::Mode`, so training's dropout is seeded;
 //! this module builds and runs networks and knows nothing of data or the training loop.
 
 use advent_models::count::{self, Counts};
 use advent_models::{
-    AttaNet, AttaNetConfig, BiSeNetV2, BiSeNetV2Config, ConvBnRelu, DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ResNet,
-    ResNetConfig, SeaFormer, SeaFormerConfig, SegNet, SegNetConfig, TopFormer, TopFormerConfig, ATTANET_STRIDE,
-    BISENET_STRIDE, OUTPUT_STRIDE, SEAFORMER_STRIDE, SEGNET_STRIDE, TOPFORMER_STRIDE,
+    AttaNet, AttaNetConfig, BaSeg, BaSegConfig, BiSeNetV2, BiSeNetV2Config, ConvBnRelu, DeepLabV3Plus,
+    DeepLabV3PlusConfig, EdgeSource, Mode, ResNet, ResNetConfig, SeaFormer, SeaFormerConfig, SegNet, SegNetConfig,
+    TopFormer, TopFormerConfig, ATTANET_STRIDE, BASEG_STRIDE, BISENET_STRIDE, OUTPUT_STRIDE, SEAFORMER_STRIDE,
+    SEGNET_STRIDE, TOPFORMER_STRIDE,
 };
 use advent_nn::conv::ConvParams;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 use crate::units::{units, Derivative, Units};
 use crate::LsmError;
@@ -149,19 +154,44 @@ enum Head {
     TopFormer(Box<TopFormer>),
     /// SeaFormer (9 input channels under CE).
     SeaFormer(Box<SeaFormer>),
+    /// BASeg (9 input channels under CE; its edge map from the first three, the current frame).
+    BaSeg(Box<BaSeg>),
+}
+
+/// What one forward pass gives training: the logits, the auxiliary heads' logits (at the
+/// input's size; when asked for) and, for BASeg, the edge logits (B, 1, H, W).
+#[derive(Clone, Debug)]
+pub struct Outputs {
+    /// The main head's logits (B, classes, H, W).
+    pub logits: Tensor,
+    /// The auxiliary heads' logits (B, classes, H, W), empty unless asked for.
+    pub aux: Vec<Tensor>,
+    /// BASeg's edge logits (B, 1, H, W); `None` for every other network.
+    pub edge: Option<Tensor>,
+}
+
+impl Outputs {
+    fn plain((logits, aux): (Tensor, Vec<Tensor>)) -> Self {
+        Outputs { logits, aux, edge: None }
+    }
 }
 
 impl Head {
     /// The logits and, with `aux`, the auxiliary heads' logits (at the input's size).
-    fn forward_mode(&self, x: &Tensor, mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
-        match self {
-            Head::DeepLab(d) => Ok((d.0.forward_mode(x, mode)?, Vec::new())),
-            Head::SegNet(m) => Ok((m.forward_mode(x, mode)?, Vec::new())),
-            Head::BiSeNet(m) => m.forward_with_aux(x, mode, aux),
-            Head::AttaNet(m) => m.forward_with_aux(x, mode, aux),
-            Head::TopFormer(m) => Ok((m.forward_mode(x, mode)?, Vec::new())),
-            Head::SeaFormer(m) => Ok((m.forward_mode(x, mode)?, Vec::new())),
-        }
+    fn forward_mode(&self, x: &Tensor, mode: Mode, aux: bool) -> Result<Outputs> {
+        let alone = |logits| Outputs { logits, aux: Vec::new(), edge: None };
+        Ok(match self {
+            Head::DeepLab(d) => alone(d.0.forward_mode(x, mode)?),
+            Head::SegNet(m) => alone(m.forward_mode(x, mode)?),
+            Head::BiSeNet(m) => Outputs::plain(m.forward_with_aux(x, mode, aux)?),
+            Head::AttaNet(m) => Outputs::plain(m.forward_with_aux(x, mode, aux)?),
+            Head::TopFormer(m) => alone(m.forward_mode(x, mode)?),
+            Head::SeaFormer(m) => alone(m.forward_mode(x, mode)?),
+            Head::BaSeg(m) => {
+                let o = m.forward_outputs(x, mode, aux)?;
+                Outputs { logits: o.logits, aux: o.aux.into_iter().collect(), edge: Some(o.edge) }
+            }
+        })
     }
 
     /// The multiple a frame's height and width must be.
@@ -173,11 +203,12 @@ impl Head {
             Head::AttaNet(_) => ATTANET_STRIDE,
             Head::TopFormer(_) => TOPFORMER_STRIDE,
             Head::SeaFormer(_) => SEAFORMER_STRIDE,
+            Head::BaSeg(_) => BASEG_STRIDE,
         }
     }
 }
 
-/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer) segmentation model with the LSM off, CE or FI.
+/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer, BASeg) segmentation model with the LSM off, CE or FI.
 #[derive(Clone, Debug)]
 pub struct LsmModel {
     lsm: Option<LsmConfig>,
@@ -235,6 +266,24 @@ impl LsmModel {
         Ok(Self { lsm, head: Head::SeaFormer(Box::new(net)), fi: None })
     }
 
+    /// BASeg with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9), its edge
+    /// maps from `edges` (given the current frame). FI is [`LsmError::FiNotBuilt`]: BASeg's
+    /// heads read all four stages of an encoder with its own deep stem, which FI's fusion of
+    /// three torchvision-stem encoders does not build.
+    pub fn baseg(
+        cfg: &BaSegConfig,
+        edges: Arc<dyn EdgeSource>,
+        lsm: Option<LsmConfig>,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if lsm.is_some_and(|l| l.policy == Policy::Fi) {
+            return Err(wrap(LsmError::FiNotBuilt("BASeg")));
+        }
+        let in_channels = network_input(cfg.in_channels, lsm, None)?;
+        let net = BaSeg::new(&BaSegConfig { in_channels, ..cfg.clone() }, edges, vb)?;
+        Ok(Self { lsm, head: Head::BaSeg(Box::new(net)), fi: None })
+    }
+
     /// AttaNet with the LSM off, CE (`cfg` with 3 input channels; CE makes them 9) or FI
     /// (three ResNet-18 encoders fused at layer2, layer3 and layer4, then the one decoder).
     pub fn attanet(cfg: &AttaNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
@@ -262,7 +311,12 @@ impl LsmModel {
     pub fn config(&self) -> Option<&DeepLabV3PlusConfig> {
         match &self.head {
             Head::DeepLab(d) => Some(&d.1),
-            Head::SegNet(_) | Head::BiSeNet(_) | Head::AttaNet(_) | Head::TopFormer(_) | Head::SeaFormer(_) => None,
+            Head::SegNet(_)
+            | Head::BiSeNet(_)
+            | Head::AttaNet(_)
+            | Head::TopFormer(_)
+            | Head::SeaFormer(_)
+            | Head::BaSeg(_) => None,
         }
     }
 
@@ -277,6 +331,12 @@ impl LsmModel {
     /// of a model that has them (BiSeNetV2's four; none for the others): what training's
     /// loss needs.
     pub fn forward_with_aux(&self, window: &[Tensor], mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
+        let o = self.forward_outputs(window, mode, aux)?;
+        Ok((o.logits, o.aux))
+    }
+
+    /// [`LsmModel::forward_with_aux`] with BASeg's edge logits as well ([`Outputs`]).
+    pub fn forward_outputs(&self, window: &[Tensor], mode: Mode, aux: bool) -> Result<Outputs> {
         let want = self.depth() + 1;
         if window.len() != want {
             return Err(wrap(LsmError::WindowLength { want, got: window.len() }));
@@ -293,10 +353,10 @@ impl LsmModel {
     /// Logits of given units (from [`crate::Stream::push`] when predicting on a stream). An
     /// error when the LSM is off.
     pub fn forward_units(&self, u: &Units, mode: Mode) -> Result<Tensor> {
-        Ok(self.forward_units_aux(u, mode, false)?.0)
+        Ok(self.forward_units_aux(u, mode, false)?.logits)
     }
 
-    fn forward_units_aux(&self, u: &Units, mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
+    fn forward_units_aux(&self, u: &Units, mode: Mode, aux: bool) -> Result<Outputs> {
         let Some(lsm) = self.lsm else {
             return Err(wrap(LsmError::Off));
         };
@@ -318,14 +378,14 @@ impl LsmModel {
         match &self.head {
             Head::DeepLab(d) => {
                 let f = fi.fuse(d.0.encoder().forward_features(&u.instant, train)?, u, train)?;
-                Ok((d.0.decode(&f[2], &f[5], mode)?, Vec::new()))
+                Ok(Outputs { logits: d.0.decode(&f[2], &f[5], mode)?, aux: Vec::new(), edge: None })
             }
             Head::AttaNet(net) => {
                 let f = fi.fuse(net.encoder().forward_features(&u.instant, train)?, u, train)?;
                 let (_, _, h, w) = u.instant.dims4()?;
-                net.outputs(&net.decode(&f, train)?, (h, w), mode, aux)
+                Ok(Outputs::plain(net.outputs(&net.decode(&f, train)?, (h, w), mode, aux)?))
             }
-            Head::SegNet(_) | Head::BiSeNet(_) | Head::TopFormer(_) | Head::SeaFormer(_) => {
+            Head::SegNet(_) | Head::BiSeNet(_) | Head::TopFormer(_) | Head::SeaFormer(_) | Head::BaSeg(_) => {
                 unreachable!("FI is refused for networks without an encoder")
             }
         }
@@ -337,7 +397,7 @@ impl LsmModel {
             return Err(wrap(LsmError::On(self.depth())));
         }
         check_frame(x, self.head.stride())?;
-        Ok(self.head.forward_mode(x, mode, false)?.0)
+        Ok(self.head.forward_mode(x, mode, false)?.logits)
     }
 
     /// Parameters and FLOPs of the whole model on one `(h, w)` image (see
@@ -351,6 +411,7 @@ impl LsmModel {
             Head::BiSeNet(net) => (count::bisenetv2(net.config(), hw), None),
             Head::TopFormer(net) => (count::topformer(net.config(), hw), None),
             Head::SeaFormer(net) => (count::seaformer(net.config(), hw), None),
+            Head::BaSeg(net) => (count::baseg(net.config(), hw), None),
             Head::DeepLab(d) => (d.0.config().counts(hw), Some(d.0.config().encoder())),
             Head::AttaNet(net) => (count::attanet(net.config(), hw), Some(net.config().encoder())),
         };

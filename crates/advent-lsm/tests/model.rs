@@ -445,3 +445,42 @@ fn attanet_takes_ce_and_fi() -> Result<()> {
     }
     Ok(())
 }
+
+/// A stand-in for Canny: 255 where the current frame's first channel is positive.
+#[derive(Debug)]
+struct Positive;
+
+impl advent_models::EdgeSource for Positive {
+    fn edges(&self, frame: &Tensor) -> Result<Tensor> {
+        assert_eq!(frame.dim(1)?, 3, "the edge source sees the current frame alone");
+        frame.narrow(1, 0, 1)?.gt(0.0)?.to_dtype(frame.dtype())?.affine(255.0, 0.0)
+    }
+}
+
+/// BASeg under LSM-CE: the stem takes the 9 channels, the edge source the current frame;
+/// training gives the auxiliary logits and the edge logits; the counts are the 9-channel
+/// inference network's, and with the auxiliary output cover every variable; FI is refused by
+/// name.
+#[test]
+fn baseg_takes_ce_and_refuses_fi() -> Result<()> {
+    let cfg = advent_models::BaSegConfig { in_channels: 3, num_classes: CLASSES, width: 0.125 };
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let model = LsmModel::baseg(&cfg, std::sync::Arc::new(Positive), lsm(2, Policy::Ce), vb)?;
+    assert_eq!(names_and_shapes(&vm)["layer0.0.weight"], [8, 9, 3, 3]);
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 64, 96], i, &Device::Cpu)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    let out = model.forward_outputs(&window, Mode::Train { dropout_seed: 1 }, true)?;
+    assert_eq!(out.logits.dims(), [2, CLASSES, 64, 96]);
+    assert_eq!(out.aux.iter().map(|a| a.dims().to_vec()).collect::<Vec<_>>(), [[2, CLASSES, 64, 96]]);
+    assert_eq!(out.edge.expect("BASeg's edge logits").dims(), [2, 1, 64, 96]);
+    assert!(model.forward_outputs(&window, Mode::Eval, false)?.aux.is_empty());
+    let nine = advent_models::BaSegConfig { in_channels: 9, ..cfg.clone() };
+    assert_eq!(model.counts((64, 96)), count::baseg(&nine, (64, 96)));
+    assert_eq!(model.counts((64, 96)).params + count::baseg_aux(&nine, (64, 96)).params, trainable_params(&vm));
+    let vb = VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu);
+    let fi = LsmModel::baseg(&cfg, std::sync::Arc::new(Positive), lsm(2, Policy::Fi), vb);
+    let msg = fi.expect_err("FI is refused").to_string();
+    assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("BASeg"), "{msg}");
+    Ok(())
+}

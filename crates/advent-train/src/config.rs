@@ -153,6 +153,14 @@ pub enum Arch {
     /// with plain cross-entropy. LSM off or CE; `model.backbone` must stay at its default.
     #[serde(rename = "seaformer")]
     SeaFormer,
+    /// BASeg as its authors' code builds it (ResNet-101 with a deep stem at output stride 8,
+    /// edge detection gated by Canny edges of the current frame, context aggregation), trained
+    /// with its reference loss: cross-entropy with per-image class weights summed over the
+    /// batch's images, its auxiliary output's cross-entropy at weight 0.4, and a class-balanced
+    /// edge BCE against the label's boundaries (radius 2) at weight 8 · 20. LSM off or CE;
+    /// `model.backbone` must stay at its default.
+    #[serde(rename = "baseg")]
+    BaSeg,
 }
 
 impl Arch {
@@ -165,6 +173,7 @@ impl Arch {
             Arch::AttaNet => "attanet",
             Arch::TopFormer => "topformer",
             Arch::SeaFormer => "seaformer",
+            Arch::BaSeg => "baseg",
         }
     }
 
@@ -191,7 +200,7 @@ pub enum Variant {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"`, `"attanet"`,
-    /// `"topformer"` or `"seaformer"`.
+    /// `"topformer"`, `"seaformer"` or `"baseg"`.
     pub arch: Arch,
     /// The size of a model that comes in several: `"base"` (the default, the paper's) or
     /// `"small"` (SeaFormer-Small; no other model has it).
@@ -696,6 +705,12 @@ impl Config {
                     format!("{arch} has its own encoder; leave model.backbone at its default"),
                 );
             }
+            if self.lsm.enabled && self.lsm.policy == Policy::Fi && self.model.arch == Arch::BaSeg {
+                return bad(
+                    "lsm.policy",
+                    "\"fi\" is not built for baseg, whose heads read every stage of an encoder with its own stem: use \"ce\"".to_string(),
+                );
+            }
             if self.lsm.enabled && self.lsm.policy == Policy::Fi && !self.model.arch.has_encoder() {
                 return bad(
                     "lsm.policy",
@@ -782,6 +797,11 @@ impl Config {
             Variant::Small => advent_models::SeaFormerVariant::Small,
         };
         advent_models::SeaFormerConfig { in_channels: 3, num_classes, variant, width: self.model.width }
+    }
+
+    /// The BASeg config of `model.*`, for `num_classes` classes.
+    pub fn baseg_config(&self, num_classes: usize) -> advent_models::BaSegConfig {
+        advent_models::BaSegConfig { in_channels: 3, num_classes, width: self.model.width }
     }
 
     /// The BiSeNetV2 config of `model.*`, for `num_classes` classes.

@@ -6,6 +6,7 @@
 
 use advent_lsm::LsmModel;
 use std::path::Path;
+use std::sync::Arc;
 
 use advent_models::pretrained::{self, Report};
 use advent_models::Mode;
@@ -18,6 +19,13 @@ use crate::init::SeededVarMap;
 
 /// The weight of each auxiliary head's loss (mmseg's BiSeNetV2 config: 1).
 pub const AUX_WEIGHT: f64 = 1.0;
+/// The weight of BASeg's auxiliary loss (its configs' `aux_weight`).
+pub const BASEG_AUX_WEIGHT: f64 = 0.4;
+/// The weight of BASeg's edge loss: its Cityscapes config's `edge_weight` 8 times the 20 its
+/// `JointEdgeSegLoss` applies.
+pub const BASEG_EDGE_WEIGHT: f64 = 8.0 * 20.0;
+/// The radius of BASeg's boundary ground truth (its `onehot_to_binary_edges(.., 2, ..)`).
+pub const BASEG_BOUNDARY_RADIUS: f64 = 2.0;
 
 /// Variables of the unfolding live under this prefix.
 pub const UNFOLD_PREFIX: &str = "unfold";
@@ -71,6 +79,25 @@ pub enum PixelLoss {
     /// [`OHEM_THRESH`], or the [`OHEM_MIN_SHARE`] hardest of a batch's label pixels if fewer
     /// are (`advent_nn::loss::ohem_cross_entropy2d`).
     Ohem,
+    /// BASeg's cross-entropy with per-image class weights, summed over the images
+    /// (`advent_nn::loss::image_weighted_cross_entropy2d`); its auxiliary output takes the
+    /// plain mean.
+    ImageWeighted,
+}
+
+/// BASeg's Canny maps: advent-data's Canny ([`advent_models::BASEG_CANNY`]'s thresholds) on
+/// the current frame, de-normalised with the batches' mean and standard deviation.
+#[derive(Debug)]
+struct CannyEdges {
+    mean: [f32; 3],
+    std: [f32; 3],
+}
+
+impl advent_models::EdgeSource for CannyEdges {
+    fn edges(&self, frame: &Tensor) -> candle_core::Result<Tensor> {
+        let (low, high) = advent_models::BASEG_CANNY;
+        advent_data::edges::canny_normalised(frame, self.mean, self.std, low, high)
+    }
 }
 
 /// AttaNet's OHEM threshold on the true class's probability.
@@ -91,6 +118,11 @@ impl Network {
             Arch::AttaNet => LsmModel::attanet(&cfg.attanet_config(num_classes), cfg.lsm_config(), vb.clone())?,
             Arch::TopFormer => LsmModel::topformer(&cfg.topformer_config(num_classes), cfg.lsm_config(), vb.clone())?,
             Arch::SeaFormer => LsmModel::seaformer(&cfg.seaformer_config(num_classes), cfg.lsm_config(), vb.clone())?,
+            Arch::BaSeg => {
+                let bc = cfg.batch_config();
+                let edges = Arc::new(CannyEdges { mean: bc.mean, std: bc.std });
+                LsmModel::baseg(&cfg.baseg_config(num_classes), edges, cfg.lsm_config(), vb.clone())?
+            }
         };
         let unfold = match cfg.reg.kind {
             RegKind::Urs => Some(Unfolding::new(&cfg.unfold_config(), vb.pp(UNFOLD_PREFIX))?),
@@ -99,6 +131,7 @@ impl Network {
         let vrs = (cfg.reg.kind == RegKind::Vrs).then(|| cfg.vrs_config());
         let pixel_loss = match cfg.model.arch {
             Arch::AttaNet => PixelLoss::Ohem,
+            Arch::BaSeg => PixelLoss::ImageWeighted,
             Arch::DeepLabV3Plus | Arch::SegNet | Arch::BiSeNetV2 | Arch::TopFormer | Arch::SeaFormer => {
                 PixelLoss::CrossEntropy
             }
@@ -120,10 +153,14 @@ impl Network {
     /// (none), plus the fixed-weight regularizers (VRs), or on the unfolded logits (URs,
     /// the regularizers seeing the ground truth); plus, for a model with auxiliary heads
     /// (BiSeNetV2, AttaNet), the same per-pixel loss of each, without class weights, at
-    /// weight [`AUX_WEIGHT`]. The per-pixel loss is the model's [`PixelLoss`].
+    /// weight [`AUX_WEIGHT`]. The per-pixel loss is the model's [`PixelLoss`]. BASeg's
+    /// auxiliary output takes the plain cross-entropy at [`BASEG_AUX_WEIGHT`], and its edge
+    /// logits the class-balanced BCE against the labels' boundaries (advent-data's, radius
+    /// [`BASEG_BOUNDARY_RADIUS`]) at [`BASEG_EDGE_WEIGHT`].
     pub fn train_loss(&self, frames: &[Tensor], labels: &Tensor, step: u64) -> Result<Tensor> {
         let mode = Mode::Train { dropout_seed: seed_of(self.seed, Stream::Dropout, step) };
-        let (x0, aux) = self.model.forward_with_aux(frames, mode, true)?;
+        let out = self.model.forward_outputs(frames, mode, true)?;
+        let (x0, aux) = (out.logits, out.aux);
         let anchors = seed_of(self.seed, Stream::Anchors, step);
         let loss = match (&self.unfold, &self.vrs) {
             (Some(u), _) => {
@@ -136,7 +173,22 @@ impl Network {
             }
             (None, None) => self.pixel(&x0, labels, self.class_weights.as_ref())?,
         };
-        aux.iter().try_fold(loss, |sum, a| Ok((sum + self.pixel(a, labels, None)?.affine(AUX_WEIGHT, 0.0)?)?))
+        let loss = match &out.edge {
+            Some(edge) => {
+                let boundary =
+                    advent_data::boundary::boundary_targets(labels, self.num_classes, BASEG_BOUNDARY_RADIUS)?;
+                let bce = advent_nn::loss::balanced_bce_with_logits(edge, &boundary.to_dtype(edge.dtype())?)?;
+                (loss + bce.affine(BASEG_EDGE_WEIGHT, 0.0)?)?
+            }
+            None => loss,
+        };
+        aux.iter().try_fold(loss, |sum, a| {
+            let term = match self.pixel_loss {
+                PixelLoss::ImageWeighted => ce(a, labels, None)?.affine(BASEG_AUX_WEIGHT, 0.0)?,
+                PixelLoss::CrossEntropy | PixelLoss::Ohem => self.pixel(a, labels, None)?.affine(AUX_WEIGHT, 0.0)?,
+            };
+            Ok((sum + term)?)
+        })
     }
 
     /// The model's per-pixel loss of `logits` against `labels`.
@@ -148,6 +200,9 @@ impl Network {
                 let n_min = ((h * w) as f64 * OHEM_MIN_SHARE) as usize;
                 let ignore = advent_data::IGNORE as u32;
                 Ok(advent_nn::loss::ohem_cross_entropy2d(logits, labels, ignore, OHEM_THRESH, n_min)?)
+            }
+            PixelLoss::ImageWeighted => {
+                Ok(advent_nn::loss::image_weighted_cross_entropy2d(logits, labels, advent_data::IGNORE as u32)?)
             }
         }
     }

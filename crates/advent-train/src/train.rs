@@ -366,7 +366,8 @@ impl<'a> Trainer<'a> {
             | crate::config::Arch::BiSeNetV2
             | crate::config::Arch::AttaNet
             | crate::config::Arch::TopFormer
-            | crate::config::Arch::SeaFormer => None,
+            | crate::config::Arch::SeaFormer
+            | crate::config::Arch::BaSeg => None,
         };
         let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
         let adam = match cfg.train.optimizer {

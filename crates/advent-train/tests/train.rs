@@ -245,6 +245,65 @@ fn vrs_trains_with_fixed_weights_and_logs_no_scalars() {
     assert!(l(&net) > l(&plain), "VRs {} vs CE {}", l(&net), l(&plain));
 }
 
+/// The boundary map of BASeg's reference by its definition: a pixel is on a boundary when a
+/// pixel of another class (the ignore index and the outside of the image counting as no class)
+/// lies within Euclidean distance 2 (so two ignored pixels never make one).
+fn boundaries_by_definition(labels: &[u32], h: usize, w: usize, classes: u32) -> Vec<f32> {
+    let class = |y: i64, x: i64| -> Option<u32> {
+        if y < 0 || x < 0 || y >= h as i64 || x >= w as i64 {
+            return None;
+        }
+        Some(labels[y as usize * w + x as usize]).filter(|&c| c < classes)
+    };
+    let mut out = vec![0.0; h * w];
+    for y in 0..h as i64 {
+        for x in 0..w as i64 {
+            let me = class(y, x);
+            let near = (-2i64..=2).flat_map(|dy| (-2i64..=2).map(move |dx| (dy, dx)));
+            let edge = near.filter(|(dy, dx)| dy * dy + dx * dx <= 4).any(|(dy, dx)| class(y + dy, x + dx) != me);
+            out[y as usize * w + x as usize] = f32::from(u8::from(edge));
+        }
+    }
+    out
+}
+
+/// BASeg's training loss is its reference's sum: the per-image class-weighted cross-entropy of
+/// the logits summed over the images, 0.4 × the plain cross-entropy of the auxiliary output and
+/// 8 · 20 × the class-balanced BCE of the edge logits against the labels' boundaries (made
+/// here from their definition), from the same forward pass.
+#[test]
+fn baseg_trains_on_its_references_loss() {
+    use advent_models::Mode;
+    use advent_train::network::{seed_of, Stream};
+    let cfg = config(&["model.arch=baseg", "reg.kind=none"]);
+    let net = advent_train::Network::new(&cfg, 5, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let (h, w) = (32, 64);
+    let frames: Vec<Tensor> = (0..3)
+        .map(|i| {
+            advent_testkit::rand_tensor(&[2, 3, h, w], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
+        })
+        .collect();
+    // Vertical bands of classes 0..4, one image shifted, every 53rd pixel ignored.
+    let ids: Vec<u32> =
+        (0..2 * h * w).map(|i| if i % 53 == 0 { 255 } else { ((i % w + 7 * (i / (h * w))) / 13 % 5) as u32 }).collect();
+    let labels = Tensor::from_vec(ids.clone(), (2, h, w), &dev).unwrap();
+    let step = 7;
+    let mode = Mode::Train { dropout_seed: seed_of(cfg.train.seed, Stream::Dropout, step) };
+    let out = net.model.forward_outputs(&frames, mode, true).unwrap();
+    let bounds: Vec<f32> = ids.chunks(h * w).flat_map(|l| boundaries_by_definition(l, h, w, 5)).collect();
+    let on = bounds.iter().filter(|&&b| b == 1.0).count();
+    assert!(on > 0 && on < bounds.len(), "{on} of {} boundary pixels", bounds.len());
+    let bounds = Tensor::from_vec(bounds, (2, 1, h, w), &dev).unwrap();
+    let s = |t: Tensor| f64::from(t.to_scalar::<f32>().unwrap());
+    let main = s(advent_nn::loss::image_weighted_cross_entropy2d(&out.logits, &labels, 255).unwrap());
+    let aux = s(advent_nn::loss::cross_entropy2d(&out.aux[0], &labels, 255, None).unwrap());
+    let edge = s(advent_nn::loss::balanced_bce_with_logits(out.edge.as_ref().unwrap(), &bounds).unwrap());
+    let want = main + 0.4 * aux + 160.0 * edge;
+    let got = s(net.train_loss(&frames, &labels, step).unwrap());
+    assert!((got - want).abs() <= 1e-5 * want.abs(), "loss {got}, by its parts {want}");
+}
+
 #[test]
 fn fi_sequential_backward_difference_and_no_lsm_runs_train() {
     for sets in [
