@@ -243,8 +243,8 @@ pub struct Model {
 }
 
 /// The models `cargo xtask compare` trains: Advent (the base) and every baseline the project
-/// can train (DeepLabv3+, SegNet, BiSeNetV2, AttaNet, TopFormer and SeaFormer: LSM off, each
-/// with its own loss, no regularizer).
+/// can train (DeepLabv3+, SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer and BASeg: LSM off,
+/// each with its own loss, no regularizer).
 pub fn models() -> Vec<Model> {
     vec![
         Model {
@@ -302,6 +302,15 @@ pub fn models() -> Vec<Model> {
             paper_cost: (13.77, 234.00),
         },
         Model {
+            name: "BASeg",
+            sets: &["model.arch=baseg", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(20.14, 0.18), (31.72, 0.29), (25.26, 0.20), (25.75, 0.31)],
+                [(36.36, 0.76), (57.16, 0.43), (43.86, 0.82), (45.01, 0.71)],
+            ],
+            paper_cost: (562.31, 35.60),
+        },
+        Model {
             name: "Advent",
             sets: &[],
             paper: [
@@ -327,24 +336,14 @@ pub struct Untrained {
 /// The baselines of the paper this comparison does not train, with their paper rows, so the
 /// comparison shows the whole published table (marked "not trained here").
 pub fn untrained_baselines() -> Vec<Untrained> {
-    let rows: [(&'static str, PaperPerf, (f64, f64)); 2] = [
-        (
-            "BASeg",
-            [
-                [(20.14, 0.18), (31.72, 0.29), (25.26, 0.20), (25.75, 0.31)],
-                [(36.36, 0.76), (57.16, 0.43), (43.86, 0.82), (45.01, 0.71)],
-            ],
-            (562.31, 35.60),
-        ),
-        (
-            "HRDA",
-            [
-                [(21.55, 0.27), (34.13, 0.31), (26.09, 0.34), (26.40, 0.31)],
-                [(33.66, 0.14), (50.87, 1.04), (39.23, 1.30), (41.57, 1.23)],
-            ],
-            (823.57, 9.69),
-        ),
-    ];
+    let rows: [(&'static str, PaperPerf, (f64, f64)); 1] = [(
+        "HRDA",
+        [
+            [(21.55, 0.27), (34.13, 0.31), (26.09, 0.34), (26.40, 0.31)],
+            [(33.66, 0.14), (50.87, 1.04), (39.23, 1.30), (41.57, 1.23)],
+        ],
+        (823.57, 9.69),
+    )];
     rows.into_iter().map(|(name, paper, paper_cost)| Untrained { name, paper, paper_cost }).collect()
 }
 
