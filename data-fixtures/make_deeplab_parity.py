@@ -31,7 +31,8 @@ The weight formula, for the tensor called `name` with n elements in row-major or
   u_i    = (z_i >> 11) * 2^-53 * 2 - 1                (in [-1, 1), exact in f64)
   value  = running_var: 1 + u/4; running_mean: u/10; rank-1 *.weight: 1 + u/4;
            rank-1 *.bias: u/10; rank-4 conv weight (Cout, Cin/g, kh, kw): u * sqrt(4.5 / (Cin/g*kh*kw));
-           rank-3 (a positional embedding (1, C, L)): u
+           rank-3 (a positional embedding (1, C, L)): u; rank-2 (a linear weight (out, in)):
+           u * sqrt(3 / in)
 and each value is rounded to float32 (the Rust model holds f32 weights; the f64 reference
 model is the f32 one converted with .double()).
 """
@@ -91,6 +92,8 @@ def value(name: str, shape) -> np.ndarray:
         v = u * np.sqrt(4.5 / fan_in)
     elif len(shape) == 3:
         v = u  # positional embeddings (1, C, L)
+    elif len(shape) == 2:
+        v = u * np.sqrt(3.0 / shape[1])  # linear weights (out, in); no older fixture has one
     else:
         raise ValueError(f"no formula for {name} {shape}")
     return v.astype(np.float32).reshape(shape)

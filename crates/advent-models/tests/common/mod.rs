@@ -25,24 +25,31 @@ pub fn rand_tensor(shape: &[usize], seed: u64, dev: &Device) -> Result<Tensor> {
     Tensor::from_vec(data, shape, dev)
 }
 
-/// Replaces every randomly initialised variable by seeded values of the same standard
-/// deviation (uniform, so scaled by √3), because candle's CPU generator cannot be seeded:
-/// the start of training is then the same on every run. Constant tensors (BatchNorm weights
-/// and biases, running statistics) are left as they are.
+/// Replaces every randomly initialised variable by seeded values, because candle's CPU
+/// generator cannot be seeded: the start of training is then the same on every run. The scale
+/// is fixed by the shape alone (a sample's standard deviation would differ from run to run):
+/// uniform with the standard deviation `sqrt(2 / fan_in)` (He's), `fan_in` the product of the
+/// dimensions after the first (the length for a vector). Constant tensors (BatchNorm weights
+/// and biases, running statistics, zero biases) are left as they are; a tensor of one value is
+/// constant when that value is 0 or 1.
 pub fn reseed(vm: &VarMap, dev: &Device) -> Result<()> {
     let data = vm.data().lock().expect("VarMap lock");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     for (k, name) in names.into_iter().enumerate() {
         let var = &data[name];
-        let t = var.as_tensor().to_dtype(DType::F64)?;
-        let n = t.elem_count() as f64;
-        let mean = t.sum_all()?.to_scalar::<f64>()? / n;
-        let std = ((t.sqr()?.sum_all()?.to_scalar::<f64>()? / n) - mean * mean).max(0.0).sqrt();
-        if std > 0.0 {
-            let fresh = (rand_tensor(t.dims(), 1000 + k as u64, dev)? * (std * 3f64.sqrt()))?;
-            var.set(&fresh.to_dtype(var.dtype())?)?;
+        let t = var.as_tensor().flatten_all()?.to_dtype(DType::F64)?;
+        let (lo, hi) = (t.min(0)?.to_scalar::<f64>()?, t.max(0)?.to_scalar::<f64>()?);
+        // All values equal is a constant initialisation, except one random value (BASeg's
+        // 1×1 convs of one channel), which no constant initialiser sets to anything but 0 or 1.
+        if lo == hi && (t.elem_count() > 1 || lo == 0.0 || lo == 1.0) {
+            continue;
         }
+        let dims = var.dims();
+        let fan_in: usize = if dims.len() > 1 { dims[1..].iter().product() } else { dims[0] };
+        let std = (2.0 / fan_in as f64).sqrt();
+        let fresh = (rand_tensor(dims, 1000 + k as u64, dev)? * (std * 3f64.sqrt()))?;
+        var.set(&fresh.to_dtype(var.dtype())?)?;
     }
     Ok(())
 }
@@ -85,6 +92,10 @@ pub fn value(name: &str, shape: &[usize]) -> Vec<f32> {
     } else if shape.len() == 3 {
         // Positional embeddings (1, C, L).
         Box::new(|u| u)
+    } else if shape.len() == 2 {
+        // Linear weights (out, in).
+        let fan_in = shape[1] as f64;
+        Box::new(move |u| u * (3.0 / fan_in).sqrt())
     } else {
         panic!("no formula for {name} {shape:?}")
     };
