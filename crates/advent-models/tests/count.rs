@@ -25,6 +25,7 @@ fn resnet_params_match_torchvision_without_fc() {
         (Backbone::ResNet18, 11_689_512, 512),
         (Backbone::ResNet34, 21_797_672, 512),
         (Backbone::ResNet50, 25_557_032, 2048),
+        (Backbone::ResNet101, 44_549_160, 2048),
     ] {
         let got = count::resnet(&ResNetConfig::new(bb), (224, 224)).params;
         assert_eq!(got, with_fc - (fc_in * 1000 + 1000), "{bb:?}");
@@ -35,7 +36,13 @@ fn resnet_params_match_torchvision_without_fc() {
 /// inside the 1% asked here).
 #[test]
 fn resnet_flops_match_torchvision_at_224() {
-    for (bb, gmacs) in [(Backbone::ResNet18, 1.81), (Backbone::ResNet34, 3.66), (Backbone::ResNet50, 4.09)] {
+    let table = [
+        (Backbone::ResNet18, 1.81),
+        (Backbone::ResNet34, 3.66),
+        (Backbone::ResNet50, 4.09),
+        (Backbone::ResNet101, 7.80),
+    ];
+    for (bb, gmacs) in table {
         let got = count::resnet(&ResNetConfig::new(bb), (224, 224)).flops;
         assert!(rel_err(got, 2.0 * gmacs * 1e9) < 0.01, "{bb:?}: {got}");
     }
@@ -62,6 +69,7 @@ fn deeplab_counts_match_torch_flop_counter() {
         (Backbone::ResNet18, 3, 5, (64, 96), 12_330_325, 856_416_256),
         (Backbone::ResNet34, 9, 5, (64, 96), 22_457_301, 1_537_073_152),
         (Backbone::ResNet50, 3, 23, (128, 256), 26_683_239, 9_164_292_096),
+        (Backbone::ResNet101, 3, 23, (128, 256), 45_675_367, 14_012_907_520),
     ];
     for (bb, cin, classes, hw, params, flops) in table {
         let c = deeplab(bb, cin, classes, 1.0).counts(hw);
