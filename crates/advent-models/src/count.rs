@@ -16,6 +16,8 @@ use crate::attanet::{AttaNetConfig, ATTANET_CHANNELS, AUX_OUT_CHANNELS, STRIP_KE
 use crate::baseg::{BaSegConfig, BASEG_EMBED, BASEG_HEAD_CHANNELS};
 use crate::bisenetv2::{BiSeNetV2Config, AUX_CHANNELS, EXPANSION, HEAD_CHANNELS};
 use crate::deeplab::{DeepLabV3PlusConfig, ATROUS_RATES};
+use crate::hrda::{slide_boxes, HrdaConfig, HRDA_DILATIONS, HRDA_EMBED};
+use crate::mit::{MitConfig, MIT_HEADS, MIT_MLP_RATIO, MIT_SR_RATIOS};
 use crate::resnet::ResNetConfig;
 use crate::seaformer::{SeaFormerConfig, SEAFORMER_ATTN_RATIO, SEAFORMER_POS_LEN};
 use crate::segnet::SegNetConfig;
@@ -418,6 +420,94 @@ pub fn seaformer(cfg: &SeaFormerConfig, hw: (usize, usize)) -> Counts {
     c
 }
 
+/// Counts of the Mix Transformer on one `(h, w)` image: the patch embeddings' convs, every
+/// Linear as `FlopCounterMode` counts it (2·N·Cin·Cout on N tokens; written here as a 1×1 conv
+/// on a 1×N map, which counts the same), the spatial reductions, the depthwise convs, and the
+/// attention's two products, 2·heads·N·M·d each for N queries and M keys; LayerNorms have 2·C
+/// parameters and, like GELU and the softmax, no FLOPs.
+pub fn mit(cfg: &MitConfig, hw: (usize, usize)) -> Counts {
+    let mut c = Counts::default();
+    let one = ConvParams::default();
+    let (dims, sizes, keys) = (cfg.dims(), cfg.stage_sizes(hw), cfg.key_sizes(hw));
+    let mut cin = cfg.in_channels;
+    for s in 0..4 {
+        let (dim, (h, w)) = (dims[s], sizes[s]);
+        let (k, stride) = if s == 0 { (7, 4) } else { (3, 2) };
+        let input = if s == 0 { hw } else { sizes[s - 1] };
+        c.conv(cin, dim, k, 1, true, ConvParams { stride, padding: k / 2, dilation: 1 }, input);
+        c.params += 2 * dim as u64;
+        let (n, m) = (h * w, keys[s].0 * keys[s].1);
+        let (r, hidden) = (MIT_SR_RATIOS[s], MIT_MLP_RATIO * dim);
+        for _ in 0..cfg.depths()[s] {
+            c.params += 4 * dim as u64; // norm1, norm2
+            c.conv(dim, dim, 1, 1, true, one, (1, n)); // q
+            if r > 1 {
+                c.conv(dim, dim, r, 1, true, ConvParams { stride: r, padding: 0, dilation: 1 }, (h, w));
+                c.params += 2 * dim as u64;
+            }
+            c.conv(dim, 2 * dim, 1, 1, true, one, (1, m)); // kv
+            let d = dim / MIT_HEADS[s];
+            c.flops += 2 * 2 * (MIT_HEADS[s] * n * m * d) as u64;
+            c.conv(dim, dim, 1, 1, true, one, (1, n)); // proj
+            c.conv(dim, hidden, 1, 1, true, one, (1, n)); // fc1
+            c.conv(hidden, hidden, 3, hidden, true, ConvParams { stride: 1, padding: 1, dilation: 1 }, (h, w));
+            c.conv(hidden, dim, 1, 1, true, one, (1, n)); // fc2
+        }
+        c.params += 2 * dim as u64; // norm{s}
+        cin = dim;
+    }
+    c
+}
+
+/// Counts of HRDA's inference on one `(h, w)` image, as [`crate::Hrda::forward_eval`] runs it:
+/// the encoder, the DAFormer head and the scale attention on the image at half size, then the
+/// encoder and head on each sliding detail crop (half of each side, [`slide_boxes`]); the
+/// parameters once. Resizes and the averaging cost nothing here, as in FlopCounterMode.
+pub fn hrda(cfg: &HrdaConfig, (h, w): (usize, usize)) -> Counts {
+    let half = (h / 2, w / 2);
+    let (encoder, sizes) = match (cfg.mit(), cfg.resnet()) {
+        (Some(m), _) => (mit(&m, half), m.stage_sizes(half)),
+        (_, Some(r)) => {
+            let s = resnet_feature_sizes(&r, half);
+            (resnet(&r, half), [s[2], s[3], s[4], s[5]])
+        }
+        (None, None) => unreachable!("an encoder is MiT or ResNet"),
+    };
+    let head = daformer_head(cfg, true, &sizes);
+    let crops = slide_boxes((h, w)).len() as u64;
+    let params = encoder.params + head.params + daformer_head(cfg, false, &sizes).params;
+    let flops = (encoder.flops + head.flops) * (1 + crops) + daformer_head(cfg, false, &sizes).flops;
+    Counts { params, flops }
+}
+
+/// Counts of a DAFormer head on the four maps of `sizes`: with `aspp` its depthwise-separable
+/// ASPP fusion, else the scale attention's 1×1 conv.
+fn daformer_head(cfg: &HrdaConfig, aspp: bool, sizes: &[(usize, usize); 4]) -> Counts {
+    let mut c = Counts::default();
+    let e = cfg.scaled(HRDA_EMBED);
+    let one = ConvParams::default();
+    for (&cin, &(hh, ww)) in cfg.encoder_channels().iter().zip(sizes) {
+        c.conv(cin, e, 1, 1, true, one, (1, hh * ww));
+    }
+    let s0 = sizes[0];
+    if aspp {
+        for &d in &HRDA_DILATIONS {
+            if d == 1 {
+                c.conv_bn(4 * e, e, 1, one, s0);
+            } else {
+                c.conv(4 * e, 4 * e, 3, 4 * e, false, ConvParams { stride: 1, padding: d, dilation: d }, s0);
+                c.bn(4 * e);
+                c.conv_bn(4 * e, e, 1, one, s0);
+            }
+        }
+        c.conv_bn(HRDA_DILATIONS.len() * e, e, 3, ConvParams { stride: 1, padding: 1, dilation: 1 }, s0);
+    } else {
+        c.conv_bn(4 * e, e, 1, one, s0);
+    }
+    c.conv(e, cfg.num_classes, 1, 1, true, one, s0);
+    c
+}
+
 /// Counts of AttaNet's inference network (encoder, fusion, strip attention and the main
 /// output) on one `(h, w)` image (`h`, `w` multiples of 32). The strip attention's two batched
 /// products count as `FlopCounterMode` counts them: 2·W·K·HW for q·k and 2·C·W·HW for
@@ -516,6 +606,13 @@ impl ResNetConfig {
     /// [`resnet`] of this configuration.
     pub fn counts(&self, hw: (usize, usize)) -> Counts {
         resnet(self, hw)
+    }
+}
+
+impl MitConfig {
+    /// [`mit`] of this configuration.
+    pub fn counts(&self, hw: (usize, usize)) -> Counts {
+        mit(self, hw)
     }
 }
 

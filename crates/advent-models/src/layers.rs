@@ -288,6 +288,22 @@ impl Unit {
         bn_vb: VarBuilder,
     ) -> Result<Self> {
         let p = ConvParams { stride, padding: k / 2, dilation: 1 };
+        Self::with_params(cin, cout, k, p, groups, after, init, cvb, bn_vb)
+    }
+
+    /// [`Unit::named`] with any stride, padding and dilation (mmcv's dilated `ConvModule`s).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn with_params(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        p: ConvParams,
+        groups: Groups,
+        after: After,
+        init: WeightInit,
+        cvb: VarBuilder,
+        bn_vb: VarBuilder,
+    ) -> Result<Self> {
         let conv = match groups {
             Groups::Dense => Conv::Dense(Conv2d::new(cin, cout, k, p, after == After::Bias, init, cvb)?),
             Groups::Depthwise(m) => {

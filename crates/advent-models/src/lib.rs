@@ -1,13 +1,17 @@
-//! The networks: ResNet-18/34/50 backbones with torchvision's layout and parameter names, and
+//! The networks: ResNet-18/34/50/101 backbones with torchvision's layout and parameter names, and
 //! DeepLabv3+ exactly as segmentation_models.pytorch (smp 0.6.0) builds `DeepLabV3Plus`, with
 //! its state_dict names, so that a state_dict exported from smp to safetensors loads as it is
-//! (`shared/design/SPEC.md` §4); and five of the paper's baselines, each with its reference's
+//! (`shared/design/SPEC.md` §4); and the paper's seven baselines, each with its reference's
 //! state_dict names, its parameter and FLOP counts equal to the reference's, and (where the
 //! reference runs) its logits checked against it: SegNet (VGG-16 with index unpooling),
 //! BiSeNetV2 (mmsegmentation's, with its four auxiliary heads), AttaNet (the authors',
 //! ResNet-18 with attention fusion and strip attention, two auxiliary outputs), TopFormer-Base
-//! (the authors', token pyramid and unscaled attention on the 1/64 grid) and SeaFormer Base and
-//! Small (the authors', squeeze-enhanced axial attention). All take a
+//! (the authors', token pyramid and unscaled attention on the 1/64 grid), SeaFormer Base and
+//! Small (the authors', squeeze-enhanced axial attention), BASeg (the authors', ResNet-101 at
+//! output stride 8 with Canny-gated edge detection and context aggregation, its Canny map given
+//! by an [`EdgeSource`]) and HRDA (the authors', a context pass and a detail crop through one
+//! encoder and DAFormer head fused by a learned scale attention, sliding detail crops at
+//! inference), on the Mix Transformer ([`Mit`], SegFormer's encoder, B0 or B5) or a ResNet. All take a
 //! width multiplier and any number of input channels; [`count`] gives parameters and FLOPs
 //! of any configuration without building it.
 //! Training ops come from `advent-nn` (max pool, bilinear resize, gemm-backward convs,
@@ -65,7 +69,9 @@ mod baseg;
 mod bisenetv2;
 pub mod count;
 mod deeplab;
+mod hrda;
 mod layers;
+mod mit;
 mod mobile;
 pub mod pretrained;
 mod resnet;
@@ -90,7 +96,15 @@ pub use deeplab::{
     DeepLabV3Plus, DeepLabV3PlusConfig, Mode, ASPP_DROPOUT, ATROUS_RATES, DECODER_CHANNELS, HIGHRES_CHANNELS,
     OUTPUT_STRIDE,
 };
+pub use hrda::{
+    crop_box, slide_boxes, CropBox, Hrda, HrdaConfig, HrdaEncoder, HrdaOutputs, HRDA_CROP_DIVISIBLE, HRDA_DILATIONS,
+    HRDA_EMBED, HRDA_HEAD_DROPOUT, HRDA_HR_LOSS_WEIGHT, HRDA_MIN_SIDE, HRDA_STRIDE,
+};
 pub use layers::ConvBnRelu;
+pub use mit::{
+    Mit, MitConfig, MitVariant, MIT_DROP_PATH, MIT_EMBED_NORM_EPS, MIT_HEADS, MIT_LINEAR_STD, MIT_MLP_RATIO,
+    MIT_NORM_EPS, MIT_SR_RATIOS, MIT_STRIDES,
+};
 pub use mobile::{drop_path_rate, MbBlock};
 pub use resnet::{Backbone, BlockSpec, ResNet, ResNetConfig};
 pub use seaformer::{
