@@ -555,7 +555,7 @@ fn segnet_trains_and_evaluates_with_and_without_advents_parts() {
     let t = text(&o);
     assert!(
         !o.status.success()
-            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer", "seaformer", "baseg"]
+            && ["deeplabv3plus", "segnet", "bisenetv2", "attanet", "topformer", "seaformer", "baseg", "hrda"]
                 .iter()
                 .all(|a| t.contains(a)),
         "{t}"
@@ -625,6 +625,63 @@ fn baseg_trains_evaluates_and_predicts() {
         .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|e| e == "png"))
         .count();
     assert_eq!(written, frames + 1, "one image per frame and the legend");
+}
+
+/// HRDA: with its MiT-B0 encoder at 64×128 (its context pass at half size must fit MiT), LSM-CE
+/// and URs on top: trains, evaluates (sliding detail crops), benches and predicts; plain, and
+/// with the project's ResNet as its encoder by `model.encoder` (at the tiny size); FI and
+/// another model's `model.encoder` refused by key; a MiT encoder on 32×64 refused, naming HRDA.
+#[test]
+fn hrda_trains_evaluates_and_predicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let cwd = dir.path();
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train"];
+        args.extend_from_slice(TINY);
+        args.extend_from_slice(&["--set", "model.arch=hrda", "--set", "train.epochs=1", "--out", out]);
+        args.extend_from_slice(extra);
+        cli(cwd, &args)
+    };
+    let size = ["--set", "data.size=[64, 128]", "--set", "data.root=data/ww64"];
+    let o = train("runs/advent-hrda", &size);
+    assert!(o.status.success() && text(&o).contains("(α, γ, η)"), "{}", text(&o));
+    let o = cli(cwd, &["eval", "--run", "runs/advent-hrda"]);
+    assert!(o.status.success() && text(&o).contains("| all |"), "{}", text(&o));
+    let resnet = ["--set", "model.encoder=resnet", "--set", "lsm.enabled=false", "--set", "reg.kind=none"];
+    let o = train("runs/hrda-resnet", &resnet);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = cli(
+        cwd,
+        &[
+            "bench",
+            "--preset",
+            "smoke",
+            "--set",
+            "model.arch=hrda",
+            "--set",
+            "data.size=[64, 128]",
+            "--iterations",
+            "1",
+        ],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let o = train("runs/fi", &["--set", "data.size=[64, 128]", "--set", "lsm.policy=fi"]);
+    assert!(!o.status.success() && text(&o).contains("lsm.policy") && text(&o).contains("hrda"), "{}", text(&o));
+    let o = train("runs/small", &[]);
+    assert!(!o.status.success() && text(&o).contains("HRDA") && text(&o).contains("at least 64"), "{}", text(&o));
+    let world = cwd.join("data/ww64");
+    let seq = std::fs::read_dir(&world).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("rgb").is_dir()).unwrap();
+    let run = cwd.join("runs/advent-hrda");
+    let o = cli(
+        cwd,
+        &["predict", "--run", run.to_str().unwrap(), "--input", seq.to_str().unwrap(), "--out", "pred", "--ids"],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let mut args = vec!["train"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&["--set", "model.encoder=mit-b0", "--out", "runs/bad"]);
+    let o = cli(cwd, &args);
+    assert!(!o.status.success() && text(&o).contains("model.encoder"), "{}", text(&o));
 }
 
 /// SeaFormer: [`baseline_trains_and_evaluates`] (Base, plain cross-entropy, FI refused), then

@@ -26,10 +26,10 @@
 
 use advent_models::count::{self, Counts};
 use advent_models::{
-    AttaNet, AttaNetConfig, BaSeg, BaSegConfig, BiSeNetV2, BiSeNetV2Config, ConvBnRelu, DeepLabV3Plus,
-    DeepLabV3PlusConfig, EdgeSource, Mode, ResNet, ResNetConfig, SeaFormer, SeaFormerConfig, SegNet, SegNetConfig,
-    TopFormer, TopFormerConfig, ATTANET_STRIDE, BASEG_STRIDE, BISENET_STRIDE, OUTPUT_STRIDE, SEAFORMER_STRIDE,
-    SEGNET_STRIDE, TOPFORMER_STRIDE,
+    AttaNet, AttaNetConfig, BaSeg, BaSegConfig, BiSeNetV2, BiSeNetV2Config, ConvBnRelu, CropBox, DeepLabV3Plus,
+    DeepLabV3PlusConfig, EdgeSource, Hrda, HrdaConfig, Mode, ResNet, ResNetConfig, SeaFormer, SeaFormerConfig, SegNet,
+    SegNetConfig, TopFormer, TopFormerConfig, ATTANET_STRIDE, BASEG_STRIDE, BISENET_STRIDE, HRDA_STRIDE, OUTPUT_STRIDE,
+    SEAFORMER_STRIDE, SEGNET_STRIDE, TOPFORMER_STRIDE,
 };
 use advent_nn::conv::ConvParams;
 use candle_core::{Result, Tensor};
@@ -156,6 +156,8 @@ enum Head {
     SeaFormer(Box<SeaFormer>),
     /// BASeg (9 input channels under CE; its edge map from the first three, the current frame).
     BaSeg(Box<BaSeg>),
+    /// HRDA (9 input channels under CE).
+    Hrda(Box<Hrda>),
 }
 
 /// What one forward pass gives training: the logits, the auxiliary heads' logits (at the
@@ -168,18 +170,21 @@ pub struct Outputs {
     pub aux: Vec<Tensor>,
     /// BASeg's edge logits (B, 1, H, W); `None` for every other network.
     pub edge: Option<Tensor>,
+    /// HRDA's detail logits in training (B, classes, crop_h/4, crop_w/4) and their crop of the
+    /// input; `None` for every other network and in evaluation.
+    pub detail: Option<(Tensor, CropBox)>,
 }
 
 impl Outputs {
     fn plain((logits, aux): (Tensor, Vec<Tensor>)) -> Self {
-        Outputs { logits, aux, edge: None }
+        Outputs { logits, aux, edge: None, detail: None }
     }
 }
 
 impl Head {
     /// The logits and, with `aux`, the auxiliary heads' logits (at the input's size).
     fn forward_mode(&self, x: &Tensor, mode: Mode, aux: bool) -> Result<Outputs> {
-        let alone = |logits| Outputs { logits, aux: Vec::new(), edge: None };
+        let alone = |logits| Outputs { logits, aux: Vec::new(), edge: None, detail: None };
         Ok(match self {
             Head::DeepLab(d) => alone(d.0.forward_mode(x, mode)?),
             Head::SegNet(m) => alone(m.forward_mode(x, mode)?),
@@ -189,8 +194,17 @@ impl Head {
             Head::SeaFormer(m) => alone(m.forward_mode(x, mode)?),
             Head::BaSeg(m) => {
                 let o = m.forward_outputs(x, mode, aux)?;
-                Outputs { logits: o.logits, aux: o.aux.into_iter().collect(), edge: Some(o.edge) }
+                Outputs { logits: o.logits, aux: o.aux.into_iter().collect(), edge: Some(o.edge), detail: None }
             }
+            Head::Hrda(m) => match mode.dropout_seed() {
+                None => alone(m.forward_eval(x)?),
+                Some(seed) => {
+                    let (_, _, h, w) = x.dims4()?;
+                    let o = m.forward_train(x, advent_models::crop_box((h, w), seed), mode)?;
+                    let logits = advent_nn::resize::resize_bilinear(&o.fused, (h, w), false)?;
+                    Outputs { logits, aux: Vec::new(), edge: None, detail: Some((o.detail, o.crop)) }
+                }
+            },
         })
     }
 
@@ -204,6 +218,7 @@ impl Head {
             Head::TopFormer(_) => TOPFORMER_STRIDE,
             Head::SeaFormer(_) => SEAFORMER_STRIDE,
             Head::BaSeg(_) => BASEG_STRIDE,
+            Head::Hrda(_) => HRDA_STRIDE,
         }
     }
 }
@@ -284,6 +299,18 @@ impl LsmModel {
         Ok(Self { lsm, head: Head::BaSeg(Box::new(net)), fi: None })
     }
 
+    /// HRDA with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
+    /// [`LsmError::FiNotBuilt`]: HRDA runs its encoder on two inputs of other sizes, which FI's
+    /// fusion of three encoders is not built for.
+    pub fn hrda(cfg: &HrdaConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
+        if lsm.is_some_and(|l| l.policy == Policy::Fi) {
+            return Err(wrap(LsmError::FiNotBuilt("HRDA")));
+        }
+        let in_channels = network_input(cfg.in_channels, lsm, None)?;
+        let net = Hrda::new(&HrdaConfig { in_channels, ..cfg.clone() }, vb)?;
+        Ok(Self { lsm, head: Head::Hrda(Box::new(net)), fi: None })
+    }
+
     /// AttaNet with the LSM off, CE (`cfg` with 3 input channels; CE makes them 9) or FI
     /// (three ResNet-18 encoders fused at layer2, layer3 and layer4, then the one decoder).
     pub fn attanet(cfg: &AttaNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
@@ -316,7 +343,8 @@ impl LsmModel {
             | Head::AttaNet(_)
             | Head::TopFormer(_)
             | Head::SeaFormer(_)
-            | Head::BaSeg(_) => None,
+            | Head::BaSeg(_)
+            | Head::Hrda(_) => None,
         }
     }
 
@@ -378,14 +406,19 @@ impl LsmModel {
         match &self.head {
             Head::DeepLab(d) => {
                 let f = fi.fuse(d.0.encoder().forward_features(&u.instant, train)?, u, train)?;
-                Ok(Outputs { logits: d.0.decode(&f[2], &f[5], mode)?, aux: Vec::new(), edge: None })
+                Ok(Outputs { logits: d.0.decode(&f[2], &f[5], mode)?, aux: Vec::new(), edge: None, detail: None })
             }
             Head::AttaNet(net) => {
                 let f = fi.fuse(net.encoder().forward_features(&u.instant, train)?, u, train)?;
                 let (_, _, h, w) = u.instant.dims4()?;
                 Ok(Outputs::plain(net.outputs(&net.decode(&f, train)?, (h, w), mode, aux)?))
             }
-            Head::SegNet(_) | Head::BiSeNet(_) | Head::TopFormer(_) | Head::SeaFormer(_) | Head::BaSeg(_) => {
+            Head::SegNet(_)
+            | Head::BiSeNet(_)
+            | Head::TopFormer(_)
+            | Head::SeaFormer(_)
+            | Head::BaSeg(_)
+            | Head::Hrda(_) => {
                 unreachable!("FI is refused for networks without an encoder")
             }
         }
@@ -412,6 +445,7 @@ impl LsmModel {
             Head::TopFormer(net) => (count::topformer(net.config(), hw), None),
             Head::SeaFormer(net) => (count::seaformer(net.config(), hw), None),
             Head::BaSeg(net) => (count::baseg(net.config(), hw), None),
+            Head::Hrda(net) => (count::hrda(net.config(), hw), None),
             Head::DeepLab(d) => (d.0.config().counts(hw), Some(d.0.config().encoder())),
             Head::AttaNet(net) => (count::attanet(net.config(), hw), Some(net.config().encoder())),
         };

@@ -484,3 +484,35 @@ fn baseg_takes_ce_and_refuses_fi() -> Result<()> {
     assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("BASeg"), "{msg}");
     Ok(())
 }
+
+/// HRDA (MiT-B0) under LSM-CE: the patch embedding takes the 9 channels; training gives the
+/// detail logits and their crop (half of each side), evaluation none; the counts are the
+/// 9-channel network's and cover every variable; FI is refused by name.
+#[test]
+fn hrda_takes_ce_and_refuses_fi() -> Result<()> {
+    let cfg = advent_models::HrdaConfig {
+        in_channels: 3,
+        num_classes: CLASSES,
+        width: 0.25,
+        encoder: advent_models::HrdaEncoder::MitB0,
+    };
+    let vm = VarMap::new();
+    let model = LsmModel::hrda(&cfg, lsm(2, Policy::Ce), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    assert_eq!(names_and_shapes(&vm)["backbone.patch_embed1.proj.weight"], [8, 9, 7, 7]);
+    let window: Vec<Tensor> =
+        (0..3).map(|i| rand_tensor(&[2, 3, 64, 96], i, &Device::Cpu)?.to_dtype(DType::F32)).collect::<Result<_>>()?;
+    let out = model.forward_outputs(&window, Mode::Train { dropout_seed: 1 }, true)?;
+    assert_eq!(out.logits.dims(), [2, CLASSES, 64, 96]);
+    let (detail, crop) = out.detail.expect("HRDA's detail logits");
+    assert_eq!((crop.y2 - crop.y1, crop.x2 - crop.x1), (32, 48));
+    assert_eq!(detail.dims(), [2, CLASSES, 8, 12]);
+    assert!(out.aux.is_empty() && out.edge.is_none());
+    assert!(model.forward_outputs(&window, Mode::Eval, false)?.detail.is_none());
+    let nine = advent_models::HrdaConfig { in_channels: 9, ..cfg.clone() };
+    assert_eq!(model.counts((64, 96)), count::hrda(&nine, (64, 96)));
+    assert_eq!(model.counts((64, 96)).params, trainable_params(&vm));
+    let vb = VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu);
+    let msg = LsmModel::hrda(&cfg, lsm(2, Policy::Fi), vb).expect_err("FI is refused").to_string();
+    assert!(msg.contains("lsm.policy = \"fi\"") && msg.contains("HRDA"), "{msg}");
+    Ok(())
+}

@@ -161,6 +161,13 @@ pub enum Arch {
     /// `model.backbone` must stay at its default.
     #[serde(rename = "baseg")]
     BaSeg,
+    /// HRDA trained on labelled data alone (its `target-only` experiment): a context pass at
+    /// half resolution and a detail crop at full resolution through one encoder and DAFormer
+    /// head, fused by a learned class-wise scale attention; loss 0.9 · CE(fused) + 0.1 ·
+    /// CE(detail); sliding detail crops at inference. Its encoder is `model.encoder`: MiT-B0 by
+    /// default, `"mit-b5"` (the paper's), or `"resnet"` (`model.backbone`). LSM off or CE.
+    #[serde(rename = "hrda")]
+    Hrda,
 }
 
 impl Arch {
@@ -174,6 +181,7 @@ impl Arch {
             Arch::TopFormer => "topformer",
             Arch::SeaFormer => "seaformer",
             Arch::BaSeg => "baseg",
+            Arch::Hrda => "hrda",
         }
     }
 
@@ -195,18 +203,38 @@ pub enum Variant {
     Small,
 }
 
+/// `model.encoder`: which encoder a model with a choice runs (HRDA alone has one).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EncoderChoice {
+    /// The model's own (HRDA: MiT-B0).
+    #[default]
+    Default,
+    /// MiT-B0, SegFormer's smallest encoder.
+    MitB0,
+    /// MiT-B5, the encoder of the paper's HRDA.
+    MitB5,
+    /// The project's ResNet, `model.backbone`.
+    Resnet,
+}
+
 /// `model.*`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// The architecture: `"deeplabv3plus"`, `"segnet"`, `"bisenetv2"`, `"attanet"`,
-    /// `"topformer"`, `"seaformer"` or `"baseg"`.
+    /// `"topformer"`, `"seaformer"`, `"baseg"` or `"hrda"`.
     pub arch: Arch,
     /// The size of a model that comes in several: `"base"` (the default, the paper's) or
     /// `"small"` (SeaFormer-Small; no other model has it).
     pub variant: Variant,
-    /// `"resnet18"`, `"resnet34"` or `"resnet50"`.
+    /// `"resnet18"`, `"resnet34"`, `"resnet50"` or `"resnet101"`: DeepLabv3+'s encoder, and
+    /// HRDA's with `model.encoder = "resnet"`.
     pub backbone: Backbone,
+    /// The encoder of a model that offers several (HRDA): `"default"` (its own, MiT-B0),
+    /// `"mit-b0"`, `"mit-b5"` or `"resnet"` (`model.backbone`). Every other model refuses
+    /// anything but `"default"`.
+    pub encoder: EncoderChoice,
     /// Width multiplier of the whole network (1.0 is the real one).
     pub width: f64,
     /// Initial weights, read by name before the first step (not on resume): a torchvision
@@ -224,6 +252,7 @@ impl Default for ModelConfig {
             arch: Arch::DeepLabV3Plus,
             variant: Variant::Base,
             backbone: Backbone::ResNet18,
+            encoder: EncoderChoice::Default,
             width: 1.0,
             init: None,
         }
@@ -697,7 +726,15 @@ impl Config {
                 format!("only seaformer comes in \"small\"; {arch} has one size: leave it at \"base\""),
             );
         }
-        if self.model.arch != Arch::DeepLabV3Plus {
+        if self.model.encoder != EncoderChoice::Default && self.model.arch != Arch::Hrda {
+            let arch = self.model.arch.as_str();
+            return bad(
+                "model.encoder",
+                format!("only hrda offers a choice of encoder; {arch} has its own: leave it at \"default\""),
+            );
+        }
+        let resnet_hrda = self.model.arch == Arch::Hrda && self.model.encoder == EncoderChoice::Resnet;
+        if self.model.arch != Arch::DeepLabV3Plus && !resnet_hrda {
             let arch = self.model.arch.as_str();
             if self.model.backbone != ModelConfig::default().backbone {
                 return bad(
@@ -709,6 +746,13 @@ impl Config {
                 return bad(
                     "lsm.policy",
                     "\"fi\" is not built for baseg, whose heads read every stage of an encoder with its own stem: use \"ce\"".to_string(),
+                );
+            }
+            if self.lsm.enabled && self.lsm.policy == Policy::Fi && self.model.arch == Arch::Hrda {
+                return bad(
+                    "lsm.policy",
+                    "\"fi\" is not built for hrda, which runs its encoder on two inputs of other sizes: use \"ce\""
+                        .to_string(),
                 );
             }
             if self.lsm.enabled && self.lsm.policy == Policy::Fi && !self.model.arch.has_encoder() {
@@ -797,6 +841,16 @@ impl Config {
             Variant::Small => advent_models::SeaFormerVariant::Small,
         };
         advent_models::SeaFormerConfig { in_channels: 3, num_classes, variant, width: self.model.width }
+    }
+
+    /// The HRDA config of `model.*` (its encoder), for `num_classes` classes.
+    pub fn hrda_config(&self, num_classes: usize) -> advent_models::HrdaConfig {
+        let encoder = match self.model.encoder {
+            EncoderChoice::Default | EncoderChoice::MitB0 => advent_models::HrdaEncoder::MitB0,
+            EncoderChoice::MitB5 => advent_models::HrdaEncoder::MitB5,
+            EncoderChoice::Resnet => advent_models::HrdaEncoder::ResNet(self.model.backbone),
+        };
+        advent_models::HrdaConfig { in_channels: 3, num_classes, width: self.model.width, encoder }
     }
 
     /// The BASeg config of `model.*`, for `num_classes` classes.

@@ -123,6 +123,7 @@ impl Network {
                 let edges = Arc::new(CannyEdges { mean: bc.mean, std: bc.std });
                 LsmModel::baseg(&cfg.baseg_config(num_classes), edges, cfg.lsm_config(), vb.clone())?
             }
+            Arch::Hrda => LsmModel::hrda(&cfg.hrda_config(num_classes), cfg.lsm_config(), vb.clone())?,
         };
         let unfold = match cfg.reg.kind {
             RegKind::Urs => Some(Unfolding::new(&cfg.unfold_config(), vb.pp(UNFOLD_PREFIX))?),
@@ -132,7 +133,7 @@ impl Network {
         let pixel_loss = match cfg.model.arch {
             Arch::AttaNet => PixelLoss::Ohem,
             Arch::BaSeg => PixelLoss::ImageWeighted,
-            Arch::DeepLabV3Plus | Arch::SegNet | Arch::BiSeNetV2 | Arch::TopFormer | Arch::SeaFormer => {
+            Arch::DeepLabV3Plus | Arch::SegNet | Arch::BiSeNetV2 | Arch::TopFormer | Arch::SeaFormer | Arch::Hrda => {
                 PixelLoss::CrossEntropy
             }
         };
@@ -156,7 +157,8 @@ impl Network {
     /// weight [`AUX_WEIGHT`]. The per-pixel loss is the model's [`PixelLoss`]. BASeg's
     /// auxiliary output takes the plain cross-entropy at [`BASEG_AUX_WEIGHT`], and its edge
     /// logits the class-balanced BCE against the labels' boundaries (advent-data's, radius
-    /// [`BASEG_BOUNDARY_RADIUS`]) at [`BASEG_EDGE_WEIGHT`].
+    /// [`BASEG_BOUNDARY_RADIUS`]) at [`BASEG_EDGE_WEIGHT`]. HRDA's loss is 0.9 of that and 0.1
+    /// of the cross-entropy of its detail logits on the crop's labels.
     pub fn train_loss(&self, frames: &[Tensor], labels: &Tensor, step: u64) -> Result<Tensor> {
         let mode = Mode::Train { dropout_seed: seed_of(self.seed, Stream::Dropout, step) };
         let out = self.model.forward_outputs(frames, mode, true)?;
@@ -172,6 +174,18 @@ impl Network {
                     + advent_unfold::vrs_penalty(&x0, labels, vrs, anchors)?)?
             }
             (None, None) => self.pixel(&x0, labels, self.class_weights.as_ref())?,
+        };
+        // HRDA: (1 − λ_d) of the fused loss and λ_d of the detail crop's, its logits resized to
+        // the crop and scored against the crop's labels.
+        let loss = match &out.detail {
+            Some((detail, crop)) => {
+                let labels = crop.crop(labels)?;
+                let (_, h, w) = labels.dims3()?;
+                let detail = advent_nn::resize::resize_bilinear(detail, (h, w), false)?;
+                let hr = ce(&detail, &labels, None)?.affine(advent_models::HRDA_HR_LOSS_WEIGHT, 0.0)?;
+                (loss.affine(1.0 - advent_models::HRDA_HR_LOSS_WEIGHT, 0.0)? + hr)?
+            }
+            None => loss,
         };
         let loss = match &out.edge {
             Some(edge) => {

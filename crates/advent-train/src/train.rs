@@ -367,7 +367,8 @@ impl<'a> Trainer<'a> {
             | crate::config::Arch::AttaNet
             | crate::config::Arch::TopFormer
             | crate::config::Arch::SeaFormer
-            | crate::config::Arch::BaSeg => None,
+            | crate::config::Arch::BaSeg
+            | crate::config::Arch::Hrda => None,
         };
         let groups = split_decay(net.vars.varmap(), cfg.train.weight_decay)?;
         let adam = match cfg.train.optimizer {

@@ -36,6 +36,17 @@ fn impossible_values_name_their_key() {
     let small =
         Config::load(Some(Preset::Quick), None, &sets(&["model.arch=seaformer", "model.variant=small"])).unwrap();
     assert_eq!(small.seaformer_config(5).variant, advent_models::SeaFormerVariant::Small);
+    // model.encoder: HRDA's alone; its "resnet" takes model.backbone, which others refuse.
+    check_rejected(&["model.encoder=mit-b5"], "model.encoder");
+    check_rejected(&["model.arch=baseg", "model.encoder=resnet"], "model.encoder");
+    check_rejected(&["model.arch=hrda", "model.encoder=mit-b7"], "model.encoder");
+    check_rejected(&["model.arch=hrda", "model.backbone=resnet34"], "model.backbone");
+    check_rejected(&["model.arch=hrda", "lsm.policy=fi"], "lsm.policy");
+    let hrda = |s: &[&str]| Config::load(Some(Preset::Quick), None, &sets(s)).unwrap().hrda_config(5).encoder;
+    assert_eq!(hrda(&["model.arch=hrda"]), advent_models::HrdaEncoder::MitB0);
+    assert_eq!(hrda(&["model.arch=hrda", "model.encoder=mit-b5"]), advent_models::HrdaEncoder::MitB5);
+    let resnet = ["model.arch=hrda", "model.encoder=resnet", "model.backbone=resnet34"];
+    assert_eq!(hrda(&resnet), advent_models::HrdaEncoder::ResNet(advent_models::Backbone::ResNet34));
 }
 
 /// Every numeric key with values it must refuse, the key the error must name and a piece of

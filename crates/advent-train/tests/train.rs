@@ -304,6 +304,41 @@ fn baseg_trains_on_its_references_loss() {
     assert!((got - want).abs() <= 1e-5 * want.abs(), "loss {got}, by its parts {want}");
 }
 
+/// HRDA's training loss is its reference's: 0.9 × the cross-entropy of the fused logits (at
+/// the input's size) plus 0.1 × that of the detail logits, resized to the crop, against the
+/// crop's labels, from the same forward pass (the crop drawn from the step's seed).
+#[test]
+fn hrda_trains_on_its_references_loss() {
+    use advent_models::Mode;
+    use advent_nn::loss::cross_entropy2d;
+    use advent_nn::resize::resize_bilinear;
+    use advent_train::network::{seed_of, Stream};
+    let cfg = config(&["model.arch=hrda", "reg.kind=none", "data.size=[64, 128]"]);
+    let net = advent_train::Network::new(&cfg, 5, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let (h, w) = (64, 128);
+    let frames: Vec<Tensor> = (0..3)
+        .map(|i| {
+            advent_testkit::rand_tensor(&[2, 3, h, w], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
+        })
+        .collect();
+    let ids: Vec<u32> = (0..2 * h * w).map(|i| if i % 53 == 0 { 255 } else { ((i % w) / 29 % 5) as u32 }).collect();
+    let labels = Tensor::from_vec(ids, (2, h, w), &dev).unwrap();
+    let step = 3;
+    let mode = Mode::Train { dropout_seed: seed_of(cfg.train.seed, Stream::Dropout, step) };
+    let out = net.model.forward_outputs(&frames, mode, true).unwrap();
+    let (detail, crop) = out.detail.unwrap();
+    assert_eq!((crop.y2 - crop.y1, crop.x2 - crop.x1), (32, 64));
+    let s = |t: Tensor| f64::from(t.to_scalar::<f32>().unwrap());
+    let fused = s(cross_entropy2d(&out.logits, &labels, 255, None).unwrap());
+    let crop_labels = crop.crop(&labels).unwrap();
+    let detail =
+        s(cross_entropy2d(&resize_bilinear(&detail, (32, 64), false).unwrap(), &crop_labels, 255, None).unwrap());
+    let want = 0.9 * fused + 0.1 * detail;
+    let got = s(net.train_loss(&frames, &labels, step).unwrap());
+    assert!((got - want).abs() <= 1e-5 * want.abs(), "loss {got}, by its parts {want}");
+}
+
 #[test]
 fn fi_sequential_backward_difference_and_no_lsm_runs_train() {
     for sets in [
