@@ -158,11 +158,9 @@ pub fn outputs(
     md += "\nTemporal consistency, test split (VSPW's mVC_k, k = 8 and 16: of the pixels whose true class stays the same \
            over k consecutive frames, the share whose predicted class stays the same too; the paper reports none):\n\n";
     md += &temporal_table(models, results)?;
-    md += "\n## The paper's Table \"perf_comp\"\n\nIts numbers, for reference (its data, full-size models, 200 epochs on GPUs). \
-           Rows marked † are baselines this comparison does not train: they are not written yet.\n\n";
-    let trained = models.iter().map(|(m, _)| (m.name.to_string(), m.paper));
-    let untrained = grid::untrained_baselines().into_iter().map(|u| (format!("{} †", u.name), u.paper));
-    let all: Vec<(String, grid::PaperPerf)> = untrained.chain(trained).collect();
+    md += "\n## The paper's Table \"perf_comp\"\n\nIts numbers, for reference (its data, full-size models, 200 epochs on GPUs; \
+           its HRDA has the MiT-B5 encoder).\n\n";
+    let all: Vec<(String, grid::PaperPerf)> = models.iter().map(|(m, _)| (m.name.to_string(), m.paper)).collect();
     for (g, name) in ["Apolloscape", "CARLA_ADV"].iter().enumerate() {
         let rows: Vec<SummaryRow> = all.iter().map(|(n, p)| grid::paper_row(n, &p[g])).collect();
         md += &format!("\n{name}:\n\n");
@@ -200,10 +198,6 @@ pub fn outputs(
             "| {} | {params} | {gflops} | {gmacs} | {fps} | {device} | {input} | {:.2} | {:.2} |\n",
             m.name, m.paper_cost.0, m.paper_cost.1
         );
-    }
-    for u in grid::untrained_baselines() {
-        let (g, f) = u.paper_cost;
-        cx += &format!("| {} † | — | — | — | — | not trainable here yet | — | {g:.2} | {f:.2} |\n", u.name);
     }
 
     // mIoU per test condition.

@@ -243,8 +243,8 @@ pub struct Model {
 }
 
 /// The models `cargo xtask compare` trains: Advent (the base) and every baseline the project
-/// can train (DeepLabv3+, SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer and BASeg: LSM off,
-/// each with its own loss, no regularizer).
+/// can train (DeepLabv3+, SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer, BASeg and HRDA with
+/// its MiT-B0 encoder: LSM off, each with its own loss, no regularizer).
 pub fn models() -> Vec<Model> {
     vec![
         Model {
@@ -311,6 +311,15 @@ pub fn models() -> Vec<Model> {
             paper_cost: (562.31, 35.60),
         },
         Model {
+            name: "HRDA (MiT-B0)",
+            sets: &["model.arch=hrda", "lsm.enabled=false", "reg.kind=none"],
+            paper: [
+                [(21.55, 0.27), (34.13, 0.31), (26.09, 0.34), (26.40, 0.31)],
+                [(33.66, 0.14), (50.87, 1.04), (39.23, 1.30), (41.57, 1.23)],
+            ],
+            paper_cost: (823.57, 9.69),
+        },
+        Model {
             name: "Advent",
             sets: &[],
             paper: [
@@ -320,31 +329,6 @@ pub fn models() -> Vec<Model> {
             paper_cost: (50.02, 28.11),
         },
     ]
-}
-
-/// A baseline of the paper this comparison does not train (not written yet).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Untrained {
-    /// Its name.
-    pub name: &'static str,
-    /// Its Table "perf_comp" row.
-    pub paper: PaperPerf,
-    /// Its Table "flops_and_fps" row: GFLOPs, FPS.
-    pub paper_cost: (f64, f64),
-}
-
-/// The baselines of the paper this comparison does not train, with their paper rows, so the
-/// comparison shows the whole published table (marked "not trained here").
-pub fn untrained_baselines() -> Vec<Untrained> {
-    let rows: [(&'static str, PaperPerf, (f64, f64)); 1] = [(
-        "HRDA",
-        [
-            [(21.55, 0.27), (34.13, 0.31), (26.09, 0.34), (26.40, 0.31)],
-            [(33.66, 0.14), (50.87, 1.04), (39.23, 1.30), (41.57, 1.23)],
-        ],
-        (823.57, 9.69),
-    )];
-    rows.into_iter().map(|(name, paper, paper_cost)| Untrained { name, paper, paper_cost }).collect()
 }
 
 /// A summary row of the paper's numbers (the paper does not say over how many seeds; the
