@@ -25,6 +25,13 @@
 //! images here are smaller than one window. Its resizes are mmseg's `resize` with a scale
 //! factor; for the even sizes used here they equal resizes to the halved or doubled size.
 //!
+//! Size, against the reference run by PyTorch (the fixture `data-fixtures/parity/hrda.safetensors`
+//! records its counts, `FlopCounterMode` on `encode_decode`): with MiT-B5 and 19 classes
+//! 85,685,990 parameters (BASELINES.md: 85.69 M) and 608.59 GMACs of inference at 512×1024 (the
+//! context pass, the scale attention and nine detail crops); with MiT-B0 7,300,230 and 298.87
+//! GMACs. [`crate::count::hrda`] gives these without building the model. A width multiplier
+//! below 1 scales every channel count for tests and the smoke preset.
+//!
 //! Initialisation: the heads as mmseg initialises them (convs of its `ConvModule`s
 //! `kaiming_normal_(fan_out)`, the classifiers N(0, 0.01²), the embeddings' linear layers
 //! PyTorch's default), the encoder as its own module says.
