@@ -40,9 +40,9 @@ use advent_nn::conv::ConvParams;
 use advent_nn::dropout::dropout2d;
 use advent_nn::resize::resize_bilinear;
 use candle_core::{Result, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 
-use crate::layers::{check_input, After, Conv2d, Groups, Unit, WeightInit};
+use crate::layers::{check_input, After, Conv2d, Groups, Linear, Unit, WeightInit};
 use crate::mit::{Mit, MitConfig, MitVariant};
 use crate::resnet::{Backbone, ResNet, ResNetConfig};
 use crate::{ConfigError, Mode};
@@ -134,32 +134,6 @@ impl HrdaConfig {
     }
 }
 
-/// `nn.Linear(cin, cout)` applied to every pixel of a map, as SegFormer's `MLP` applies it to
-/// the flattened tokens: weight (cout, cin), bias (cout,), both PyTorch's default.
-#[derive(Clone, Debug)]
-struct Linear {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl Linear {
-    fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
-        let bound = (1.0 / cin as f64).sqrt();
-        let init = Init::Uniform { lo: -bound, up: bound };
-        Ok(Linear {
-            weight: vb.get_with_hints((cout, cin), "weight", init)?,
-            bias: vb.get_with_hints(cout, "bias", init)?,
-        })
-    }
-
-    /// (B, cin, h, w) → (B, cout, h, w).
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
-        let y = self.weight.broadcast_matmul(&x.reshape((b, c, h * w))?)?;
-        y.broadcast_add(&self.bias.reshape((1, (), 1))?)?.reshape((b, (), h, w))
-    }
-}
-
 /// An mmcv `ConvModule` with BatchNorm and ReLU at `params`, `groups`.
 fn conv_module(cin: usize, cout: usize, k: usize, p: ConvParams, groups: Groups, vb: VarBuilder) -> Result<Unit> {
     let init = WeightInit::KaimingNormalFanOut;
@@ -208,7 +182,7 @@ impl DaFormerHead {
             .encoder_channels()
             .iter()
             .enumerate()
-            .map(|(i, &c)| Linear::new(c, e, vb.pp("embed_layers").pp(i.to_string()).pp("proj")))
+            .map(|(i, &c)| Linear::torch_default(c, e, vb.pp("embed_layers").pp(i.to_string()).pp("proj")))
             .collect::<Result<_>>()?;
         let f = vb.pp("fuse_layer");
         let fusion = if aspp {
@@ -252,7 +226,7 @@ impl DaFormerHead {
             .iter()
             .zip(&self.embeds)
             .map(|(f, lin)| {
-                let e = lin.forward(f)?;
+                let e = lin.forward_map(f)?;
                 if e.dims()[2..] == [h, w] {
                     Ok(e)
                 } else {

@@ -108,6 +108,46 @@ impl Conv2d {
     }
 }
 
+/// `nn.Linear(cin, cout)`: weight (cout, cin), bias (cout,), on tokens or on every pixel of a
+/// map.
+#[derive(Clone, Debug)]
+pub(crate) struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    /// A linear layer with the weight and bias initialisers given (MiT's N(0, 0.02²) and 0).
+    pub(crate) fn new(cin: usize, cout: usize, weight: Init, bias: Init, vb: VarBuilder) -> Result<Self> {
+        Ok(Linear {
+            weight: vb.get_with_hints((cout, cin), "weight", weight)?,
+            bias: vb.get_with_hints(cout, "bias", bias)?,
+        })
+    }
+
+    /// PyTorch's own `nn.Linear` initialisation: weight and bias U(±1/sqrt(cin)).
+    pub(crate) fn torch_default(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
+        let bound = (1.0 / cin as f64).sqrt();
+        let init = Init::Uniform { lo: -bound, up: bound };
+        Self::new(cin, cout, init, init, vb)
+    }
+
+    /// Tokens (B, N, cin) → (B, N, cout), one matrix product over all of them.
+    pub(crate) fn forward_tokens(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let y = x.reshape((b * n, c))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        y.reshape((b, n, ()))
+    }
+
+    /// A map (B, cin, h, w) → (B, cout, h, w), as SegFormer's `MLP` applies the layer to the
+    /// map's flattened tokens.
+    pub(crate) fn forward_map(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        let y = self.weight.broadcast_matmul(&x.reshape((b, c, h * w))?)?;
+        y.broadcast_add(&self.bias.reshape((1, (), 1))?)?.reshape((b, (), h, w))
+    }
+}
+
 /// `nn.Conv2d(c, m·c, k, stride, padding, dilation, groups=c, bias=False)`: weight
 /// (m·C, 1, k, k), output channel `o` reading input channel `o / m` (m = 1: a plain
 /// depthwise conv).

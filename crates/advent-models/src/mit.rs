@@ -46,7 +46,7 @@ use advent_nn::norm::LayerNorm;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::layers::{Conv2d, WeightInit};
+use crate::layers::{Conv2d, Linear, WeightInit};
 use crate::mobile::{depthwise_std, drop_path_rate};
 use crate::resnet::scale;
 use crate::{ConfigError, Mode};
@@ -163,29 +163,9 @@ impl MitConfig {
     }
 }
 
-/// `nn.Linear(cin, cout)` on tokens, initialised as the reference's (N(0, 0.02²), bias 0).
-#[derive(Clone, Debug)]
-struct Linear {
-    /// (Cout, Cin).
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl Linear {
-    fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
-        let init = Init::Randn { mean: 0.0, stdev: MIT_LINEAR_STD };
-        Ok(Linear {
-            weight: vb.get_with_hints((cout, cin), "weight", init)?,
-            bias: vb.get_with_hints(cout, "bias", Init::Const(0.0))?,
-        })
-    }
-
-    /// (B, N, Cin) → (B, N, Cout), one matrix product over all the tokens.
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, n, c) = x.dims3()?;
-        let y = x.reshape((b * n, c))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
-        y.reshape((b, n, ()))
-    }
+/// A Linear initialised as the reference's: weight N(0, 0.02²), bias 0.
+fn linear(cin: usize, cout: usize, vb: VarBuilder) -> Result<Linear> {
+    Linear::new(cin, cout, Init::Randn { mean: 0.0, stdev: MIT_LINEAR_STD }, Init::Const(0.0), vb)
 }
 
 /// Tokens (B, H·W, C) as a map (B, C, H, W).
@@ -248,10 +228,10 @@ impl Attention {
             None
         };
         Ok(Attention {
-            q: Linear::new(dim, dim, vb.pp("q"))?,
-            kv: Linear::new(dim, 2 * dim, vb.pp("kv"))?,
+            q: linear(dim, dim, vb.pp("q"))?,
+            kv: linear(dim, 2 * dim, vb.pp("kv"))?,
             sr,
-            proj: Linear::new(dim, dim, vb.pp("proj"))?,
+            proj: linear(dim, dim, vb.pp("proj"))?,
             heads,
         })
     }
@@ -260,16 +240,16 @@ impl Attention {
     fn forward(&self, x: &Tensor, hw: (usize, usize)) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let d = c / self.heads;
-        let q = self.q.forward(x)?.reshape((b, n, self.heads, d))?.transpose(1, 2)?; // (B, heads, N, d)
+        let q = self.q.forward_tokens(x)?.reshape((b, n, self.heads, d))?.transpose(1, 2)?; // (B, heads, N, d)
         let src = match &self.sr {
             Some((sr, norm)) => norm.forward(&to_tokens(&sr.forward(&to_map(x, hw)?)?)?)?, // (B, M, C)
             None => x.clone(),
         };
         let m = src.dim(1)?;
-        let kv = self.kv.forward(&src)?.reshape((b, m, 2, self.heads, d))?;
+        let kv = self.kv.forward_tokens(&src)?.reshape((b, m, 2, self.heads, d))?;
         let part = |i: usize| kv.narrow(2, i, 1)?.squeeze(2)?.transpose(1, 2); // (B, heads, M, d)
         let y = attention(&q, &part(0)?, &part(1)?, (d as f64).powf(-0.5))?; // (B, heads, N, d)
-        self.proj.forward(&y.transpose(1, 2)?.reshape((b, n, c))?)
+        self.proj.forward_tokens(&y.transpose(1, 2)?.reshape((b, n, c))?)
     }
 }
 
@@ -288,19 +268,19 @@ impl MixFfn {
         let dw = vb.pp("dwconv").pp("dwconv");
         let init = Init::Randn { mean: 0.0, stdev: depthwise_std(3) };
         Ok(MixFfn {
-            fc1: Linear::new(dim, hidden, vb.pp("fc1"))?,
+            fc1: linear(dim, hidden, vb.pp("fc1"))?,
             dw_weight: dw.get_with_hints((hidden, 1, 3, 3), "weight", init)?,
             dw_bias: dw.get_with_hints(hidden, "bias", Init::Const(0.0))?,
-            fc2: Linear::new(hidden, dim, vb.pp("fc2"))?,
+            fc2: linear(hidden, dim, vb.pp("fc2"))?,
         })
     }
 
     /// Tokens (B, N, C) on an `hw` grid → (B, N, C).
     fn forward(&self, x: &Tensor, hw: (usize, usize)) -> Result<Tensor> {
-        let h = to_map(&self.fc1.forward(x)?, hw)?;
+        let h = to_map(&self.fc1.forward_tokens(x)?, hw)?;
         let p = ConvParams { stride: 1, padding: 1, dilation: 1 };
         let h = depthwise_conv2d(&h, &self.dw_weight, p)?.broadcast_add(&self.dw_bias.reshape((1, (), 1, 1))?)?;
-        self.fc2.forward(&gelu(&to_tokens(&h)?)?)
+        self.fc2.forward_tokens(&gelu(&to_tokens(&h)?)?)
     }
 }
 

@@ -56,6 +56,18 @@ fn weights(run: &Path) -> HashMap<String, Vec<f32>> {
         .collect()
 }
 
+/// A window of three random (2, 3, h, w) f32 frames.
+fn window(h: usize, w: usize) -> Vec<Tensor> {
+    (0..3)
+        .map(|i| {
+            advent_testkit::rand_tensor(&[2, 3, h, w], i, &Device::Cpu)
+                .unwrap()
+                .to_dtype(candle_core::DType::F32)
+                .unwrap()
+        })
+        .collect()
+}
+
 fn max_diff(a: &HashMap<String, Vec<f32>>, b: &HashMap<String, Vec<f32>>) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter().map(|(k, va)| va.iter().zip(&b[k]).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)).fold(0f32, f32::max)
@@ -202,11 +214,7 @@ fn label_free_evaluation_ignores_the_ground_truth_and_oracle_reads_it() {
     let cfg = config(&["reg.kind=urs", "reg.layers=2", "reg.eta=5"]);
     let net = advent_train::Network::new(&cfg, 23, &Device::Cpu).unwrap();
     let dev = Device::Cpu;
-    let frames: Vec<Tensor> = (0..3)
-        .map(|i| {
-            advent_testkit::rand_tensor(&[2, 3, 32, 64], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
-        })
-        .collect();
+    let frames = window(32, 64);
     let labels = |seed: u64| {
         let v: Vec<u32> = (0..2 * 32 * 64).map(|i| ((i as u64 * 2654435761 + seed * 97) >> 7) as u32 % 23).collect();
         Tensor::from_vec(v, (2, 32, 64), &dev).unwrap()
@@ -234,11 +242,7 @@ fn vrs_trains_with_fixed_weights_and_logs_no_scalars() {
     let net = advent_train::Network::new(&cfg, 23, &Device::Cpu).unwrap();
     let plain = advent_train::Network::new(&config(&["train.epochs=1"]), 23, &Device::Cpu).unwrap();
     let dev = Device::Cpu;
-    let frames: Vec<Tensor> = (0..3)
-        .map(|i| {
-            advent_testkit::rand_tensor(&[2, 3, 32, 64], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
-        })
-        .collect();
+    let frames = window(32, 64);
     let labels =
         Tensor::from_vec((0..2 * 32 * 64).map(|i| (i as u32 / 97) % 5).collect::<Vec<_>>(), (2, 32, 64), &dev).unwrap();
     let l = |n: &advent_train::Network| n.train_loss(&frames, &labels, 0).unwrap().to_scalar::<f32>().unwrap();
@@ -279,11 +283,7 @@ fn baseg_trains_on_its_references_loss() {
     let net = advent_train::Network::new(&cfg, 5, &Device::Cpu).unwrap();
     let dev = Device::Cpu;
     let (h, w) = (32, 64);
-    let frames: Vec<Tensor> = (0..3)
-        .map(|i| {
-            advent_testkit::rand_tensor(&[2, 3, h, w], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
-        })
-        .collect();
+    let frames = window(h, w);
     // Vertical bands of classes 0..4, one image shifted, every 53rd pixel ignored.
     let ids: Vec<u32> =
         (0..2 * h * w).map(|i| if i % 53 == 0 { 255 } else { ((i % w + 7 * (i / (h * w))) / 13 % 5) as u32 }).collect();
@@ -317,11 +317,7 @@ fn hrda_trains_on_its_references_loss() {
     let net = advent_train::Network::new(&cfg, 5, &Device::Cpu).unwrap();
     let dev = Device::Cpu;
     let (h, w) = (64, 128);
-    let frames: Vec<Tensor> = (0..3)
-        .map(|i| {
-            advent_testkit::rand_tensor(&[2, 3, h, w], i, &dev).unwrap().to_dtype(candle_core::DType::F32).unwrap()
-        })
-        .collect();
+    let frames = window(h, w);
     let ids: Vec<u32> = (0..2 * h * w).map(|i| if i % 53 == 0 { 255 } else { ((i % w) / 29 % 5) as u32 }).collect();
     let labels = Tensor::from_vec(ids, (2, h, w), &dev).unwrap();
     let step = 3;
