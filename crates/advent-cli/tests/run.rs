@@ -630,7 +630,8 @@ fn baseg_trains_evaluates_and_predicts() {
 /// HRDA: with its MiT-B0 encoder at 64×128 (its context pass at half size must fit MiT), LSM-CE
 /// and URs on top: trains, evaluates (sliding detail crops), benches and predicts; plain, and
 /// with the project's ResNet as its encoder by `model.encoder` (at the tiny size); FI and
-/// another model's `model.encoder` refused by key; a MiT encoder on 32×64 refused, naming HRDA.
+/// another model's `model.encoder` refused by key; a MiT encoder on 32×64 refused by `data.size`
+/// before the run folder is written.
 #[test]
 fn hrda_trains_evaluates_and_predicts() {
     let dir = tempfile::tempdir().unwrap();
@@ -668,7 +669,8 @@ fn hrda_trains_evaluates_and_predicts() {
     let o = train("runs/fi", &["--set", "data.size=[64, 128]", "--set", "lsm.policy=fi"]);
     assert!(!o.status.success() && text(&o).contains("lsm.policy") && text(&o).contains("hrda"), "{}", text(&o));
     let o = train("runs/small", &[]);
-    assert!(!o.status.success() && text(&o).contains("HRDA") && text(&o).contains("at least 64"), "{}", text(&o));
+    assert!(!o.status.success() && text(&o).contains("data.size") && text(&o).contains("at least 64"), "{}", text(&o));
+    assert!(!cwd.join("runs/small/config.toml").exists(), "refused before the run folder is written");
     let world = cwd.join("data/ww64");
     let seq = std::fs::read_dir(&world).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("rgb").is_dir()).unwrap();
     let run = cwd.join("runs/advent-hrda");

@@ -138,7 +138,7 @@ pub fn canny(rgb: &[u8], width: usize, height: usize, low: f64, high: f64) -> Ve
 /// [`crate::batch::normalise`] does (`(v / 255 - mean) / std` per channel). Each value is
 /// mapped back to the 0..=255 scale, rounded to the nearest integer and clamped into `u8`,
 /// which recovers the original bytes exactly when `x` came from `u8` frames; the result is
-/// a `(B, 1, H, W)` f32 tensor of 0.0 and 255.0 on `x`'s device (BASeg feeds the 0/255 map
+/// a `(B, 1, H, W)` tensor of 0.0 and 255.0 in `x`'s dtype on `x`'s device (BASeg feeds the 0/255 map
 /// to its network as it is). Any device works: the batch is copied to the host, computed
 /// there and copied back.
 ///
@@ -167,5 +167,5 @@ pub fn canny_normalised(x: &Tensor, mean: [f32; 3], std: [f32; 3], low: f64, hig
             }
         });
     }
-    Tensor::from_vec(out, (b, 1, h, w), x.device())
+    Tensor::from_vec(out, (b, 1, h, w), x.device())?.to_dtype(x.dtype())
 }

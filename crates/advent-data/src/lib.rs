@@ -1,7 +1,8 @@
 //! Data for Advent: the built-in weather world (a procedural, temporally coherent driving
 //! world in adverse weather), loaders for CARLA 0.9.13 recordings, ApolloScape scene
-//! parsing and Cityscapes sequences in their native layouts, LSM segment windows, and
-//! batching into candle tensors.
+//! parsing and Cityscapes sequences in their native layouts, LSM segment windows,
+//! batching into candle tensors, and the CPU side of the BASeg baseline (OpenCV's Canny in
+//! [`edges`], label boundaries by a distance transform in [`boundary`]).
 //!
 //! This crate knows nothing of models, LSM fusion or training: it hands out frames and
 //! labels. It never prints; progress is reported through callbacks, problems through

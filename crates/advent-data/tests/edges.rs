@@ -222,6 +222,10 @@ fn canny_normalised_matches_canny_of_the_bytes() -> candle_core::Result<()> {
         assert!(got.contains(&255.0), "no edges at all: the test checks nothing");
         // A batch that is not (B, 3, H, W) is an error, not a panic.
         assert!(canny_normalised(&x.narrow(1, 0, 2)?, IMAGENET_MEAN, IMAGENET_STD, 10.0, 100.0).is_err());
+        // The map comes back in the batch's dtype.
+        let e64 = canny_normalised(&x.to_dtype(candle_core::DType::F64)?, IMAGENET_MEAN, IMAGENET_STD, 10.0, 100.0)?;
+        assert_eq!(e64.dtype(), candle_core::DType::F64);
+        assert_eq!(e64.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?, got);
     }
     Ok(())
 }

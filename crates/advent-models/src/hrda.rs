@@ -48,7 +48,8 @@ use crate::resnet::{Backbone, ResNet, ResNetConfig};
 use crate::{ConfigError, Mode};
 
 /// The input's height and width must be multiples of this (the detail crop is half of each
-/// side and its corners lie on multiples of 8; 32 keeps every map of both passes whole).
+/// side and its corners lie on multiples of 8; 32 keeps the heads' 1/4 grid of the crop and
+/// 1/8 grid of the context whole, so that the crop's logits and mask fall on whole cells).
 pub const HRDA_STRIDE: usize = 32;
 /// The smallest height and width HRDA takes with a MiT encoder: its context pass at half size
 /// must leave the 1/4 map at least MiT's first spatial reduction (8) wide.
@@ -380,9 +381,17 @@ impl Hrda {
         resize_bilinear(att, (2 * h, 2 * w), false)?.mul(hr)? + up_lr
     }
 
-    /// The training pass with the detail crop `crop` (see [`crop_box`]).
+    /// The training pass with the detail crop `crop` (see [`crop_box`]), which must be half of
+    /// each side with its corner on multiples of [`HRDA_CROP_DIVISIBLE`], inside the image.
     pub fn forward_train(&self, x: &Tensor, crop: CropBox, mode: Mode) -> Result<HrdaOutputs> {
         let (h, w) = self.check(x)?;
+        let d = HRDA_CROP_DIVISIBLE;
+        let fits = crop.y2 - crop.y1.min(crop.y2) == h / 2 && crop.x2 - crop.x1.min(crop.x2) == w / 2;
+        if !fits || crop.y2 > h || crop.x2 > w || !crop.y1.is_multiple_of(d) || !crop.x1.is_multiple_of(d) {
+            candle_core::bail!(
+                "HRDA: the detail crop {crop:?} must be half of the {h}×{w} input on each side, inside it, its corner on multiples of {d}"
+            )
+        }
         let (att, lr) = self.context(x, mode)?;
         let feats = self.features(&crop.crop(x)?, Self::seed(mode, 4).0)?;
         let detail = self.head.forward(&feats, mode, Self::seed(mode, 5).1)?;

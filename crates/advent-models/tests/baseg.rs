@@ -33,6 +33,7 @@ struct Positive;
 
 impl EdgeSource for Positive {
     fn edges(&self, frame: &Tensor) -> Result<Tensor> {
+        assert_eq!(frame.dim(1)?, 3, "the edge source sees the current frame alone");
         frame.narrow(1, 0, 1)?.gt(0.0)?.to_dtype(frame.dtype())?.affine(255.0, 0.0)
     }
 }

@@ -152,6 +152,12 @@ fn shapes_and_seeded_training() -> Result<()> {
     let far = |t: &candle_core::Tensor| t.narrow(2, 0, 6)?.narrow(3, 17, 15);
     assert_eq!(max_abs_diff(&far(&a)?, &far(&b)?)?, 0.0, "outside both crops");
     assert!(max_abs_diff(&a, &b)? > 0.0, "inside them the detail pass counts");
+    // On 64×128: a corner off the grid of 8, a crop past the bottom, a crop of the wrong size.
+    let bad = [(4, 36, 0, 64), (40, 72, 0, 64), (0, 16, 0, 64)].map(|(y1, y2, x1, x2)| CropBox { y1, y2, x1, x2 });
+    for bad in bad {
+        let err = net.forward_train(&x, bad, Mode::Eval).expect_err("a bad crop");
+        assert!(err.to_string().contains("detail crop"), "{err}");
+    }
     let err = net.forward_eval(&rand_tensor(&[1, 9, 48, 64], 1, &dev)?).expect_err("48");
     assert!(err.to_string().contains("multiples of 32"), "{err}");
     let (_, mit) = build(&cfg(3, 4, 0.25, HrdaEncoder::MitB0), DType::F32, &dev)?;

@@ -733,6 +733,21 @@ impl Config {
                 format!("only hrda offers a choice of encoder; {arch} has its own: leave it at \"default\""),
             );
         }
+        let fi = self.lsm.enabled && self.lsm.policy == Policy::Fi;
+        if fi && self.model.arch == Arch::BaSeg {
+            return bad(
+                "lsm.policy",
+                "\"fi\" is not built for baseg, whose heads read every stage of an encoder with its own stem: use \"ce\""
+                    .to_string(),
+            );
+        }
+        if fi && self.model.arch == Arch::Hrda {
+            return bad(
+                "lsm.policy",
+                "\"fi\" is not built for hrda, which runs its encoder on two inputs of other sizes: use \"ce\""
+                    .to_string(),
+            );
+        }
         let resnet_hrda = self.model.arch == Arch::Hrda && self.model.encoder == EncoderChoice::Resnet;
         if self.model.arch != Arch::DeepLabV3Plus && !resnet_hrda {
             let arch = self.model.arch.as_str();
@@ -742,20 +757,7 @@ impl Config {
                     format!("{arch} has its own encoder; leave model.backbone at its default"),
                 );
             }
-            if self.lsm.enabled && self.lsm.policy == Policy::Fi && self.model.arch == Arch::BaSeg {
-                return bad(
-                    "lsm.policy",
-                    "\"fi\" is not built for baseg, whose heads read every stage of an encoder with its own stem: use \"ce\"".to_string(),
-                );
-            }
-            if self.lsm.enabled && self.lsm.policy == Policy::Fi && self.model.arch == Arch::Hrda {
-                return bad(
-                    "lsm.policy",
-                    "\"fi\" is not built for hrda, which runs its encoder on two inputs of other sizes: use \"ce\""
-                        .to_string(),
-                );
-            }
-            if self.lsm.enabled && self.lsm.policy == Policy::Fi && !self.model.arch.has_encoder() {
+            if fi && !self.model.arch.has_encoder() {
                 return bad(
                     "lsm.policy",
                     format!(
@@ -763,6 +765,16 @@ impl Config {
                     ),
                 );
             }
+        }
+        let [side_h, side_w] = self.data.size;
+        let min = advent_models::HRDA_MIN_SIDE;
+        if self.model.arch == Arch::Hrda && !resnet_hrda && (side_h < min || side_w < min) {
+            return bad(
+                "data.size",
+                format!(
+                    "[{side_h}, {side_w}] is too small for hrda with a MiT encoder: at least {min} a side (its context pass at half size must fit MiT's 8× spatial reduction)"
+                ),
+            );
         }
         let [h, w] = self.data.size;
         if h % 32 != 0 || w % 32 != 0 {

@@ -42,6 +42,8 @@ fn impossible_values_name_their_key() {
     check_rejected(&["model.arch=hrda", "model.encoder=mit-b7"], "model.encoder");
     check_rejected(&["model.arch=hrda", "model.backbone=resnet34"], "model.backbone");
     check_rejected(&["model.arch=hrda", "lsm.policy=fi"], "lsm.policy");
+    check_rejected(&["model.arch=hrda", "model.encoder=resnet", "lsm.policy=fi"], "lsm.policy");
+    check_rejected(&["model.arch=hrda", "data.size=[32, 64]"], "data.size");
     let hrda = |s: &[&str]| Config::load(Some(Preset::Quick), None, &sets(s)).unwrap().hrda_config(5).encoder;
     assert_eq!(hrda(&["model.arch=hrda"]), advent_models::HrdaEncoder::MitB0);
     assert_eq!(hrda(&["model.arch=hrda", "model.encoder=mit-b5"]), advent_models::HrdaEncoder::MitB5);
