@@ -223,7 +223,7 @@ impl Head {
     }
 }
 
-/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer, BASeg) segmentation model with the LSM off, CE or FI.
+/// A DeepLabv3+ (or SegNet, BiSeNetV2, AttaNet, TopFormer, SeaFormer, BASeg, HRDA) segmentation model with the LSM off, CE or FI.
 #[derive(Clone, Debug)]
 pub struct LsmModel {
     lsm: Option<LsmConfig>,
@@ -356,7 +356,7 @@ impl LsmModel {
     }
 
     /// [`LsmModel::forward`] and, with `aux`, the auxiliary heads' logits (B, classes, H, W)
-    /// of a model that has them (BiSeNetV2's four; none for the others): what training's
+    /// of a model that has them (BiSeNetV2's four, AttaNet's two, BASeg's one): what training's
     /// loss needs.
     pub fn forward_with_aux(&self, window: &[Tensor], mode: Mode, aux: bool) -> Result<(Tensor, Vec<Tensor>)> {
         let o = self.forward_outputs(window, mode, aux)?;

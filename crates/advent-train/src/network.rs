@@ -157,8 +157,10 @@ impl Network {
     /// weight [`AUX_WEIGHT`]. The per-pixel loss is the model's [`PixelLoss`]. BASeg's
     /// auxiliary output takes the plain cross-entropy at [`BASEG_AUX_WEIGHT`], and its edge
     /// logits the class-balanced BCE against the labels' boundaries (advent-data's, radius
-    /// [`BASEG_BOUNDARY_RADIUS`]) at [`BASEG_EDGE_WEIGHT`]. HRDA's loss is 0.9 of that and 0.1
-    /// of the cross-entropy of its detail logits on the crop's labels.
+    /// [`BASEG_BOUNDARY_RADIUS`]) at [`BASEG_EDGE_WEIGHT`]. HRDA's loss is 0.9 of that (the
+    /// regularizers' terms included, where URs or VRs are on) and 0.1 of the cross-entropy of
+    /// its detail logits on the crop's labels; its cross-entropy is the project's, the mean over
+    /// labelled pixels, where the reference's mmseg 0.16 divides by every pixel.
     pub fn train_loss(&self, frames: &[Tensor], labels: &Tensor, step: u64) -> Result<Tensor> {
         let mode = Mode::Train { dropout_seed: seed_of(self.seed, Stream::Dropout, step) };
         let out = self.model.forward_outputs(frames, mode, true)?;
