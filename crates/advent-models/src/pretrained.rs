@@ -9,6 +9,9 @@
 //!   `layer1.0.bn1.running_mean`, ...): every name gets the prefix of the model's ResNet
 //!   (one of [`ENCODER_ROOTS`]: smp's `encoder.`, as smp's `ResNetEncoder` loads it, or
 //!   AttaNet's `head.resnet.`, as its reference loads ImageNet weights); `fc.*` is ignored.
+//! - **SegFormer MiT** (`mit_b0.pth`: `patch_embed1.proj.weight`, `block1.0.attn.q.weight`,
+//!   ...): every name gets HRDA's encoder root `backbone.`, as HRDA loads ImageNet weights;
+//!   the classification `head.*` is ignored.
 //! - **smp model** (`DeepLabV3Plus(...).state_dict()`): names as they are.
 //! - **a model of this project** (a checkpoint's weights, handed over by advent-train).
 //!
@@ -52,7 +55,7 @@ pub enum PretrainedError {
         path: PathBuf,
     },
     /// No tensor of the file names a variable of the model.
-    #[error("{}: none of its {count} tensors names a variable of the model (its names start like `{example}`; expected torchvision ResNet names such as `conv1.weight` or the model's own such as `encoder.conv1.weight`)", path.display())]
+    #[error("{}: none of its {count} tensors names a variable of the model (its names start like `{example}`; expected torchvision ResNet names such as `conv1.weight`, SegFormer MiT names such as `patch_embed1.proj.weight`, or the model's own such as `encoder.conv1.weight`)", path.display())]
     NothingMatches {
         /// The file.
         path: PathBuf,
@@ -103,9 +106,11 @@ pub type Result<T> = std::result::Result<T, PretrainedError>;
 /// How a file's names were read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Naming {
-    /// torchvision's ResNet names, put under the model's encoder root (`encoder.` or
-    /// `head.resnet.`).
+    /// torchvision's ResNet names, put under the model's encoder root (`encoder.`,
+    /// `head.resnet.` or `backbone.`).
     Torchvision,
+    /// SegFormer's MiT names, put under the model's encoder root (HRDA's `backbone.`).
+    SegFormer,
     /// The model's own names (an smp state_dict or a checkpoint of this project).
     Model,
 }
@@ -115,7 +120,7 @@ pub enum Naming {
 pub struct Report {
     /// How the file's names were read.
     pub naming: Naming,
-    /// The model's main ResNet, one of [`ENCODER_ROOTS`] (where torchvision names go).
+    /// The model's main encoder, one of [`ENCODER_ROOTS`] (where an encoder's own names go).
     pub root: &'static str,
     /// Variables set from the tensor of the same name (after the prefix of `naming`).
     pub loaded: Vec<String>,
@@ -135,6 +140,7 @@ impl Report {
     pub fn summary(&self) -> String {
         let names = match self.naming {
             Naming::Torchvision => format!("torchvision ResNet names, put under `{}.`", self.root),
+            Naming::SegFormer => format!("SegFormer MiT names, put under `{}.`", self.root),
             Naming::Model => "the model's own names".to_string(),
         };
         let mut out = format!("loaded {} tensors ({names})", self.loaded.len() + self.expanded.len());
@@ -215,9 +221,12 @@ fn prefix(name: &str) -> &str {
         .unwrap_or_else(|| name.split('.').next().unwrap_or(name))
 }
 
-/// Where a model keeps its main ResNet: smp's `encoder` (DeepLabv3+), AttaNet's
-/// `head.resnet`.
-pub const ENCODER_ROOTS: [&str; 2] = ["encoder", "head.resnet"];
+/// Where a model keeps its main encoder: smp's `encoder` (DeepLabv3+), AttaNet's
+/// `head.resnet`, HRDA's `backbone` (a MiT or a ResNet).
+pub const ENCODER_ROOTS: [&str; 3] = ["encoder", "head.resnet", "backbone"];
+
+/// The first conv of an encoder in its own names: torchvision's ResNet, SegFormer's MiT.
+pub const ENCODER_STEMS: [&str; 2] = ["conv1.weight", "patch_embed1.proj.weight"];
 
 /// Encoders that get a copy of the file's main encoder when the file has none of their own.
 pub const EXTRA_ENCODERS: [&str; 2] = ["encoder_integral", "encoder_derivative"];
@@ -228,20 +237,27 @@ pub fn apply(varmap: &VarMap, tensors: Vec<(String, Tensor)>, path: &Path) -> Re
     let vars = varmap.data().lock().expect("the var map's lock is not poisoned");
     let count = tensors.len();
     let example = tensors.first().map(|t| t.0.clone()).unwrap_or_default();
-    let naming =
-        if tensors.iter().any(|(n, _)| vars.contains_key(n)) || !tensors.iter().any(|(n, _)| n == "conv1.weight") {
-            Naming::Model
-        } else {
-            Naming::Torchvision
-        };
-    // The model's main ResNet (smp's `encoder` unless only AttaNet's root is there).
-    let root = ENCODER_ROOTS.into_iter().find(|r| vars.contains_key(&format!("{r}.conv1.weight"))).unwrap_or("encoder");
+    let has = |stem: &str| tensors.iter().any(|(n, _)| n == stem);
+    let naming = if tensors.iter().any(|(n, _)| vars.contains_key(n)) {
+        Naming::Model
+    } else if has(ENCODER_STEMS[0]) {
+        Naming::Torchvision
+    } else if has(ENCODER_STEMS[1]) {
+        Naming::SegFormer
+    } else {
+        Naming::Model
+    };
+    // The model's main encoder (smp's `encoder` unless only another root is there).
+    let root = ENCODER_ROOTS
+        .into_iter()
+        .find(|r| ENCODER_STEMS.iter().any(|stem| vars.contains_key(&format!("{r}.{stem}"))))
+        .unwrap_or("encoder");
     // Model name → (file name, tensor).
     let mut file: BTreeMap<String, (String, Tensor)> = BTreeMap::new();
     let mut ignored = Vec::new();
     for (name, t) in tensors {
         let model_name = match naming {
-            Naming::Torchvision => format!("{root}.{name}"),
+            Naming::Torchvision | Naming::SegFormer => format!("{root}.{name}"),
             Naming::Model => name.clone(),
         };
         if name.ends_with("num_batches_tracked") || !vars.contains_key(&model_name) {
@@ -320,12 +336,14 @@ fn set_var(var: &Var, t: &Tensor, name: &str, path: &Path) -> Result<()> {
     var.set(&t).map_err(err)
 }
 
-/// For a first conv (`conv1.weight` directly under an encoder: `encoder.conv1.weight` or
-/// `head.resnet.conv1.weight`, not a block's) of shape (O, C, k, k) and a file tensor
+/// For a first conv (an [`ENCODER_STEMS`] name directly under an encoder root:
+/// `encoder.conv1.weight`, `head.resnet.conv1.weight`, `backbone.patch_embed1.proj.weight`; not
+/// a block's) of shape (O, C, k, k) and a file tensor
 /// (O, 3, k, k), the widened weight of smp's `patch_first_conv`; `None` for any other pair
 /// of shapes.
 fn widen_first_conv(name: &str, t: &Tensor, want: &[usize]) -> Option<candle_core::Result<Tensor>> {
-    let first_conv = name.strip_prefix(prefix(name)) == Some(".conv1.weight");
+    let rest = name.strip_prefix(prefix(name)).and_then(|r| r.strip_prefix('.'));
+    let first_conv = rest.is_some_and(|r| ENCODER_STEMS.contains(&r));
     let have = t.dims();
     let widenable = first_conv && have.len() == 4 && want.len() == 4 && have[1] == 3 && want[1] != 3;
     if !(widenable && have[0] == want[0] && have[2..] == want[2..]) {

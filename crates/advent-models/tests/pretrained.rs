@@ -233,3 +233,51 @@ fn a_malformed_archive_is_an_error_not_a_panic() {
     let e = pretrained::read(&bad).expect_err("malformed");
     assert!(matches!(e, PretrainedError::Read { .. }) && e.to_string().contains("stack-index-panic.pth"), "{e}");
 }
+
+/// HRDA keeps its MiT at `backbone`: a file of SegFormer's MiT names (the reference's, which
+/// tests/mit.rs checks ours against) with its classification `head.*` loads there, as HRDA
+/// loads ImageNet weights, every encoder variable set to the file's tensor; the heads are left
+/// and the file's head ignored, both said; LSM-CE's 9-channel patch embedding is widened. With
+/// HRDA's ResNet encoder a torchvision file goes under `backbone.` as well.
+#[test]
+fn segformer_mit_loads_under_hrdas_backbone() -> Result<()> {
+    use advent_models::{Hrda, HrdaConfig, HrdaEncoder, Mit, MitConfig, MitVariant};
+    let dev = Device::Cpu;
+    let mit_vm = VarMap::new();
+    Mit::new(&MitConfig::new(MitVariant::B0, 3, 0.25), VarBuilder::from_varmap(&mit_vm, DType::F32, &dev))?;
+    let mut tensors: std::collections::HashMap<String, Tensor> =
+        mit_vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let n = tensors.len();
+    tensors.insert("head.weight".into(), Tensor::zeros((1000, 64), DType::F32, &dev)?);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("mit_b0.safetensors");
+    candle_core::safetensors::save(&tensors, &file)?;
+    let hrda = |in_channels| -> Result<VarMap> {
+        let vm = VarMap::new();
+        let cfg = HrdaConfig { in_channels, num_classes: 5, width: 0.25, encoder: HrdaEncoder::MitB0 };
+        Hrda::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
+        Ok(vm)
+    };
+    let vm = hrda(3)?;
+    let report = load(&vm, &file).expect("the MiT file loads");
+    assert_eq!((report.naming, report.root), (Naming::SegFormer, "backbone"));
+    assert_eq!(report.loaded.len(), n);
+    assert!(report.summary().starts_with(&format!("loaded {n} tensors (SegFormer MiT names, put under `backbone.`)")));
+    assert_eq!(report.ignored, ["head.weight"]);
+    assert!(!report.untouched.is_empty() && report.untouched.iter().all(|n| n.starts_with("decode_head.")));
+    let vars = vm.data().lock().unwrap();
+    for name in ["block3.1.attn.kv.weight", "patch_embed1.proj.weight", "norm4.bias"] {
+        assert_eq!(max_abs_diff(vars[&format!("backbone.{name}")].as_tensor(), &tensors[name])?, 0.0, "{name}");
+    }
+    drop(vars);
+    let report = load(&hrda(9)?, &file).expect("loads");
+    assert_eq!(report.expanded, [("backbone.patch_embed1.proj.weight".to_string(), 9)]);
+    // With the ResNet encoder, a torchvision file goes under `backbone.` too.
+    let vm = VarMap::new();
+    let cfg =
+        HrdaConfig { in_channels: 3, num_classes: 5, width: 0.125, encoder: HrdaEncoder::ResNet(Backbone::ResNet18) };
+    Hrda::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
+    let report = load(&vm, &fixture("resnet18_w8.pth")).expect("the torchvision file loads");
+    assert_eq!((report.naming, report.root, report.loaded.len()), (Naming::Torchvision, "backbone", 100));
+    Ok(())
+}

@@ -238,7 +238,8 @@ pub struct ModelConfig {
     /// Width multiplier of the whole network (1.0 is the real one).
     pub width: f64,
     /// Initial weights, read by name before the first step (not on resume): a torchvision
-    /// ResNet `.pth`, an smp model's `state_dict` (`.pth` or `.safetensors`) or a checkpoint
+    /// ResNet `.pth`, a SegFormer MiT `.pth` (HRDA), an smp model's `state_dict` (`.pth` or
+    /// `.safetensors`) or a checkpoint
     /// of this project (its weights only); see `advent_models::pretrained`. A relative path
     /// is taken from the working directory. `""` (the default): the seeded initialisation
     /// alone.
