@@ -252,7 +252,7 @@ impl LsmModel {
     /// SegNet with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn segnet(cfg: &SegNetConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        let in_channels = network_input(cfg.in_channels, lsm, Some("SegNet"))?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some(LsmError::FiUnsupported("SegNet")))?;
         let net = SegNet::new(&SegNetConfig { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::SegNet(net), fi: None })
     }
@@ -260,7 +260,7 @@ impl LsmModel {
     /// BiSeNetV2 with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn bisenetv2(cfg: &BiSeNetV2Config, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        let in_channels = network_input(cfg.in_channels, lsm, Some("BiSeNetV2"))?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some(LsmError::FiUnsupported("BiSeNetV2")))?;
         let net = BiSeNetV2::new(&BiSeNetV2Config { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::BiSeNet(Box::new(net)), fi: None })
     }
@@ -268,7 +268,7 @@ impl LsmModel {
     /// TopFormer with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn topformer(cfg: &TopFormerConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        let in_channels = network_input(cfg.in_channels, lsm, Some("TopFormer"))?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some(LsmError::FiUnsupported("TopFormer")))?;
         let net = TopFormer::new(&TopFormerConfig { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::TopFormer(Box::new(net)), fi: None })
     }
@@ -276,7 +276,7 @@ impl LsmModel {
     /// SeaFormer with the LSM off or CE (`cfg` with 3 input channels; CE makes them 9). FI is
     /// [`LsmError::FiUnsupported`].
     pub fn seaformer(cfg: &SeaFormerConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        let in_channels = network_input(cfg.in_channels, lsm, Some("SeaFormer"))?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some(LsmError::FiUnsupported("SeaFormer")))?;
         let net = SeaFormer::new(&SeaFormerConfig { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::SeaFormer(Box::new(net)), fi: None })
     }
@@ -291,10 +291,7 @@ impl LsmModel {
         lsm: Option<LsmConfig>,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if lsm.is_some_and(|l| l.policy == Policy::Fi) {
-            return Err(wrap(LsmError::FiNotBuilt("BASeg")));
-        }
-        let in_channels = network_input(cfg.in_channels, lsm, None)?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some(LsmError::FiNotBuilt("BASeg")))?;
         let net = BaSeg::new(&BaSegConfig { in_channels, ..cfg.clone() }, edges, vb)?;
         Ok(Self { lsm, head: Head::BaSeg(Box::new(net)), fi: None })
     }
@@ -303,10 +300,7 @@ impl LsmModel {
     /// [`LsmError::FiNotBuilt`]: HRDA runs its encoder on two inputs of other sizes, which FI's
     /// fusion of three encoders is not built for.
     pub fn hrda(cfg: &HrdaConfig, lsm: Option<LsmConfig>, vb: VarBuilder) -> Result<Self> {
-        if lsm.is_some_and(|l| l.policy == Policy::Fi) {
-            return Err(wrap(LsmError::FiNotBuilt("HRDA")));
-        }
-        let in_channels = network_input(cfg.in_channels, lsm, None)?;
+        let in_channels = network_input(cfg.in_channels, lsm, Some(LsmError::FiNotBuilt("HRDA")))?;
         let net = Hrda::new(&HrdaConfig { in_channels, ..cfg.clone() }, vb)?;
         Ok(Self { lsm, head: Head::Hrda(Box::new(net)), fi: None })
     }
@@ -458,15 +452,15 @@ impl LsmModel {
 
 /// The input channels of the network under `lsm`, given the plain model's `in_channels`
 /// (which must be 3): 9 under CE, 3 off or under FI (each encoder takes one unit). A network
-/// without an encoder to triple names itself in `no_encoder`, and FI is refused for it.
-fn network_input(in_channels: usize, lsm: Option<LsmConfig>, no_encoder: Option<&'static str>) -> Result<usize> {
+/// FI is not built for gives the error that refuses it in `refuse_fi`.
+fn network_input(in_channels: usize, lsm: Option<LsmConfig>, refuse_fi: Option<LsmError>) -> Result<usize> {
     if in_channels != 3 {
         return Err(wrap(LsmError::InChannels(in_channels)));
     }
     let Some(l) = lsm else { return Ok(3) };
     l.validate().map_err(wrap)?;
-    match (l.policy, no_encoder) {
-        (Policy::Fi, Some(name)) => Err(wrap(LsmError::FiUnsupported(name))),
+    match (l.policy, refuse_fi) {
+        (Policy::Fi, Some(e)) => Err(wrap(e)),
         (Policy::Fi, None) => Ok(3),
         (Policy::Ce, _) => Ok(9),
     }

@@ -90,11 +90,7 @@ impl BaSegConfig {
     /// An error unless the width is positive and finite and there are input channels and
     /// classes.
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
-        self.encoder().validate()?;
-        if self.num_classes == 0 {
-            return Err(ConfigError::NumClasses);
-        }
-        Ok(())
+        ConfigError::check(self.width, self.in_channels, self.num_classes)
     }
 
     /// The ResNet-101 stages' configuration (output stride 8; its own stem is not built).

@@ -185,10 +185,22 @@ impl Arch {
         }
     }
 
-    /// Whether the model has a ResNet encoder and a decoder to fuse three encoders for
-    /// (`lsm.policy = "fi"`).
-    pub fn has_encoder(self) -> bool {
-        matches!(self, Arch::DeepLabV3Plus | Arch::AttaNet)
+    /// Why `lsm.policy = "fi"` is refused for this model, `None` where FI is built (DeepLabv3+,
+    /// AttaNet).
+    pub fn fi_refusal(self) -> Option<String> {
+        let arch = self.as_str();
+        match self {
+            Arch::DeepLabV3Plus | Arch::AttaNet => None,
+            Arch::BaSeg => Some(format!(
+                "\"fi\" is not built for {arch}, whose heads read every stage of an encoder with its own stem: use \"ce\""
+            )),
+            Arch::Hrda => Some(format!(
+                "\"fi\" is not built for {arch}, which runs its encoder on two inputs of other sizes: use \"ce\""
+            )),
+            Arch::SegNet | Arch::BiSeNetV2 | Arch::TopFormer | Arch::SeaFormer => Some(format!(
+                "\"fi\" fuses three ResNet encoders at layer1 and layer4, which {arch} does not have: use \"ce\""
+            )),
+        }
     }
 }
 
@@ -734,20 +746,10 @@ impl Config {
                 format!("only hrda offers a choice of encoder; {arch} has its own: leave it at \"default\""),
             );
         }
-        let fi = self.lsm.enabled && self.lsm.policy == Policy::Fi;
-        if fi && self.model.arch == Arch::BaSeg {
-            return bad(
-                "lsm.policy",
-                "\"fi\" is not built for baseg, whose heads read every stage of an encoder with its own stem: use \"ce\""
-                    .to_string(),
-            );
-        }
-        if fi && self.model.arch == Arch::Hrda {
-            return bad(
-                "lsm.policy",
-                "\"fi\" is not built for hrda, which runs its encoder on two inputs of other sizes: use \"ce\""
-                    .to_string(),
-            );
+        if self.lsm.enabled && self.lsm.policy == Policy::Fi {
+            if let Some(why) = self.model.arch.fi_refusal() {
+                return bad("lsm.policy", why);
+            }
         }
         let resnet_hrda = self.model.arch == Arch::Hrda && self.model.encoder == EncoderChoice::Resnet;
         if self.model.arch != Arch::DeepLabV3Plus && !resnet_hrda {
@@ -756,14 +758,6 @@ impl Config {
                 return bad(
                     "model.backbone",
                     format!("{arch} has its own encoder; leave model.backbone at its default"),
-                );
-            }
-            if fi && !self.model.arch.has_encoder() {
-                return bad(
-                    "lsm.policy",
-                    format!(
-                        "\"fi\" fuses three ResNet encoders at layer1 and layer4, which {arch} does not have: use \"ce\""
-                    ),
                 );
             }
         }
