@@ -13,20 +13,22 @@
 //! - `Tensor::conv2d_with_algo` (`src/conv.rs`) runs groups > 1 as `chunk` + one conv per
 //!   group + `cat`: a depthwise conv over C channels is C tiny convs.
 //!
-//! How: the forward is our parallel im2col and one batched gemm (candle's matmul) straight
-//! into NCHW, on detached tensors, attached to the graph by a custom op whose backward lays
-//! the batch side by side, `cols` (C·kh·kw, B·Ho·Wo) and `G` (Cout, B·Ho·Wo), and does
-//! `dWᵀ = cols · Gᵀ` and `dX = col2im(Wᵀ · G)`: two gemms for the whole batch, each in the
-//! orientation gemm runs fastest (`examples/bench_conv`). On other devices [`conv2d`] is
+//! How: image by image, our im2col and one gemm (the gemm crate, called through `matmul`
+//! with the operands read in place) straight into NCHW; the backward is `Wᵀ · G` and col2im
+//! for the input gradient and `G · colsᵀ` accumulated over the images for the weight's. The
+//! images run in parallel, a run of them on each thread with one reused columns buffer, so
+//! the batch's columns never exist at once and each product stays in cache (a lone image's
+//! products use all the threads instead). On other devices [`conv2d`] is
 //! candle's conv2d ([`conv2d_taps`] for shapes where candle's backward fails) and
 //! [`depthwise_conv2d`] a composition of shifted strided views (module `pool`'s windows),
 //! both differentiable there.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::cpu::{slice, CpuOut};
+use crate::cpu::{slice, CpuOut, Real};
+use crate::matmul::{gemm, Mat};
 
 /// Stride, padding and dilation of a convolution (the same along both axes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -149,8 +151,9 @@ fn fast(x: &Tensor, w: &Tensor) -> bool {
 
 /// Dense 2-D convolution, `x` (B, C, H, W) with `weight` (Cout, C, kh, kw) → (B, Cout, Ho, Wo),
 /// PyTorch's `F.conv2d(x, weight, None, stride, padding, dilation, groups=1)`. On CPU
-/// (f32/f64) its backward runs through gemm and leaves out the input gradient when `x`
-/// depends on no variable (`Tensor::track_op`); elsewhere it is [`conv2d_portable`].
+/// (f32/f64) its forward and backward are our im2col and gemm kernels ([`Conv2dGemm`]), and
+/// the input gradient is left out when `x` depends on no variable (`Tensor::track_op`);
+/// elsewhere it is [`conv2d_portable`].
 pub fn conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
     let (_, c, _, _) = x.dims4()?;
     let (_, wc, kh, kw) = weight.dims4()?;
@@ -161,28 +164,7 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
     if !fast(x, weight) {
         return conv2d_portable(x, weight, p);
     }
-    let y = forward_gemm(&x.detach().contiguous()?, &weight.detach().contiguous()?, geom)?;
-    x.apply_op2(weight, Conv2dGemm { geom, y: std::sync::Mutex::new(Some(y)) })
-}
-
-/// The forward on CPU: the whole batch's columns (B, C·kh·kw, Ho·Wo) by [`Im2Col`] in
-/// parallel (a 1×1 stride-1 unpadded conv reads the input as it is), then one batched gemm
-/// with the weight (Cout, C·kh·kw) broadcast over the batch, straight into NCHW. candle's own
-/// conv2d does the same product but builds its columns on one thread and then copies its
-/// (B, Ho·Wo, Cout) result into NCHW.
-fn forward_gemm(x: &Tensor, weight: &Tensor, g: Geom) -> Result<Tensor> {
-    let b = x.dim(0)?;
-    let cout = weight.dim(0)?;
-    let k = g.c * g.kh * g.kw;
-    let pointwise = g.kh == 1 && g.kw == 1 && g.p.stride == 1 && g.p.padding == 0;
-    let cols = if pointwise {
-        x.reshape((b, g.c, g.h * g.w))?
-    } else {
-        x.apply_op1_no_bwd(&Im2Col { g, batch_cols: false })?.reshape((b, k, g.ho * g.wo))?
-    };
-    let w = weight.reshape((1, cout, k))?.broadcast_as((b, cout, k))?;
-    // (B, Cout, Ho·Wo)
-    w.matmul(&cols)?.reshape((b, cout, g.ho, g.wo))
+    x.contiguous()?.apply_op2(&weight.contiguous()?, Conv2dGemm(geom))
 }
 
 /// [`conv2d`] without the CPU backward (what non-CPU devices run): candle's conv2d where its
@@ -230,15 +212,117 @@ pub fn conv2d_taps(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor>
     sum.reshape((b, ho, wo, cout))?.permute((0, 3, 1, 2))?.contiguous()
 }
 
-/// Attaches candle's forward result to `x` and `weight` with a gemm backward. The result is
-/// handed over once, in the forward, and not kept by the graph (only `x` and `weight` are).
-struct Conv2dGemm {
-    geom: Geom,
-    y: std::sync::Mutex<Option<Tensor>>,
+impl Geom {
+    /// Rows of the columns matrix: C·kh·kw.
+    fn k(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+
+    /// A 1×1 stride-1 unpadded conv, whose image is its own columns.
+    fn pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.p.stride == 1 && self.p.padding == 0
+    }
 }
 
-fn take_out<T: WithDType>(y: &Tensor) -> Result<(CpuStorage, Shape)> {
-    Ok((T::to_cpu_storage_owned(y.flatten_all()?.to_vec1::<T>()?), y.shape().clone()))
+/// The batch's images `0..n`, cut into contiguous runs processed in parallel, one run a
+/// thread (fewer threads, more each, when the batch is smaller than the pool):
+/// `f(first image of the run, the run's part of out, threads for each of its products)`,
+/// `out` holding `per_image` cells an image. No image's result depends on the others', so
+/// the cut does not change any value.
+fn in_runs<T: Send>(
+    out: &mut [T],
+    per_image: usize,
+    n: usize,
+    f: impl Fn(usize, &mut [T], usize) -> Result<()> + Sync,
+) -> Result<()> {
+    let threads = rayon::current_num_threads().max(1);
+    let runs = n.clamp(1, threads);
+    let (len, inner) = (n.div_ceil(runs), (threads / runs).max(1));
+    out.par_chunks_mut((len * per_image).max(1)).enumerate().map(|(r, o)| f(r * len, o, inner)).collect()
+}
+
+/// One image (C, H, W) → its columns (C·kh·kw, Ho·Wo), every cell written: row (c, i, j),
+/// column (oh, ow) holds the cell that tap (i, j) of output (oh, ow) reads, 0 on padding.
+/// Rows are filled in parallel when `threads` > 1.
+fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], threads: usize) {
+    let (kk, hw) = (g.kh * g.kw, g.h * g.w);
+    let fill = |(row, out): (usize, &mut [T])| {
+        let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
+        let plane = &x[c * hw..(c + 1) * hw];
+        let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+        for (oh, seg) in out.chunks_exact_mut(g.wo).enumerate() {
+            let Some(sh) = Geom::src(oh, i, g.p, g.h) else {
+                seg.fill(T::zero());
+                continue;
+            };
+            seg[..lo].fill(T::zero());
+            seg[hi..].fill(T::zero());
+            read_cells(&mut seg[lo..hi], &plane[sh * g.w..(sh + 1) * g.w], first, g.p.stride, |d, v| *d = v);
+        }
+    };
+    let row = g.ho * g.wo;
+    if threads > 1 {
+        cols.par_chunks_mut(row).enumerate().for_each(fill);
+    } else {
+        cols.chunks_mut(row).enumerate().for_each(fill);
+    }
+}
+
+/// The adjoint of [`im2col`]: one image's columns (C·kh·kw, Ho·Wo) added into its input
+/// gradient (C, H, W), each entry to the cell it was read from. Planes in parallel when
+/// `threads` > 1.
+fn col2im<T: WithDType>(cols: &[T], g: Geom, dx: &mut [T], threads: usize) {
+    let (kk, howo) = (g.kh * g.kw, g.ho * g.wo);
+    let add = |(c, plane): (usize, &mut [T])| {
+        for q in 0..kk {
+            let (i, j) = (q / g.kw, q % g.kw);
+            let col = &cols[(c * kk + q) * howo..(c * kk + q + 1) * howo];
+            let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+            for oh in 0..g.ho {
+                let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                let line = &mut plane[sh * g.w..(sh + 1) * g.w];
+                write_cells(line, first, g.p.stride, &col[oh * g.wo + lo..oh * g.wo + hi], |d, v| *d += v);
+            }
+        }
+    };
+    let plane = g.h * g.w;
+    if threads > 1 {
+        dx.par_chunks_mut(plane).enumerate().for_each(add);
+    } else {
+        dx.chunks_mut(plane).enumerate().for_each(add);
+    }
+}
+
+/// The dense conv on CPU: (x (B, C, H, W), w (Cout, C, kh, kw)) → (B, Cout, Ho, Wo). Image by
+/// image, the product of the weight (Cout, C·kh·kw) and the image's [`im2col`] columns
+/// (C·kh·kw, Ho·Wo) is written straight into the image's NCHW output; images run in parallel,
+/// each run of them reusing one columns buffer, so the batch's columns never exist at once.
+/// Backward: [`ConvInputGrad`] and [`ConvWeightGrad`], each left out when nothing needs it.
+struct Conv2dGemm(Geom);
+
+impl Conv2dGemm {
+    fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
+        let g = self.0;
+        let (x, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[0], g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        let weight = Mat::rows(w, cout, k);
+        let mut y = vec![T::zero(); b * cout * howo];
+        in_runs(&mut y, cout * howo, b, |first, ys, threads| {
+            let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
+            for (n, yb) in ys.chunks_mut(cout * howo).enumerate() {
+                let xb = &x[(first + n) * chw..(first + n + 1) * chw];
+                let rhs = if g.pointwise() {
+                    xb
+                } else {
+                    im2col(xb, g, &mut cols, threads);
+                    &cols
+                };
+                gemm(yb, false, weight, Mat::rows(rhs, k, howo), threads)?;
+            }
+            Ok(())
+        })?;
+        Ok((T::to_cpu_storage_owned(y), Shape::from((b, cout, g.ho, g.wo))))
+    }
 }
 
 impl CustomOp2 for Conv2dGemm {
@@ -246,10 +330,8 @@ impl CustomOp2 for Conv2dGemm {
         "advent-conv2d"
     }
 
-    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
-        let y = self.y.lock().map_err(|_| candle_core::Error::Msg("conv2d: poisoned lock".into()))?.take();
-        let Some(y) = y else { bail!("conv2d: the forward result was already taken") };
-        float_dispatch!(y.dtype(), "conv2d", |T| take_out::<T>(&y))
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s1.dtype(), "conv2d", |T| self.run::<T>(s1, l1, s2, l2))
     }
 
     fn bwd(
@@ -259,117 +341,106 @@ impl CustomOp2 for Conv2dGemm {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let g = self.geom;
-        let (b, cout, ho, wo) = grad.dims4()?;
-        let ckk = g.c * g.kh * g.kw;
-        let w2 = weight.reshape((cout, ckk))?; // (Cout, C·kh·kw)
-        let w2t = w2.t()?; // (C·kh·kw, Cout)
-                           // Leave out what nothing needs: the image's gradient, a frozen weight's.
-        let (want_dx, want_dw) = (x.track_op(), weight.track_op());
-        let x = x.detach().contiguous()?;
+        // Leave out what nothing needs: the image's gradient, a frozen weight's.
         let grad = grad.contiguous()?;
-        // dWᵀ = cols · Gᵀ with the whole batch side by side, (C·kh·kw, B·Ho·Wo) · (B·Ho·Wo, Cout),
-        // transposed once at the end. gemm runs this tall product with its one long reduction
-        // 4× faster than the short, wide G · colsᵀ (`examples/bench_conv`), and one product
-        // over the batch writes the (C·kh·kw, Cout) result once instead of once per image
-        // (3× faster for ResNet's layer4 at 128×256, where each image has 32 positions).
-        let gt = grad.transpose(0, 1)?.contiguous()?.reshape((cout, b * ho * wo))?; // (Cout, B·Ho·Wo)
-        let dw = if want_dw {
-            let cols = x.apply_op1_no_bwd(&Im2Col { g, batch_cols: true })?; // (C·kh·kw, B·Ho·Wo)
-            Some(cols.matmul(&gt.t()?)?.t()?.contiguous()?.reshape(weight.dims())?)
-        } else {
-            None
-        };
-        // dX = col2im(Wᵀ · G), one product for the batch, scattered image by image.
-        let dx = if want_dx { Some(w2t.matmul(&gt)?.apply_op1_no_bwd(&Col2Im(g))?) } else { None };
+        let dw = if weight.track_op() { Some(x.apply_op2_no_bwd(&grad, &ConvWeightGrad(self.0))?) } else { None };
+        let dx = if x.track_op() { Some(grad.apply_op2_no_bwd(weight, &ConvInputGrad(self.0))?) } else { None };
         Ok((dx, dw))
     }
 }
 
-/// Images (B, C, H, W) → their columns (B·C·kh·kw, Ho·Wo): row (b, c, i, j), column
-/// (oh, ow) holds the input cell tap (i, j) of output (oh, ow) of image b reads, 0 on padding.
-/// With `batch_cols` the images sit side by side instead, (C·kh·kw, B·Ho·Wo): row (c, i, j),
-/// column (b, oh, ow), the left operand of the weight gradient's one gemm over the batch.
-struct Im2Col {
-    g: Geom,
-    batch_cols: bool,
-}
+/// The input gradient of [`Conv2dGemm`]: (grad (B, Cout, Ho, Wo), w) → (B, C, H, W). Image by
+/// image, `Wᵀ · G` (C·kh·kw, Ho·Wo) with the weight read transposed in place, then
+/// [`col2im`] into the image's gradient (a pointwise conv's product is that gradient);
+/// images in parallel as in the forward.
+struct ConvInputGrad(Geom);
 
-impl Im2Col {
-    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = self.g;
-        let x = slice::<T>(s, l)?;
-        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let planes = x.len() / hw;
-        let rows = planes * kk;
-        let images = planes / g.c.max(1);
-        let mut out = vec![T::zero(); rows * howo];
-        out.par_chunks_mut(howo).enumerate().for_each(|(seg, out)| {
-            // Segment (b, c, i, j), or (c, i, j, b) with `batch_cols`: plane b·C + c.
-            let (row, b) =
-                if self.batch_cols { (seg / images, seg % images) } else { (seg % (g.c * kk), seg / (g.c * kk)) };
-            let (plane, i, j) = (b * g.c + row / kk, row % kk / g.kw, row % g.kw);
-            let plane = &x[plane * hw..(plane + 1) * hw];
-            for oh in 0..g.ho {
-                let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
-                let line = &plane[sh * g.w..(sh + 1) * g.w];
-                let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                read_cells(&mut out[oh * g.wo + lo..oh * g.wo + hi], line, first, g.p.stride, |d, v| *d = v);
-            }
-        });
-        let shape = if self.batch_cols { Shape::from((g.c * kk, images * howo)) } else { Shape::from((rows, howo)) };
-        Ok((T::to_cpu_storage_owned(out), shape))
-    }
-}
-
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "advent-im2col"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s.dtype(), "im2col", |T| self.run::<T>(s, l))
-    }
-}
-
-/// Columns with the images side by side (C·kh·kw, B·Ho·Wo) → the input gradient
-/// (B, C, H, W): each entry added to the input cell it was read from (the adjoint of
-/// [`Im2Col`] with `batch_cols`).
-struct Col2Im(Geom);
-
-impl Col2Im {
-    fn run<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+impl ConvInputGrad {
+    fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let g = self.0;
-        let cols = slice::<T>(s, l)?;
-        let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
-        let images = cols.len() / (g.c * kk * howo).max(1);
-        let mut out = vec![T::zero(); images * g.c * hw];
-        out.par_chunks_mut(hw).enumerate().for_each(|(plane_idx, plane)| {
-            let (b, c) = (plane_idx / g.c, plane_idx % g.c);
-            for q in 0..kk {
-                let (i, j) = (q / g.kw, q % g.kw);
-                // Row (c, i, j), the segment of image b.
-                let at = ((c * kk + q) * images + b) * howo;
-                let col = &cols[at..at + howo];
-                for oh in 0..g.ho {
-                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
-                    let line = &mut plane[sh * g.w..(sh + 1) * g.w];
-                    let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-                    write_cells(line, first, g.p.stride, &col[oh * g.wo + lo..oh * g.wo + hi], |d, v| *d += v);
+        let (dy, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[0], g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        let wt = Mat::rows(w, cout, k).t(); // (C·kh·kw, Cout)
+        let mut dx = vec![T::zero(); b * chw];
+        in_runs(&mut dx, chw, b, |first, dxs, threads| {
+            let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
+            for (n, dxb) in dxs.chunks_mut(chw).enumerate() {
+                let gb = Mat::rows(&dy[(first + n) * cout * howo..(first + n + 1) * cout * howo], cout, howo);
+                if g.pointwise() {
+                    gemm(dxb, false, wt, gb, threads)?;
+                } else {
+                    gemm(&mut cols, false, wt, gb, threads)?;
+                    col2im(&cols, g, dxb, threads);
                 }
             }
-        });
-        Ok((T::to_cpu_storage_owned(out), Shape::from((images, g.c, g.h, g.w))))
+            Ok(())
+        })?;
+        Ok((T::to_cpu_storage_owned(dx), Shape::from((b, g.c, g.h, g.w))))
     }
 }
 
-impl CustomOp1 for Col2Im {
+impl CustomOp2 for ConvInputGrad {
     fn name(&self) -> &'static str {
-        "advent-col2im"
+        "advent-conv2d-input-grad"
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        float_dispatch!(s.dtype(), "col2im", |T| self.run::<T>(s, l))
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s1.dtype(), "conv2d backward", |T| self.run::<T>(s1, l1, s2, l2))
+    }
+}
+
+/// How many partial sums the weight gradient's batch is cut into: a constant, not the thread
+/// count, so that the order of the sum over images, and with it every bit of the result,
+/// is the same on every machine.
+const WEIGHT_GRAD_RUNS: usize = 2;
+
+/// The weight gradient of [`Conv2dGemm`]: (x (B, C, H, W), grad (B, Cout, Ho, Wo)) →
+/// (Cout, C, kh, kw), `Σ_b G_b · cols_bᵀ`. The batch is cut into [`WEIGHT_GRAD_RUNS`] runs of
+/// images computed in parallel, each accumulating its images in order into a partial sum
+/// (gemm with β = 1, the columns read transposed in place), and the partial sums are added
+/// in order.
+struct ConvWeightGrad(Geom);
+
+impl ConvWeightGrad {
+    fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
+        let g = self.0;
+        let (x, dy) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
+        let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[1], g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        let runs = b.clamp(1, WEIGHT_GRAD_RUNS);
+        let (len, threads) = (b.div_ceil(runs), (rayon::current_num_threads() / runs).max(1));
+        let partial = |r: usize| -> Result<Vec<T>> {
+            let mut acc = vec![T::zero(); cout * k];
+            let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
+            for n in r * len..((r + 1) * len).min(b) {
+                let xb = &x[n * chw..(n + 1) * chw];
+                let rhs = if g.pointwise() {
+                    xb
+                } else {
+                    im2col(xb, g, &mut cols, threads);
+                    &cols
+                };
+                let gb = Mat::rows(&dy[n * cout * howo..(n + 1) * cout * howo], cout, howo);
+                gemm(&mut acc, n > r * len, gb, Mat::rows(rhs, k, howo).t(), threads)?;
+            }
+            Ok(acc)
+        };
+        let parts = (0..runs).into_par_iter().map(partial).collect::<Result<Vec<_>>>()?;
+        let mut parts = parts.into_iter();
+        let mut dw = parts.next().unwrap_or_else(|| vec![T::zero(); cout * k]);
+        for p in parts {
+            dw.iter_mut().zip(&p).for_each(|(d, &v)| *d += v);
+        }
+        Ok((T::to_cpu_storage_owned(dw), Shape::from((cout, g.c, g.kh, g.kw))))
+    }
+}
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "advent-conv2d-weight-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        float_dispatch!(s1.dtype(), "conv2d backward", |T| self.run::<T>(s1, l1, s2, l2))
     }
 }
 

@@ -46,6 +46,7 @@ pub mod conv;
 mod cpu;
 pub mod dropout;
 pub mod loss;
+mod matmul;
 pub mod norm;
 pub mod optim;
 pub mod pool;

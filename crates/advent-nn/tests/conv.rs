@@ -200,7 +200,39 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// The CPU conv cuts the batch among the threads (and a lone image's products among them),
+/// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2 and
+/// 3 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image, strided and pointwise.
+fn case_thread_count_independent(dev: &Device) -> Result<()> {
+    let cases: [([usize; 4], [usize; 4], Spd); 4] = [
+        ([5, 3, 9, 10], [4, 3, 3, 3], (1, 1, 1)),
+        ([1, 3, 9, 10], [4, 3, 3, 3], (1, 2, 2)),
+        ([5, 3, 9, 10], [4, 3, 3, 3], (2, 1, 1)),
+        ([5, 3, 6, 7], [4, 3, 1, 1], (1, 0, 1)),
+    ];
+    for (n, (xs, ws, (s, p, d))) in cases.into_iter().enumerate() {
+        let x = Var::from_tensor(&rand_tensor(&xs, 30 + n as u64, dev)?.to_dtype(DType::F32)?)?;
+        let w = Var::from_tensor(&rand_tensor(&ws, 40 + n as u64, dev)?.to_dtype(DType::F32)?)?;
+        let r = rand_tensor(&[xs[0], ws[0], 1, 1], 50 + n as u64, dev)?.to_dtype(DType::F32)?;
+        let run = |threads: usize| -> Result<[Vec<f32>; 3]> {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a rayon pool");
+            pool.install(|| {
+                let y = conv2d(x.as_tensor(), w.as_tensor(), params(s, p, d))?;
+                let g = y.broadcast_mul(&r)?.sum_all()?.backward()?;
+                let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+                Ok([flat(&y)?, flat(g.get(x.as_tensor()).expect("dx"))?, flat(g.get(w.as_tensor()).expect("dw"))?])
+            })
+        };
+        let one = run(1)?;
+        for threads in [2, 3] {
+            assert_eq!(one, run(threads)?, "case {n}: {threads} threads against 1");
+        }
+    }
+    Ok(())
+}
+
 device_tests!(
+    case_thread_count_independent,
     case_depthwise_multiplier,
     case_conv_box_sum,
     case_depthwise_dilated,
