@@ -243,14 +243,15 @@ fn in_runs<T: Send>(
 
 /// One image (C, H, W) → its columns (C·kh·kw, Ho·Wo), every cell written: row (c, i, j),
 /// column (oh, ow) holds the cell that tap (i, j) of output (oh, ow) reads, 0 on padding.
-/// Rows are filled in parallel when `threads` > 1.
-fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], threads: usize) {
-    let (kk, hw) = (g.kh * g.kw, g.h * g.w);
+/// Row r starts at `cols[r·ld]` (`ld` ≥ Ho·Wo: several images' columns side by side), and
+/// rows are filled in parallel when `threads` > 1.
+fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], ld: usize, threads: usize) {
+    let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
     let fill = |(row, out): (usize, &mut [T])| {
         let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
         let plane = &x[c * hw..(c + 1) * hw];
         let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-        for (oh, seg) in out.chunks_exact_mut(g.wo).enumerate() {
+        for (oh, seg) in out[..howo].chunks_exact_mut(g.wo).enumerate() {
             let Some(sh) = Geom::src(oh, i, g.p, g.h) else {
                 seg.fill(T::zero());
                 continue;
@@ -260,11 +261,10 @@ fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], threads: usize) {
             read_cells(&mut seg[lo..hi], &plane[sh * g.w..(sh + 1) * g.w], first, g.p.stride, |d, v| *d = v);
         }
     };
-    let row = g.ho * g.wo;
     if threads > 1 {
-        cols.par_chunks_mut(row).enumerate().for_each(fill);
+        cols.par_chunks_mut(ld).take(g.k()).enumerate().for_each(fill);
     } else {
-        cols.chunks_mut(row).enumerate().for_each(fill);
+        cols.chunks_mut(ld).take(g.k()).enumerate().for_each(fill);
     }
 }
 
@@ -314,7 +314,7 @@ impl Conv2dGemm {
                 let rhs = if g.pointwise() {
                     xb
                 } else {
-                    im2col(xb, g, &mut cols, threads);
+                    im2col(xb, g, &mut cols, howo, threads);
                     &cols
                 };
                 gemm(yb, false, weight, Mat::rows(rhs, k, howo), threads)?;
@@ -394,10 +394,17 @@ impl CustomOp2 for ConvInputGrad {
 /// is the same on every machine.
 const WEIGHT_GRAD_RUNS: usize = 2;
 
+/// The weight gradient's products reduce over at least this many output positions where the
+/// batch allows: images with fewer (ResNet's layer3 and 4 at 128×256 have 128) are taken
+/// several at a time, side by side, so that the (Cout, C·kh·kw) sum is written once per
+/// block rather than once per image.
+const WEIGHT_GRAD_MIN_K: usize = 512;
+
 /// The weight gradient of [`Conv2dGemm`]: (x (B, C, H, W), grad (B, Cout, Ho, Wo)) →
 /// (Cout, C, kh, kw), `Σ_b G_b · cols_bᵀ`. The batch is cut into [`WEIGHT_GRAD_RUNS`] runs of
-/// images computed in parallel, each accumulating its images in order into a partial sum
-/// (gemm with β = 1, the columns read transposed in place), and the partial sums are added
+/// images computed in parallel, each accumulating blocks of its images in order into a
+/// partial sum (gemm with β = 1, the columns read transposed in place; a block is one image,
+/// or a few small ones side by side, [`WEIGHT_GRAD_MIN_K`]), and the partial sums are added
 /// in order.
 struct ConvWeightGrad(Geom);
 
@@ -408,19 +415,36 @@ impl ConvWeightGrad {
         let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[1], g.k(), g.ho * g.wo, g.c * g.h * g.w);
         let runs = b.clamp(1, WEIGHT_GRAD_RUNS);
         let (len, threads) = (b.div_ceil(runs), (rayon::current_num_threads() / runs).max(1));
+        let block = WEIGHT_GRAD_MIN_K.div_ceil(howo).clamp(1, len);
         let partial = |r: usize| -> Result<Vec<T>> {
             let mut acc = vec![T::zero(); cout * k];
-            let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
-            for n in r * len..((r + 1) * len).min(b) {
-                let xb = &x[n * chw..(n + 1) * chw];
-                let rhs = if g.pointwise() {
-                    xb
+            let (mut cols, mut gs) = (Vec::new(), Vec::new());
+            let images = r * len..((r + 1) * len).min(b);
+            for (i, n0) in images.clone().step_by(block).enumerate() {
+                let n1 = (n0 + block).min(images.end);
+                let kb = (n1 - n0) * howo;
+                let grad = |n: usize| &dy[n * cout * howo..(n + 1) * cout * howo];
+                let (lhs, rhs) = if n1 - n0 == 1 && g.pointwise() {
+                    (grad(n0), &x[n0 * chw..(n0 + 1) * chw])
                 } else {
-                    im2col(xb, g, &mut cols, threads);
-                    &cols
+                    cols.resize(k * kb, T::zero());
+                    for n in n0..n1 {
+                        im2col(&x[n * chw..(n + 1) * chw], g, &mut cols[(n - n0) * howo..], kb, threads);
+                    }
+                    if n1 - n0 == 1 {
+                        (grad(n0), &cols[..])
+                    } else {
+                        // The block's gradients side by side, (Cout, kb).
+                        gs.resize(cout * kb, T::zero());
+                        for n in n0..n1 {
+                            for (d, s) in gs.chunks_mut(kb).zip(grad(n).chunks(howo)) {
+                                d[(n - n0) * howo..(n - n0 + 1) * howo].copy_from_slice(s);
+                            }
+                        }
+                        (&gs[..], &cols[..])
+                    }
                 };
-                let gb = Mat::rows(&dy[n * cout * howo..(n + 1) * cout * howo], cout, howo);
-                gemm(&mut acc, n > r * len, gb, Mat::rows(rhs, k, howo).t(), threads)?;
+                gemm(&mut acc, i > 0, Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb).t(), threads)?;
             }
             Ok(acc)
         };

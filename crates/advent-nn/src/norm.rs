@@ -281,10 +281,9 @@ impl BnApply {
         let (x, wt, bs) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?);
         let plane = h * w;
         let mut out = vec![T::zero(); x.len()];
+        let affine = affine(&self.mean, &self.invstd, wt, bs);
         out.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(i, (o, xp))| {
-            let ch = i % c;
-            let scale = self.invstd[ch] * wt[ch].to_f64();
-            let shift = bs[ch].to_f64() - self.mean[ch] * scale;
+            let (scale, shift) = affine[i % c];
             if self.relu {
                 // `<=` keeps a NaN as NaN, as PyTorch's ReLU does.
                 for (o, v) in o.iter_mut().zip(xp) {
@@ -322,15 +321,25 @@ impl CustomOp3 for BnApply {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
-        res: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        // Through the ReLU first: the gradient of the normalised values.
-        let grad = if self.relu { crate::act::relu_grad(grad, res)? } else { grad.contiguous()? };
+        let grad = grad.contiguous()?;
         let c = self.mean.len();
+        // With the ReLU, its mask [y > 0] is recomputed from x by the forward's own affine map,
+        // bit for bit, inside both passes below: no pass of its own, and y is not read.
+        let relu = if self.relu {
+            let host = |t: &Tensor| t.to_dtype(DType::F64)?.to_vec1::<f64>();
+            Some(affine(&self.mean, &self.invstd, &host(w)?, &host(bias)?))
+        } else {
+            None
+        };
         // (2, C): Σ g and Σ g·x̂ per channel.
-        let sums = x.apply_op2_no_bwd(&grad, &BnSums { mean: self.mean.clone(), invstd: self.invstd.clone() })?;
+        let sums = x.apply_op2_no_bwd(
+            &grad,
+            &BnSums { mean: self.mean.clone(), invstd: self.invstd.clone(), relu: relu.clone() },
+        )?;
         let sums_host = sums.to_dtype(DType::F64)?.to_vec2::<f64>()?;
         let db = sums.get(0)?;
         let dw = sums.get(1)?;
@@ -348,16 +357,41 @@ impl CustomOp3 for BnApply {
                 }
             })
             .collect();
-        let dx =
-            x.apply_op2_no_bwd(&grad, &BnGradInput { mean: self.mean.clone(), invstd: self.invstd.clone(), coef })?;
+        let dx = x.apply_op2_no_bwd(
+            &grad,
+            &BnGradInput { mean: self.mean.clone(), invstd: self.invstd.clone(), coef, relu },
+        )?;
         Ok((Some(dx), Some(dw), Some(db)))
     }
 }
 
-/// `(Σ g, Σ g·x̂)` per channel of `x` and `g`: `(2, C)`.
+/// Per channel, the forward's `y = x·scale + shift` (f64), shared by the forward and the
+/// backward's recomputed ReLU mask so that the two agree bit for bit.
+fn affine<T: WithDType>(mean: &[f64], invstd: &[f64], w: &[T], b: &[T]) -> Vec<(f64, f64)> {
+    (0..mean.len())
+        .map(|ch| {
+            let scale = invstd[ch] * w[ch].to_f64();
+            (scale, b[ch].to_f64() - mean[ch] * scale)
+        })
+        .collect()
+}
+
+/// The gradient reaching the normalised value: `g`, or with the ReLU `g·[y > 0]`, `y`
+/// recomputed from `x` by the forward's map (`(scale, shift)`).
+#[inline(always)]
+fn through_relu(g: f64, x: f64, relu: Option<(f64, f64)>) -> f64 {
+    match relu {
+        Some((scale, shift)) if x * scale + shift <= 0.0 => 0.0,
+        _ => g,
+    }
+}
+
+/// `(Σ g, Σ g·x̂)` per channel of `x` and `g` (`g` through the ReLU's mask if the forward had
+/// one): `(2, C)`. Eight interleaved f64 partial sums per channel, so the loop vectorises.
 struct BnSums {
     mean: Vec<f64>,
     invstd: Vec<f64>,
+    relu: Option<Vec<(f64, f64)>>,
 }
 
 impl BnSums {
@@ -368,17 +402,21 @@ impl BnSums {
         let sums: Vec<(f64, f64)> = (0..c)
             .into_par_iter()
             .map(|ch| {
-                let (m, is) = (self.mean[ch], self.invstd[ch]);
-                let (mut sg, mut sgx) = (0.0, 0.0);
+                let (m, relu) = (self.mean[ch], self.relu.as_ref().map(|r| r[ch]));
+                let (mut sg, mut sgx) = ([0.0f64; 8], [0.0f64; 8]);
                 for bi in 0..b {
                     let r = (bi * c + ch) * plane..(bi * c + ch + 1) * plane;
-                    for (xv, gv) in x[r.clone()].iter().zip(&g[r]) {
-                        let gv = gv.to_f64();
-                        sg += gv;
-                        sgx += gv * (xv.to_f64() - m) * is;
+                    let (xc, gc) = (x[r.clone()].chunks(8), g[r].chunks(8));
+                    for (xs, gs) in xc.zip(gc) {
+                        for (l, (xv, gv)) in xs.iter().zip(gs).enumerate() {
+                            let xv = xv.to_f64();
+                            let gv = through_relu(gv.to_f64(), xv, relu);
+                            sg[l] += gv;
+                            sgx[l] += gv * (xv - m);
+                        }
                     }
                 }
-                (sg, sgx)
+                (sg.iter().sum::<f64>(), sgx.iter().sum::<f64>() * self.invstd[ch])
             })
             .collect();
         let mut out: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
@@ -397,11 +435,13 @@ impl CustomOp2 for BnSums {
     }
 }
 
-/// `dx = k·(g − a − x̂·s)` per channel, `coef[c] = [k, a, s]`.
+/// `dx = k·(g − a − x̂·s)` per channel, `coef[c] = [k, a, s]`, `g` through the ReLU's mask
+/// as in [`BnSums`].
 struct BnGradInput {
     mean: Vec<f64>,
     invstd: Vec<f64>,
     coef: Vec<[f64; 3]>,
+    relu: Option<Vec<(f64, f64)>>,
 }
 
 impl BnGradInput {
@@ -414,10 +454,12 @@ impl BnGradInput {
             |(i, (o, (xp, gp)))| {
                 let ch = i % c;
                 let [k, a, s] = self.coef[ch];
-                let (m, is) = (self.mean[ch], self.invstd[ch]);
+                let (m, relu) = (self.mean[ch], self.relu.as_ref().map(|r| r[ch]));
+                // k·(g − a − (x − m)·σ⁻¹·s)
+                let (ka, kss) = (k * a, k * self.invstd[ch] * s);
                 for ((o, xv), gv) in o.iter_mut().zip(xp).zip(gp) {
-                    let xhat = (xv.to_f64() - m) * is;
-                    *o = T::from_f64(k * (gv.to_f64() - a - xhat * s));
+                    let xv = xv.to_f64();
+                    *o = T::from_f64(k * through_relu(gv.to_f64(), xv, relu) - ka - (xv - m) * kss);
                 }
             },
         );
