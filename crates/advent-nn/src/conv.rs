@@ -25,6 +25,8 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use std::ops::Range;
+
 use rayon::prelude::*;
 
 use crate::cpu::{slice, CpuOut, Real};
@@ -243,22 +245,32 @@ fn in_runs<T: Send>(
 
 /// One image (C, H, W) → its columns (C·kh·kw, Ho·Wo), every cell written: row (c, i, j),
 /// column (oh, ow) holds the cell that tap (i, j) of output (oh, ow) reads, 0 on padding.
-/// Row r starts at `cols[r·ld]` (`ld` ≥ Ho·Wo: several images' columns side by side), and
-/// rows are filled in parallel when `threads` > 1.
-fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], ld: usize, threads: usize) {
-    let (kk, hw, howo) = (g.kh * g.kw, g.h * g.w, g.ho * g.wo);
+/// Only the output positions `at` (row-major (oh, ow) indices) are built, as columns
+/// `0..at.len()`; row r starts at `cols[r·ld]` (`ld` ≥ `at.len()`: several images' columns
+/// side by side). Rows are filled in parallel when `threads` > 1.
+fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], ld: usize, at: Range<usize>, threads: usize) {
+    let (kk, hw) = (g.kh * g.kw, g.h * g.w);
     let fill = |(row, out): (usize, &mut [T])| {
         let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
         let plane = &x[c * hw..(c + 1) * hw];
         let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-        for (oh, seg) in out[..howo].chunks_exact_mut(g.wo).enumerate() {
+        let out = &mut out[..at.len()];
+        for oh in at.start / g.wo..at.end.div_ceil(g.wo) {
+            // The output columns a..e of row oh that are wanted.
+            let (a, e) = (at.start.max(oh * g.wo) - oh * g.wo, at.end.min((oh + 1) * g.wo) - oh * g.wo);
+            let seg = &mut out[oh * g.wo + a - at.start..oh * g.wo + e - at.start];
             let Some(sh) = Geom::src(oh, i, g.p, g.h) else {
                 seg.fill(T::zero());
                 continue;
             };
-            seg[..lo].fill(T::zero());
-            seg[hi..].fill(T::zero());
-            read_cells(&mut seg[lo..hi], &plane[sh * g.w..(sh + 1) * g.w], first, g.p.stride, |d, v| *d = v);
+            // Of those, the ones whose cell is not padding: l..h (lo ≤ hi, so l ≤ h).
+            let (l, h) = (lo.clamp(a, e), hi.clamp(a, e));
+            seg[..l - a].fill(T::zero());
+            seg[h - a..].fill(T::zero());
+            if l < h {
+                let (line, from) = (&plane[sh * g.w..(sh + 1) * g.w], first + (l - lo) * g.p.stride);
+                read_cells(&mut seg[l - a..h - a], line, from, g.p.stride, |d, v| *d = v);
+            }
         }
     };
     if threads > 1 {
@@ -306,6 +318,10 @@ impl Conv2dGemm {
         let (x, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
         let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[0], g.k(), g.ho * g.wo, g.c * g.h * g.w);
         let weight = Mat::rows(w, cout, k);
+        let tiles = rayon::current_num_threads() / b.max(1);
+        if tiles > 1 && howo >= 2 * TILE_MIN {
+            return self.tiled::<T>(x, weight, b, tiles.min(howo / TILE_MIN));
+        }
         let mut y = vec![T::zero(); b * cout * howo];
         in_runs(&mut y, cout * howo, b, |first, ys, threads| {
             let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
@@ -314,7 +330,7 @@ impl Conv2dGemm {
                 let rhs = if g.pointwise() {
                     xb
                 } else {
-                    im2col(xb, g, &mut cols, howo, threads);
+                    im2col(xb, g, &mut cols, howo, 0..howo, threads);
                     &cols
                 };
                 gemm(yb, false, weight, Mat::rows(rhs, k, howo), threads)?;
@@ -323,7 +339,45 @@ impl Conv2dGemm {
         })?;
         Ok((T::to_cpu_storage_owned(y), Shape::from((b, cout, g.ho, g.wo))))
     }
+
+    /// The forward for fewer images than threads (inference): each image's output positions
+    /// cut into `tiles` ranges, each range's columns built and multiplied on one thread (no
+    /// thread waits inside a product), then the tiles copied into place.
+    fn tiled<T: Real>(&self, x: &[T], weight: Mat<'_, T>, b: usize, tiles: usize) -> CpuOut {
+        let g = self.0;
+        let (cout, k, howo, chw) = (weight.rows, g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        let width = howo.div_ceil(tiles);
+        let range = |t: usize| (t % tiles) * width..((t % tiles + 1) * width).min(howo);
+        let parts = (0..b * tiles)
+            .into_par_iter()
+            .map(|t| -> Result<Vec<T>> {
+                let (xb, at) = (&x[(t / tiles) * chw..(t / tiles + 1) * chw], range(t));
+                let mut out = vec![T::zero(); cout * at.len()];
+                if g.pointwise() {
+                    let rhs = Mat { data: &xb[at.start..], rows: k, cols: at.len(), rs: howo, cs: 1 };
+                    gemm(&mut out, false, weight, rhs, 1)?;
+                } else {
+                    let mut cols = vec![T::zero(); k * at.len()];
+                    im2col(xb, g, &mut cols, at.len(), at.clone(), 1);
+                    gemm(&mut out, false, weight, Mat::rows(&cols, k, at.len()), 1)?;
+                }
+                Ok(out)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut y = vec![T::zero(); b * cout * howo];
+        y.par_chunks_mut(howo).enumerate().for_each(|(plane, row)| {
+            let (n, co) = (plane / cout, plane % cout);
+            for (t, part) in parts.iter().enumerate().skip(n * tiles).take(tiles) {
+                let at = range(t);
+                row[at.clone()].copy_from_slice(&part[co * at.len()..(co + 1) * at.len()]);
+            }
+        });
+        Ok((T::to_cpu_storage_owned(y), Shape::from((b, cout, g.ho, g.wo))))
+    }
 }
+
+/// The fewest output positions a thread's tile of [`Conv2dGemm::tiled`] has.
+const TILE_MIN: usize = 64;
 
 impl CustomOp2 for Conv2dGemm {
     fn name(&self) -> &'static str {
@@ -429,7 +483,7 @@ impl ConvWeightGrad {
                 } else {
                     cols.resize(k * kb, T::zero());
                     for n in n0..n1 {
-                        im2col(&x[n * chw..(n + 1) * chw], g, &mut cols[(n - n0) * howo..], kb, threads);
+                        im2col(&x[n * chw..(n + 1) * chw], g, &mut cols[(n - n0) * howo..], kb, 0..howo, threads);
                     }
                     if n1 - n0 == 1 {
                         (grad(n0), &cols[..])

@@ -76,6 +76,11 @@ const CONV_CASES: &[([usize; 4], [usize; 4], Spd)] = &[
     // Pointwise over a batch (the forward reads the input as its own columns).
     ([3, 3, 5, 6], [4, 3, 1, 1], (1, 0, 1)),
     ([2, 3, 5, 6], [4, 3, 1, 1], (2, 0, 1)),
+    // One image of at least 128 positions: on two or more threads the CPU forward cuts its
+    // positions into tiles, mid-row (276 = 2 × 138 = 3 × 92; 156 = 2 × 78).
+    ([1, 2, 12, 23], [3, 2, 3, 3], (1, 1, 1)),
+    ([1, 2, 25, 23], [2, 2, 3, 3], (2, 1, 1)),
+    ([1, 3, 12, 23], [2, 3, 1, 1], (1, 0, 1)),
     // Dilation beyond the map (DeepLabv3+'s ASPP at rate 12 on a 4×6 stride-16 map): whole
     // kernel taps fall in the padding, on both axes.
     ([1, 2, 4, 6], [2, 2, 3, 3], (1, 12, 12)),
@@ -202,11 +207,15 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
 
 /// The CPU conv cuts the batch among the threads (and a lone image's products among them),
 /// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2 and
-/// 3 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image, strided and pointwise.
+/// 3 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is cut
+/// into 2 or 3 tiles of positions when it has 128 or more), strided and pointwise.
 fn case_thread_count_independent(dev: &Device) -> Result<()> {
-    let cases: [([usize; 4], [usize; 4], Spd); 4] = [
+    let cases: [([usize; 4], [usize; 4], Spd); 7] = [
         ([5, 3, 9, 10], [4, 3, 3, 3], (1, 1, 1)),
         ([1, 3, 9, 10], [4, 3, 3, 3], (1, 2, 2)),
+        ([1, 3, 12, 23], [4, 3, 3, 3], (1, 1, 1)),
+        ([1, 3, 25, 23], [4, 3, 3, 3], (2, 1, 1)),
+        ([1, 3, 12, 23], [4, 3, 1, 1], (1, 0, 1)),
         ([5, 3, 9, 10], [4, 3, 3, 3], (2, 1, 1)),
         ([5, 3, 6, 7], [4, 3, 1, 1], (1, 0, 1)),
     ];
