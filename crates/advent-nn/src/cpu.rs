@@ -15,6 +15,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
+use crate::simd::vectorized;
+
 /// Whether `t` takes the CPU kernels (a CPU tensor in f32 or f64).
 pub(crate) fn fast(t: &Tensor) -> bool {
     t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
@@ -51,8 +53,9 @@ pub(crate) trait Real: WithDType {
 
 impl Real for f32 {
     const NEG_INFINITY: Self = f32::NEG_INFINITY;
+    #[inline(always)]
     fn exp_(self) -> Self {
-        self.exp()
+        crate::simd::exp_f32(self)
     }
     fn sqrt_(self) -> Self {
         self.sqrt()
@@ -67,6 +70,7 @@ impl Real for f32 {
 
 impl Real for f64 {
     const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    #[inline(always)]
     fn exp_(self) -> Self {
         self.exp()
     }
@@ -353,26 +357,6 @@ impl CrossEntropy {
         Ok(den)
     }
 
-    /// Per pixel of one image `x` (C, HW): the maximum over classes and the sum of
-    /// `exp(x − max)`, computed in `T` (one exp per element).
-    fn max_and_sum<T: Real>(x: &[T], hw: usize) -> (Vec<T>, Vec<T>) {
-        let mut max = vec![T::NEG_INFINITY; hw];
-        for row in x.chunks(hw) {
-            for (m, &v) in max.iter_mut().zip(row) {
-                if v > *m {
-                    *m = v;
-                }
-            }
-        }
-        let mut sum = vec![T::zero(); hw];
-        for row in x.chunks(hw) {
-            for ((s, &m), &v) in sum.iter_mut().zip(&max).zip(row) {
-                *s += (v - m).exp_();
-            }
-        }
-        (max, sum)
-    }
-
     fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (_, c, h, w) = dims4(l1, "cross_entropy2d")?;
         let x = slice::<T>(s1, l1)?;
@@ -383,7 +367,7 @@ impl CrossEntropy {
             .par_chunks(c * hw)
             .zip(t.par_chunks(hw))
             .map(|(x, t)| {
-                let (max, sum) = Self::max_and_sum(x, hw);
+                let (max, sum) = vectorized(MaxAndSum { x, hw });
                 let mut num = 0.0;
                 for (i, &y) in t.iter().enumerate() {
                     if y != self.ignore {
@@ -439,44 +423,96 @@ impl CrossEntropyGrad {
                 if den == 0.0 {
                     return Ok(());
                 }
-                let mut max = vec![T::NEG_INFINITY; hw];
-                for row in x.chunks(hw) {
-                    for (m, &v) in max.iter_mut().zip(row) {
-                        if v > *m {
-                            *m = v;
-                        }
-                    }
-                }
-                // g ← exp(x − max), summed per pixel; then g ← scale·(g/sum − onehot).
-                let mut sum = vec![T::zero(); hw];
-                for (g, x) in g.chunks_mut(hw).zip(x.chunks(hw)) {
-                    for (((g, &v), &m), s) in g.iter_mut().zip(x).zip(&max).zip(sum.iter_mut()) {
-                        *g = (v - m).exp_();
-                        *s += *g;
-                    }
-                }
-                // scale / sum per pixel (0 where ignored), so the loop below only multiplies.
-                let mut scale = vec![T::zero(); hw];
-                let mut hot_scale = vec![T::zero(); hw];
-                for (i, &y) in t.iter().enumerate() {
-                    if y != ce.ignore {
-                        let sc = ce.weight(y, c)? / den;
-                        scale[i] = T::from_f64(sc / sum[i].to_f64());
-                        hot_scale[i] = T::from_f64(sc);
-                    }
-                }
-                for (k, g) in g.chunks_mut(hw).enumerate() {
-                    for (i, g) in g.iter_mut().enumerate() {
-                        *g *= scale[i];
-                        if t[i] as usize == k {
-                            *g -= hot_scale[i];
-                        }
-                    }
-                }
-                Ok(())
+                vectorized(SoftmaxGrad { ce, g, x, t, hw, den })
             },
         )?;
         Ok((T::to_cpu_storage_owned(out), Shape::from((b, c, h, w))))
+    }
+}
+
+/// Per pixel of one image `x` (C, HW): the maximum over classes and the sum of
+/// `exp(x − max)`, computed in `T` (one exp per element), vectorised.
+struct MaxAndSum<'a, T> {
+    x: &'a [T],
+    hw: usize,
+}
+
+impl<T: Real> pulp::WithSimd for MaxAndSum<'_, T> {
+    type Output = (Vec<T>, Vec<T>);
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> Self::Output {
+        let (x, hw) = (self.x, self.hw);
+        let mut max = vec![T::NEG_INFINITY; hw];
+        for row in x.chunks(hw) {
+            for (m, &v) in max.iter_mut().zip(row) {
+                if v > *m {
+                    *m = v;
+                }
+            }
+        }
+        let mut sum = vec![T::zero(); hw];
+        for row in x.chunks(hw) {
+            for ((s, &m), &v) in sum.iter_mut().zip(&max).zip(row) {
+                *s += (v - m).exp_();
+            }
+        }
+        (max, sum)
+    }
+}
+
+/// One image's gradient of [`CrossEntropy`] into `g` (C, HW), vectorised.
+struct SoftmaxGrad<'a, T> {
+    ce: &'a CrossEntropy,
+    g: &'a mut [T],
+    x: &'a [T],
+    t: &'a [u32],
+    hw: usize,
+    den: f64,
+}
+
+impl<T: Real> pulp::WithSimd for SoftmaxGrad<'_, T> {
+    type Output = Result<()>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> Result<()> {
+        let (ce, g, x, t, hw, den) = (self.ce, self.g, self.x, self.t, self.hw, self.den);
+        let c = x.len() / hw.max(1);
+        let mut max = vec![T::NEG_INFINITY; hw];
+        for row in x.chunks(hw) {
+            for (m, &v) in max.iter_mut().zip(row) {
+                if v > *m {
+                    *m = v;
+                }
+            }
+        }
+        // g ← exp(x − max), summed per pixel; then g ← scale·(g/sum − onehot).
+        let mut sum = vec![T::zero(); hw];
+        for (g, x) in g.chunks_mut(hw).zip(x.chunks(hw)) {
+            for (((g, &v), &m), s) in g.iter_mut().zip(x).zip(&max).zip(sum.iter_mut()) {
+                *g = (v - m).exp_();
+                *s += *g;
+            }
+        }
+        // scale / sum per pixel (0 where ignored), so the loop below only multiplies.
+        let mut scale = vec![T::zero(); hw];
+        let mut hot_scale = vec![T::zero(); hw];
+        for (i, &y) in t.iter().enumerate() {
+            if y != ce.ignore {
+                let sc = ce.weight(y, c)? / den;
+                scale[i] = T::from_f64(sc / sum[i].to_f64());
+                hot_scale[i] = T::from_f64(sc);
+            }
+        }
+        for (k, g) in g.chunks_mut(hw).enumerate() {
+            for (i, g) in g.iter_mut().enumerate() {
+                *g *= scale[i];
+                if t[i] as usize == k {
+                    *g -= hot_scale[i];
+                }
+            }
+        }
+        Ok(())
     }
 }
 

@@ -52,3 +52,4 @@ pub mod optim;
 pub mod pool;
 pub mod process;
 pub mod resize;
+pub mod simd;

@@ -27,6 +27,7 @@ use candle_nn::{Init, ModuleT, VarBuilder};
 use rayon::prelude::*;
 
 use crate::cpu::{dims4, fast, slice, CpuOut};
+use crate::simd::{vectorized, Simd, WithSimd};
 
 /// PyTorch's default `eps`.
 pub const EPS: f64 = 1e-5;
@@ -236,9 +237,9 @@ impl ChannelStats {
         let stats: Vec<(f64, f64)> = (0..c)
             .into_par_iter()
             .map(|ch| {
-                let planes = || (0..b).map(move |bi| &x[(bi * c + ch) * plane..(bi * c + ch + 1) * plane]);
-                let mean = planes().map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>()).sum::<f64>() / n;
-                let var = planes().map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>()).sum::<f64>() / n;
+                let planes = (0..b).map(|bi| &x[(bi * c + ch) * plane..(bi * c + ch + 1) * plane]);
+                let mean = planes.clone().map(|p| vectorized(Moment { x: p, centre: None })).sum::<f64>() / n;
+                let var = planes.map(|p| vectorized(Moment { x: p, centre: Some(mean) })).sum::<f64>() / n;
                 (mean, var)
             })
             .collect();
@@ -282,20 +283,10 @@ impl BnApply {
         let plane = h * w;
         let mut out = vec![T::zero(); x.len()];
         let affine = affine(&self.mean, &self.invstd, wt, bs);
-        out.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(i, (o, xp))| {
-            let (scale, shift) = affine[i % c];
-            if self.relu {
-                // `<=` keeps a NaN as NaN, as PyTorch's ReLU does.
-                for (o, v) in o.iter_mut().zip(xp) {
-                    let y = v.to_f64() * scale + shift;
-                    *o = T::from_f64(if y <= 0.0 { 0.0 } else { y });
-                }
-            } else {
-                for (o, v) in o.iter_mut().zip(xp) {
-                    *o = T::from_f64(v.to_f64() * scale + shift);
-                }
-            }
-        });
+        out.par_chunks_mut(plane)
+            .zip(x.par_chunks(plane))
+            .enumerate()
+            .for_each(|(i, (o, x))| vectorized(ApplyPlane { o, x, affine: affine[i % c], relu: self.relu }));
         Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
     }
 }
@@ -403,20 +394,14 @@ impl BnSums {
             .into_par_iter()
             .map(|ch| {
                 let (m, relu) = (self.mean[ch], self.relu.as_ref().map(|r| r[ch]));
-                let (mut sg, mut sgx) = ([0.0f64; 8], [0.0f64; 8]);
+                let (mut sg, mut sgx) = (0.0, 0.0);
                 for bi in 0..b {
                     let r = (bi * c + ch) * plane..(bi * c + ch + 1) * plane;
-                    let (xc, gc) = (x[r.clone()].chunks(8), g[r].chunks(8));
-                    for (xs, gs) in xc.zip(gc) {
-                        for (l, (xv, gv)) in xs.iter().zip(gs).enumerate() {
-                            let xv = xv.to_f64();
-                            let gv = through_relu(gv.to_f64(), xv, relu);
-                            sg[l] += gv;
-                            sgx[l] += gv * (xv - m);
-                        }
-                    }
+                    let (a, b) = vectorized(GradSums { x: &x[r.clone()], g: &g[r], mean: m, relu });
+                    sg += a;
+                    sgx += b;
                 }
-                (sg.iter().sum::<f64>(), sgx.iter().sum::<f64>() * self.invstd[ch])
+                (sg, sgx * self.invstd[ch])
             })
             .collect();
         let mut out: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
@@ -451,16 +436,13 @@ impl BnGradInput {
         let plane = h * w;
         let mut out = vec![T::zero(); x.len()];
         out.par_chunks_mut(plane).zip(x.par_chunks(plane).zip(g.par_chunks(plane))).enumerate().for_each(
-            |(i, (o, (xp, gp)))| {
+            |(i, (o, (x, g)))| {
                 let ch = i % c;
                 let [k, a, s] = self.coef[ch];
-                let (m, relu) = (self.mean[ch], self.relu.as_ref().map(|r| r[ch]));
+                let (mean, relu) = (self.mean[ch], self.relu.as_ref().map(|r| r[ch]));
                 // k·(g − a − (x − m)·σ⁻¹·s)
                 let (ka, kss) = (k * a, k * self.invstd[ch] * s);
-                for ((o, xv), gv) in o.iter_mut().zip(xp).zip(gp) {
-                    let xv = xv.to_f64();
-                    *o = T::from_f64(k * through_relu(gv.to_f64(), xv, relu) - ka - (xv - m) * kss);
-                }
+                vectorized(GradPlane { o, x, g, k, ka, kss, mean, relu })
             },
         );
         Ok((T::to_cpu_storage_owned(out), l1.shape().clone()))
@@ -474,5 +456,109 @@ impl CustomOp2 for BnGradInput {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         float_dispatch!(s1.dtype(), "batch_norm", |T| self.run::<T>(s1, l1, s2, l2))
+    }
+}
+
+/// `Σ x` (no centre) or `Σ (x − centre)²` over a plane in f64, eight interleaved partial
+/// sums so that the loop vectorises.
+struct Moment<'a, T> {
+    x: &'a [T],
+    centre: Option<f64>,
+}
+
+impl<T: WithDType> WithSimd for Moment<'_, T> {
+    type Output = f64;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> f64 {
+        let mut part = [0.0f64; 8];
+        for xs in self.x.chunks(8) {
+            for (p, v) in part.iter_mut().zip(xs) {
+                *p += match self.centre {
+                    None => v.to_f64(),
+                    Some(m) => (v.to_f64() - m) * (v.to_f64() - m),
+                };
+            }
+        }
+        part.iter().sum()
+    }
+}
+
+/// One plane of [`BnApply`]'s forward: `y = x·scale + shift`, then `max(y, 0)` with `relu`.
+struct ApplyPlane<'a, T> {
+    o: &'a mut [T],
+    x: &'a [T],
+    affine: (f64, f64),
+    relu: bool,
+}
+
+impl<T: WithDType> WithSimd for ApplyPlane<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let (scale, shift) = self.affine;
+        if self.relu {
+            // `<=` keeps a NaN as NaN, as PyTorch's ReLU does.
+            for (o, v) in self.o.iter_mut().zip(self.x) {
+                let y = v.to_f64() * scale + shift;
+                *o = T::from_f64(if y <= 0.0 { 0.0 } else { y });
+            }
+        } else {
+            for (o, v) in self.o.iter_mut().zip(self.x) {
+                *o = T::from_f64(v.to_f64() * scale + shift);
+            }
+        }
+    }
+}
+
+/// Over a plane, `(Σ g, Σ g·(x − mean))` in f64 with `g` through the ReLU's mask
+/// ([`through_relu`]), eight interleaved partial sums.
+struct GradSums<'a, T> {
+    x: &'a [T],
+    g: &'a [T],
+    mean: f64,
+    relu: Option<(f64, f64)>,
+}
+
+impl<T: WithDType> WithSimd for GradSums<'_, T> {
+    type Output = (f64, f64);
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> (f64, f64) {
+        let (mut sg, mut sgx) = ([0.0f64; 8], [0.0f64; 8]);
+        for (xs, gs) in self.x.chunks(8).zip(self.g.chunks(8)) {
+            for (l, (xv, gv)) in xs.iter().zip(gs).enumerate() {
+                let xv = xv.to_f64();
+                let gv = through_relu(gv.to_f64(), xv, self.relu);
+                sg[l] += gv;
+                sgx[l] += gv * (xv - self.mean);
+            }
+        }
+        (sg.iter().sum(), sgx.iter().sum())
+    }
+}
+
+/// One plane of [`BnGradInput`]: `dx = k·g − ka − (x − mean)·kss`, `g` through the mask.
+struct GradPlane<'a, T> {
+    o: &'a mut [T],
+    x: &'a [T],
+    g: &'a [T],
+    k: f64,
+    ka: f64,
+    kss: f64,
+    mean: f64,
+    relu: Option<(f64, f64)>,
+}
+
+impl<T: WithDType> WithSimd for GradPlane<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        for ((o, xv), gv) in self.o.iter_mut().zip(self.x).zip(self.g) {
+            let xv = xv.to_f64();
+            *o = T::from_f64(self.k * through_relu(gv.to_f64(), xv, self.relu) - self.ka - (xv - self.mean) * self.kss);
+        }
     }
 }

@@ -1,8 +1,9 @@
 //! The SIMD toolbox of the CPU kernels: [`Real`], the float types (f32, f64) with the
-//! vector routines each kernel calls (`exp`, reductions, the attention's product), the f32
-//! `exp` without a libm call ([`exp_f32`]), the f32 reductions written with pulp's SIMD types,
-//! and [`vectorized`], pulp's run-time dispatch. It knows nothing of the kernels above it;
-//! only the product of [`super::mm`] sits below it.
+//! vector routines each kernel calls (`exp`, reductions, the attention's product) and the
+//! f32 reductions written with pulp's SIMD types. The f32 `exp` without a libm call
+//! ([`exp_f32`]) and the run-time dispatch ([`vectorized`], which honours a level forced by
+//! `advent_nn::simd::pool`) are advent-nn's, shared with its kernels. It knows nothing of the
+//! kernels above it; only the product of [`super::mm`] sits below it.
 //!
 //! The rules every kernel of [`crate::cpu`] follows. Every per-tile (or per-block) loop runs
 //! under pulp's run-time dispatch ([`vectorized`]), so that it is compiled for AVX-512 or
@@ -17,6 +18,8 @@
 
 use candle_core::WithDType;
 use pulp::Simd;
+
+pub(crate) use advent_nn::simd::{exp_f32, exp_f32_in_range, vectorized};
 
 use super::mm::{lin_comb_f32, lin_comb_plain, Strided};
 
@@ -86,63 +89,6 @@ impl Real for f32 {
     }
 }
 
-/// `exp` in f32 without a libm call, so that loops over it vectorise: `2^n · p(r)` with
-/// `n = round(x · log2 e)`, `r = x − n ln 2` in two parts (Cody–Waite) and a degree-7
-/// polynomial `p` (the Cephes `expf` coefficients, the last rounded to f32's 0.5; within
-/// about 1 ulp of `f32::exp` over the normal range). For the softmaxes' `x − max`: arguments
-/// up to 88 (above that the result is meaningless: no caller passes a positive one);
-/// arguments below −87.33 give about 1.2e-38 instead of a subnormal or 0 (the softmax terms
-/// it feeds are then negligible against the max term, which is 1); NaN stays NaN. The
-/// steps are fused multiply-adds (`mul_add`): one instruction each inside the kernels, which
-/// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
-/// call it from a [`vectorized`] kernel only. (Rust does not fuse separate multiplies and
-/// adds; what fusing them gained is in docs/BENCHMARKS.md.)
-#[inline(always)]
-pub(crate) fn exp_f32(x: f32) -> f32 {
-    let y = exp_f32_in_range(x.max(-87.33));
-    if x.is_nan() {
-        x
-    } else {
-        y
-    }
-}
-
-/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp, no check.
-/// Outside that range the result is meaningless. The same vectorisation rule applies.
-#[inline(always)]
-pub(crate) fn exp_f32_in_range(x: f32) -> f32 {
-    exp_reduced(x, exp_exponent(x))
-}
-
-/// 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
-const EXP_MAGIC: f32 = 12_582_912.0;
-
-/// `round(x / ln 2)`, as a float.
-#[inline(always)]
-fn exp_exponent(x: f32) -> f32 {
-    x.mul_add(std::f32::consts::LOG2_E, EXP_MAGIC) - EXP_MAGIC
-}
-
-/// `2^n · exp(x − n ln 2)` for an integer `n ∈ [−126, 127]` near `x / ln 2`: the two-part
-/// reduction, the polynomial and the exponent bits of [`exp_f32`].
-#[inline(always)]
-fn exp_reduced(x: f32, n: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
-    let p = 1.987_569_1e-4_f32;
-    let p = p.mul_add(r, 1.398_199_9e-3);
-    let p = p.mul_add(r, 8.333_452e-3);
-    let p = p.mul_add(r, 4.166_579_6e-2);
-    let p = p.mul_add(r, 1.666_666_5e-1);
-    let p = p.mul_add(r, 5e-1);
-    let y = p.mul_add(r * r, r) + 1.0;
-    // 2^n as a float's exponent bits, read from the low mantissa bits of n + MAGIC (no
-    // float-to-int conversion, which would not vectorise).
-    let bits = (((n + EXP_MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
-    y * f32::from_bits(bits as u32)
-}
-
 impl Real for f64 {
     const NEG_INFINITY: Self = f64::NEG_INFINITY;
     #[inline(always)]
@@ -177,17 +123,6 @@ impl Real for f64 {
     ) {
         lin_comb_plain(shape, lhs, rhs, out, scale, accumulate);
     }
-}
-
-/// Runs a tile's work, a [`pulp::WithSimd`], compiled for the best vector extension of the
-/// machine (AVX-512 or AVX2 where there is one; this crate itself compiles for baseline
-/// x86-64, SSE2). Every kernel is a struct whose `with_simd` is `#[inline(always)]`, so
-/// that its body, and everything it calls with `#[inline(always)]`, is compiled into pulp's
-/// `#[target_feature]` functions. A closure is not inlined there (measured: it stayed a call
-/// into SSE2 code), which is why the kernels are not closures.
-#[inline(always)]
-pub(crate) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
-    pulp::Arch::new().dispatch(kernel)
 }
 
 /// `Σ_i a_i b_i` over the common length, in f32 with the vector registers of `simd` (two
@@ -250,26 +185,6 @@ pub(crate) fn max_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::{exp_f32, exp_f32_in_range};
-
-    /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
-    #[test]
-    fn exp_f32_accuracy() {
-        let mut worst = [0f64; 2];
-        for i in 0..=200_000 {
-            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
-            let want = (x as f32 as f64).exp();
-            for (w, got) in worst.iter_mut().zip([exp_f32(x as f32), exp_f32_in_range(x as f32)]) {
-                *w = w.max((got as f64 - want).abs() / want);
-            }
-        }
-        assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "relative errors {worst:?}");
-        assert_eq!(exp_f32(0.0), 1.0);
-        assert!(exp_f32(-1000.0) < 2e-38 && exp_f32(-1000.0) >= 0.0);
-        assert!(exp_f32(f32::NAN).is_nan());
-        assert_eq!(exp_f32(f32::NEG_INFINITY), exp_f32(-87.33));
-    }
-
     /// The f32 reductions against f64 loops, for lengths with and without a partial vector,
     /// and on empty input.
     #[test]

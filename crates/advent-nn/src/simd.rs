@@ -1,0 +1,158 @@
+//! Run-time dispatch of the CPU kernels to the machine's widest vector extension, and the
+//! f32 `exp` they share. The crates compile for baseline x86-64 (SSE2), so that one binary
+//! runs everywhere; a kernel written as a [`pulp::WithSimd`] struct whose `with_simd` is
+//! `#[inline(always)]` and run through [`vectorized`] is compiled again for AVX2+FMA
+//! (pulp's x86-v3) and AVX-512 (x86-v4), and the best one the machine has is picked at run
+//! time. Plain Rust loops inside vectorise for that extension; closures handed to iterator
+//! adapters may stay calls into baseline code, so kernels use `for` loops.
+//!
+//! [`pool`] builds a rayon pool whose threads run every kernel at one [`Level`]: the tests
+//! compare the AVX2 and AVX-512 paths with the portable one through it. The kernels keep
+//! the order of every float operation the same at every level (no reassociation; `mul_add`
+//! is fused at every level, in hardware or by libm), so their results agree bit for bit.
+
+use std::cell::Cell;
+
+pub use pulp::{Simd, WithSimd};
+
+/// The vector extensions a kernel can run with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Level {
+    /// Baseline code, no extension (what any x86-64 or other machine runs).
+    Portable,
+    /// AVX2 and FMA (pulp's x86-v3).
+    Avx2,
+    /// AVX-512 F/BW/CD/DQ/VL (pulp's x86-v4).
+    Avx512,
+}
+
+thread_local! {
+    /// The level this thread's kernels are held to ([`pool`]); none: the best there is.
+    static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
+}
+
+/// pulp's dispatch for a level, or `None` where the machine lacks it.
+fn arch(level: Level) -> Option<pulp::Arch> {
+    match level {
+        Level::Portable => Some(pulp::Arch::Scalar),
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        Level::Avx2 => pulp::x86::V3::try_new().map(pulp::Arch::V3),
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        Level::Avx512 => pulp::x86::V4::try_new().map(pulp::Arch::V4),
+        #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
+        _ => None,
+    }
+}
+
+/// The levels this machine can run, portable first.
+pub fn available() -> Vec<Level> {
+    [Level::Portable, Level::Avx2, Level::Avx512].into_iter().filter(|&l| arch(l).is_some()).collect()
+}
+
+/// The level kernels run at on this thread: the forced one, else the best available.
+pub fn current() -> Level {
+    FORCED.with(Cell::get).unwrap_or_else(|| *available().last().unwrap_or(&Level::Portable))
+}
+
+/// A rayon pool of `threads` threads on which every kernel runs at `level` (its worker
+/// threads hold it; run work there with `ThreadPool::install`). An error if the machine
+/// lacks the level.
+pub fn pool(level: Level, threads: usize) -> candle_core::Result<rayon::ThreadPool> {
+    if arch(level).is_none() {
+        candle_core::bail!("this machine has no {level:?}")
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .start_handler(move |_| FORCED.with(|f| f.set(Some(level))))
+        .build()
+        .map_err(|e| candle_core::Error::Msg(format!("a rayon pool at {level:?}: {e}")))
+}
+
+/// Runs a kernel compiled for the current [`Level`] of this thread.
+#[inline(always)]
+pub fn vectorized<K: WithSimd>(kernel: K) -> K::Output {
+    match FORCED.with(Cell::get).and_then(arch) {
+        Some(arch) => arch.dispatch(kernel),
+        None => pulp::Arch::new().dispatch(kernel),
+    }
+}
+
+/// `exp` in f32 without a libm call, so that loops over it vectorise: `2^n · p(r)` with
+/// `n = round(x · log2 e)`, `r = x − n ln 2` in two parts (Cody–Waite) and a degree-7
+/// polynomial `p` (the Cephes `expf` coefficients, the last rounded to f32's 0.5; within
+/// about 1 ulp of `f32::exp` over the normal range). For the softmaxes' `x − max`: arguments
+/// up to 88 (above that the result is meaningless: no caller passes a positive one);
+/// arguments below −87.33 give about 1.2e-38 instead of a subnormal or 0 (the softmax terms
+/// it feeds are then negligible against the max term, which is 1); NaN stays NaN. The
+/// steps are fused multiply-adds (`mul_add`): one instruction each inside the kernels, which
+/// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
+/// call it from a [`vectorized`] kernel only. (Rust does not fuse separate multiplies and
+/// adds; what fusing them gained is in docs/BENCHMARKS.md.)
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    let y = exp_f32_in_range(x.max(-87.33));
+    if x.is_nan() {
+        x
+    } else {
+        y
+    }
+}
+
+/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp, no check.
+/// Outside that range the result is meaningless. The same vectorisation rule applies.
+#[inline(always)]
+pub fn exp_f32_in_range(x: f32) -> f32 {
+    exp_reduced(x, exp_exponent(x))
+}
+
+/// 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
+const EXP_MAGIC: f32 = 12_582_912.0;
+
+/// `round(x / ln 2)`, as a float.
+#[inline(always)]
+fn exp_exponent(x: f32) -> f32 {
+    x.mul_add(std::f32::consts::LOG2_E, EXP_MAGIC) - EXP_MAGIC
+}
+
+/// `2^n · exp(x − n ln 2)` for an integer `n ∈ [−126, 127]` near `x / ln 2`: the two-part
+/// reduction, the polynomial and the exponent bits of [`exp_f32`].
+#[inline(always)]
+fn exp_reduced(x: f32, n: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
+    let p = 1.987_569_1e-4_f32;
+    let p = p.mul_add(r, 1.398_199_9e-3);
+    let p = p.mul_add(r, 8.333_452e-3);
+    let p = p.mul_add(r, 4.166_579_6e-2);
+    let p = p.mul_add(r, 1.666_666_5e-1);
+    let p = p.mul_add(r, 5e-1);
+    let y = p.mul_add(r * r, r) + 1.0;
+    // 2^n as a float's exponent bits, read from the low mantissa bits of n + MAGIC (no
+    // float-to-int conversion, which would not vectorise).
+    let bits = (((n + EXP_MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
+    y * f32::from_bits(bits as u32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{exp_f32, exp_f32_in_range};
+
+    /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
+    #[test]
+    fn exp_f32_accuracy() {
+        let mut worst = [0f64; 2];
+        for i in 0..=200_000 {
+            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
+            let want = (x as f32 as f64).exp();
+            for (w, got) in worst.iter_mut().zip([exp_f32(x as f32), exp_f32_in_range(x as f32)]) {
+                *w = w.max((got as f64 - want).abs() / want);
+            }
+        }
+        assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "relative errors {worst:?}");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert!(exp_f32(-1000.0) < 2e-38 && exp_f32(-1000.0) >= 0.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert_eq!(exp_f32(f32::NEG_INFINITY), exp_f32(-87.33));
+    }
+}
