@@ -29,7 +29,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use crate::cpu::{slice, CpuOut, Real};
+use crate::cpu::{slice, with_scratch, CpuOut, Real};
 use crate::matmul::{gemm, Mat};
 
 /// Stride, padding and dilation of a convolution (the same along both axes).
@@ -324,18 +324,19 @@ impl Conv2dGemm {
         }
         let mut y = vec![T::zero(); b * cout * howo];
         in_runs(&mut y, cout * howo, b, |first, ys, threads| {
-            let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
-            for (n, yb) in ys.chunks_mut(cout * howo).enumerate() {
-                let xb = &x[(first + n) * chw..(first + n + 1) * chw];
-                let rhs = if g.pointwise() {
-                    xb
-                } else {
-                    im2col(xb, g, &mut cols, howo, 0..howo, threads);
-                    &cols
-                };
-                gemm(yb, false, weight, Mat::rows(rhs, k, howo), threads)?;
-            }
-            Ok(())
+            with_scratch(if g.pointwise() { 0 } else { k * howo }, |cols| {
+                for (n, yb) in ys.chunks_mut(cout * howo).enumerate() {
+                    let xb = &x[(first + n) * chw..(first + n + 1) * chw];
+                    let rhs = if g.pointwise() {
+                        xb
+                    } else {
+                        im2col(xb, g, cols, howo, 0..howo, threads);
+                        &*cols
+                    };
+                    gemm(yb, false, weight, Mat::rows(rhs, k, howo), threads)?;
+                }
+                Ok(())
+            })
         })?;
         Ok((T::to_cpu_storage_owned(y), Shape::from((b, cout, g.ho, g.wo))))
     }
@@ -348,30 +349,38 @@ impl Conv2dGemm {
         let (cout, k, howo, chw) = (weight.rows, g.k(), g.ho * g.wo, g.c * g.h * g.w);
         let width = howo.div_ceil(tiles);
         let range = |t: usize| (t % tiles) * width..((t % tiles + 1) * width).min(howo);
-        let parts = (0..b * tiles)
-            .into_par_iter()
-            .map(|t| -> Result<Vec<T>> {
-                let (xb, at) = (&x[(t / tiles) * chw..(t / tiles + 1) * chw], range(t));
-                let mut out = vec![T::zero(); cout * at.len()];
-                if g.pointwise() {
-                    let rhs = Mat { data: &xb[at.start..], rows: k, cols: at.len(), rs: howo, cs: 1 };
-                    gemm(&mut out, false, weight, rhs, 1)?;
-                } else {
-                    let mut cols = vec![T::zero(); k * at.len()];
-                    im2col(xb, g, &mut cols, at.len(), at.clone(), 1);
-                    gemm(&mut out, false, weight, Mat::rows(&cols, k, at.len()), 1)?;
-                }
-                Ok(out)
-            })
-            .collect::<Result<Vec<_>>>()?;
         let mut y = vec![T::zero(); b * cout * howo];
-        y.par_chunks_mut(howo).enumerate().for_each(|(plane, row)| {
-            let (n, co) = (plane / cout, plane % cout);
-            for (t, part) in parts.iter().enumerate().skip(n * tiles).take(tiles) {
-                let at = range(t);
-                row[at.clone()].copy_from_slice(&part[co * at.len()..(co + 1) * at.len()]);
+        // Each tile's part of every output row, handed to the tile's task.
+        let mut parts: Vec<Vec<&mut [T]>> = (0..b * tiles).map(|_| Vec::with_capacity(cout)).collect();
+        for (plane, mut row) in y.chunks_mut(howo).enumerate() {
+            let n = plane / cout;
+            for part in &mut parts[n * tiles..(n + 1) * tiles] {
+                let (cut, rest) = row.split_at_mut(width.min(row.len()));
+                part.push(cut);
+                row = rest;
             }
-        });
+        }
+        parts.into_par_iter().enumerate().try_for_each(|(t, rows)| -> Result<()> {
+            let (xb, at) = (&x[(t / tiles) * chw..(t / tiles + 1) * chw], range(t));
+            let (len, pointwise) = (at.len(), g.pointwise());
+            if len == 0 {
+                return Ok(());
+            }
+            with_scratch(cout * len + if pointwise { 0 } else { k * len }, |buf: &mut [T]| {
+                let (out, cols) = buf.split_at_mut(cout * len);
+                if pointwise {
+                    let rhs = Mat { data: &xb[at.start..], rows: k, cols: len, rs: howo, cs: 1 };
+                    gemm(out, false, weight, rhs, 1)?;
+                } else {
+                    im2col(xb, g, cols, len, at, 1);
+                    gemm(out, false, weight, Mat::rows(cols, k, len), 1)?;
+                }
+                for (row, o) in rows.into_iter().zip(out.chunks(len)) {
+                    row.copy_from_slice(o);
+                }
+                Ok(())
+            })
+        })?;
         Ok((T::to_cpu_storage_owned(y), Shape::from((b, cout, g.ho, g.wo))))
     }
 }
@@ -417,17 +426,18 @@ impl ConvInputGrad {
         let wt = Mat::rows(w, cout, k).t(); // (C·kh·kw, Cout)
         let mut dx = vec![T::zero(); b * chw];
         in_runs(&mut dx, chw, b, |first, dxs, threads| {
-            let mut cols = if g.pointwise() { Vec::new() } else { vec![T::zero(); k * howo] };
-            for (n, dxb) in dxs.chunks_mut(chw).enumerate() {
-                let gb = Mat::rows(&dy[(first + n) * cout * howo..(first + n + 1) * cout * howo], cout, howo);
-                if g.pointwise() {
-                    gemm(dxb, false, wt, gb, threads)?;
-                } else {
-                    gemm(&mut cols, false, wt, gb, threads)?;
-                    col2im(&cols, g, dxb, threads);
+            with_scratch(if g.pointwise() { 0 } else { k * howo }, |cols| {
+                for (n, dxb) in dxs.chunks_mut(chw).enumerate() {
+                    let gb = Mat::rows(&dy[(first + n) * cout * howo..(first + n + 1) * cout * howo], cout, howo);
+                    if g.pointwise() {
+                        gemm(dxb, false, wt, gb, threads)?;
+                    } else {
+                        gemm(cols, false, wt, gb, threads)?;
+                        col2im(cols, g, dxb, threads);
+                    }
                 }
-            }
-            Ok(())
+                Ok(())
+            })
         })?;
         Ok((T::to_cpu_storage_owned(dx), Shape::from((b, g.c, g.h, g.w))))
     }
@@ -472,35 +482,36 @@ impl ConvWeightGrad {
         let block = WEIGHT_GRAD_MIN_K.div_ceil(howo).clamp(1, len);
         let partial = |r: usize| -> Result<Vec<T>> {
             let mut acc = vec![T::zero(); cout * k];
-            let (mut cols, mut gs) = (Vec::new(), Vec::new());
             let images = r * len..((r + 1) * len).min(b);
-            for (i, n0) in images.clone().step_by(block).enumerate() {
-                let n1 = (n0 + block).min(images.end);
-                let kb = (n1 - n0) * howo;
-                let grad = |n: usize| &dy[n * cout * howo..(n + 1) * cout * howo];
-                let (lhs, rhs) = if n1 - n0 == 1 && g.pointwise() {
-                    (grad(n0), &x[n0 * chw..(n0 + 1) * chw])
-                } else {
-                    cols.resize(k * kb, T::zero());
-                    for n in n0..n1 {
-                        im2col(&x[n * chw..(n + 1) * chw], g, &mut cols[(n - n0) * howo..], kb, 0..howo, threads);
-                    }
-                    if n1 - n0 == 1 {
-                        (grad(n0), &cols[..])
+            let most = block.min(images.len()) * howo;
+            with_scratch((k + cout) * most, |buf: &mut [T]| {
+                let (cols, gs) = buf.split_at_mut(k * most);
+                for (i, n0) in images.clone().step_by(block).enumerate() {
+                    let n1 = (n0 + block).min(images.end);
+                    let kb = (n1 - n0) * howo;
+                    let grad = |n: usize| &dy[n * cout * howo..(n + 1) * cout * howo];
+                    let (lhs, rhs) = if n1 - n0 == 1 && g.pointwise() {
+                        (grad(n0), &x[n0 * chw..(n0 + 1) * chw])
                     } else {
-                        // The block's gradients side by side, (Cout, kb).
-                        gs.resize(cout * kb, T::zero());
                         for n in n0..n1 {
-                            for (d, s) in gs.chunks_mut(kb).zip(grad(n).chunks(howo)) {
-                                d[(n - n0) * howo..(n - n0 + 1) * howo].copy_from_slice(s);
-                            }
+                            im2col(&x[n * chw..(n + 1) * chw], g, &mut cols[(n - n0) * howo..], kb, 0..howo, threads);
                         }
-                        (&gs[..], &cols[..])
-                    }
-                };
-                gemm(&mut acc, i > 0, Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb).t(), threads)?;
-            }
-            Ok(acc)
+                        if n1 - n0 == 1 {
+                            (grad(n0), &cols[..k * kb])
+                        } else {
+                            // The block's gradients side by side, (Cout, kb).
+                            for n in n0..n1 {
+                                for (d, s) in gs.chunks_mut(kb).zip(grad(n).chunks(howo)) {
+                                    d[(n - n0) * howo..(n - n0 + 1) * howo].copy_from_slice(s);
+                                }
+                            }
+                            (&gs[..cout * kb], &cols[..k * kb])
+                        }
+                    };
+                    gemm(&mut acc, i > 0, Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb).t(), threads)?;
+                }
+                Ok(acc)
+            })
         };
         let parts = (0..runs).into_par_iter().map(partial).collect::<Result<Vec<_>>>()?;
         let mut parts = parts.into_iter();

@@ -13,6 +13,8 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use std::cell::RefCell;
+
 use rayon::prelude::*;
 
 use crate::simd::vectorized;
@@ -45,10 +47,36 @@ pub(crate) fn slice_mut<'a, T: Real>(s: &'a mut CpuStorage, l: &Layout) -> Resul
 /// The float element types of the kernels, with what they need beyond `WithDType`.
 pub(crate) trait Real: WithDType {
     const NEG_INFINITY: Self;
+    /// `exp`: [`crate::simd::exp_f32`] in f32, so call it from a [`crate::simd::vectorized`]
+    /// kernel only (outside one its fused multiply-adds are libm calls).
     fn exp_(self) -> Self;
     fn sqrt_(self) -> Self;
     /// The data of `s` if it holds this type.
     fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
+    /// This thread's reusable scratch buffer of this type ([`with_scratch`]).
+    fn scratch() -> &'static std::thread::LocalKey<RefCell<Vec<Self>>>;
+}
+
+thread_local! {
+    static SCRATCH_F32: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static SCRATCH_F64: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `f` on a buffer of `len` cells whose contents are left from earlier calls (a kernel that
+/// writes every cell before reading it): this thread's scratch buffer, grown when too short
+/// and kept, so that kernels called for every layer neither allocate nor zero their working
+/// memory each time. Where the buffer is already in use on this thread (a kernel waiting
+/// inside a parallel product may run another task here), a fresh one.
+pub(crate) fn with_scratch<T: Real, R>(len: usize, f: impl FnOnce(&mut [T]) -> R) -> R {
+    T::scratch().with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, T::zero());
+            }
+            f(&mut buf[..len])
+        }
+        Err(_) => f(&mut vec![T::zero(); len]),
+    })
 }
 
 impl Real for f32 {
@@ -66,6 +94,9 @@ impl Real for f32 {
             _ => None,
         }
     }
+    fn scratch() -> &'static std::thread::LocalKey<RefCell<Vec<Self>>> {
+        &SCRATCH_F32
+    }
 }
 
 impl Real for f64 {
@@ -82,6 +113,9 @@ impl Real for f64 {
             CpuStorage::F64(v) => Some(v),
             _ => None,
         }
+    }
+    fn scratch() -> &'static std::thread::LocalKey<RefCell<Vec<Self>>> {
+        &SCRATCH_F64
     }
 }
 
