@@ -31,6 +31,7 @@ use rayon::prelude::*;
 
 use crate::cpu::{slice, with_scratch, CpuOut, Real};
 use crate::matmul::{gemm, Mat};
+use crate::simd::{vectorized, Simd, WithSimd};
 
 /// Stride, padding and dilation of a convolution (the same along both axes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -249,34 +250,57 @@ fn in_runs<T: Send>(
 /// `0..at.len()`; row r starts at `cols[r·ld]` (`ld` ≥ `at.len()`: several images' columns
 /// side by side). Rows are filled in parallel when `threads` > 1.
 fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], ld: usize, at: Range<usize>, threads: usize) {
-    let (kk, hw) = (g.kh * g.kw, g.h * g.w);
-    let fill = |(row, out): (usize, &mut [T])| {
-        let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
-        let plane = &x[c * hw..(c + 1) * hw];
-        let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-        let out = &mut out[..at.len()];
-        for oh in at.start / g.wo..at.end.div_ceil(g.wo) {
-            // The output columns a..e of row oh that are wanted.
-            let (a, e) = (at.start.max(oh * g.wo) - oh * g.wo, at.end.min((oh + 1) * g.wo) - oh * g.wo);
-            let seg = &mut out[oh * g.wo + a - at.start..oh * g.wo + e - at.start];
-            let Some(sh) = Geom::src(oh, i, g.p, g.h) else {
-                seg.fill(T::zero());
-                continue;
-            };
-            // Of those, the ones whose cell is not padding: l..h (lo ≤ hi, so l ≤ h).
-            let (l, h) = (lo.clamp(a, e), hi.clamp(a, e));
-            seg[..l - a].fill(T::zero());
-            seg[h - a..].fill(T::zero());
-            if l < h {
-                let (line, from) = (&plane[sh * g.w..(sh + 1) * g.w], first + (l - lo) * g.p.stride);
-                read_cells(&mut seg[l - a..h - a], line, from, g.p.stride, |d, v| *d = v);
+    if threads > 1 {
+        cols.par_chunks_mut(ld).take(g.k()).enumerate().for_each(|(row, out)| {
+            vectorized(Im2colRows { x, g, cols: out, ld, at: at.clone(), first_row: row, rows: 1 })
+        });
+    } else {
+        vectorized(Im2colRows { x, g, cols, ld, at, first_row: 0, rows: g.k() });
+    }
+}
+
+/// Rows `first_row..first_row + rows` of [`im2col`]'s columns, `cols` starting at the first.
+struct Im2colRows<'a, T> {
+    x: &'a [T],
+    g: Geom,
+    cols: &'a mut [T],
+    ld: usize,
+    at: Range<usize>,
+    first_row: usize,
+    rows: usize,
+}
+
+impl<T: WithDType> WithSimd for Im2colRows<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let (g, at) = (self.g, self.at);
+        let (kk, hw) = (g.kh * g.kw, g.h * g.w);
+        for (r, out) in self.cols.chunks_mut(self.ld).take(self.rows).enumerate() {
+            let row = self.first_row + r;
+            let (c, i, j) = (row / kk, row % kk / g.kw, row % g.kw);
+            let plane = &self.x[c * hw..(c + 1) * hw];
+            let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+            let out = &mut out[..at.len()];
+            for oh in at.start / g.wo..at.end.div_ceil(g.wo) {
+                // The output columns a..e of row oh that are wanted.
+                let (a, e) = (at.start.max(oh * g.wo) - oh * g.wo, at.end.min((oh + 1) * g.wo) - oh * g.wo);
+                let seg = &mut out[oh * g.wo + a - at.start..oh * g.wo + e - at.start];
+                let Some(sh) = Geom::src(oh, i, g.p, g.h) else {
+                    seg.fill(T::zero());
+                    continue;
+                };
+                // Of those, the ones whose cell is not padding: l..h (lo ≤ hi, so l ≤ h).
+                let (l, h) = (lo.clamp(a, e), hi.clamp(a, e));
+                seg[..l - a].fill(T::zero());
+                seg[h - a..].fill(T::zero());
+                if l < h {
+                    let (line, from) = (&plane[sh * g.w..(sh + 1) * g.w], first + (l - lo) * g.p.stride);
+                    read_cells(&mut seg[l - a..h - a], line, from, g.p.stride, |d, v| *d = v);
+                }
             }
         }
-    };
-    if threads > 1 {
-        cols.par_chunks_mut(ld).take(g.k()).enumerate().for_each(fill);
-    } else {
-        cols.chunks_mut(ld).take(g.k()).enumerate().for_each(fill);
     }
 }
 
@@ -284,24 +308,42 @@ fn im2col<T: WithDType>(x: &[T], g: Geom, cols: &mut [T], ld: usize, at: Range<u
 /// gradient (C, H, W), each entry to the cell it was read from. Planes in parallel when
 /// `threads` > 1.
 fn col2im<T: WithDType>(cols: &[T], g: Geom, dx: &mut [T], threads: usize) {
-    let (kk, howo) = (g.kh * g.kw, g.ho * g.wo);
-    let add = |(c, plane): (usize, &mut [T])| {
-        for q in 0..kk {
-            let (i, j) = (q / g.kw, q % g.kw);
-            let col = &cols[(c * kk + q) * howo..(c * kk + q + 1) * howo];
-            let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
-            for oh in 0..g.ho {
-                let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
-                let line = &mut plane[sh * g.w..(sh + 1) * g.w];
-                write_cells(line, first, g.p.stride, &col[oh * g.wo + lo..oh * g.wo + hi], |d, v| *d += v);
-            }
-        }
-    };
     let plane = g.h * g.w;
     if threads > 1 {
-        dx.par_chunks_mut(plane).enumerate().for_each(add);
+        dx.par_chunks_mut(plane).enumerate().for_each(|(c, dx)| vectorized(Col2imPlanes { cols, g, dx, first: c }));
     } else {
-        dx.chunks_mut(plane).enumerate().for_each(add);
+        vectorized(Col2imPlanes { cols, g, dx, first: 0 });
+    }
+}
+
+/// Planes `first..` of [`col2im`]'s input gradient, `dx` starting at the first.
+struct Col2imPlanes<'a, T> {
+    cols: &'a [T],
+    g: Geom,
+    dx: &'a mut [T],
+    first: usize,
+}
+
+impl<T: WithDType> WithSimd for Col2imPlanes<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let g = self.g;
+        let (kk, howo) = (g.kh * g.kw, g.ho * g.wo);
+        for (n, plane) in self.dx.chunks_mut(g.h * g.w).enumerate() {
+            let c = self.first + n;
+            for q in 0..kk {
+                let (i, j) = (q / g.kw, q % g.kw);
+                let col = &self.cols[(c * kk + q) * howo..(c * kk + q + 1) * howo];
+                let (lo, hi, first) = valid(g.wo, j, g.p, g.w);
+                for oh in 0..g.ho {
+                    let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
+                    let line = &mut plane[sh * g.w..(sh + 1) * g.w];
+                    write_cells(line, first, g.p.stride, &col[oh * g.wo + lo..oh * g.wo + hi], |d, v| *d += v);
+                }
+            }
+        }
     }
 }
 
@@ -618,16 +660,37 @@ fn depthwise_walk<T: WithDType>(
     out.par_chunks_mut(out_len).enumerate().for_each(|(bc, out)| {
         let plane = &a[bc * a_len..(bc + 1) * a_len];
         let wc = &w[(bc % g.c) * kk..(bc % g.c + 1) * kk];
+        vectorized(DepthwisePlane { g, out, plane, wc, f: &f });
+    });
+    out
+}
+
+/// One plane of [`depthwise_walk`], vectorised.
+struct DepthwisePlane<'a, T, F> {
+    g: Geom,
+    out: &'a mut [T],
+    plane: &'a [T],
+    wc: &'a [T],
+    f: &'a F,
+}
+
+impl<T: WithDType, F: Fn(&mut [T], &[T], usize, usize, T, (usize, usize, usize))> WithSimd
+    for DepthwisePlane<'_, T, F>
+{
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let g = self.g;
         for oh in 0..g.ho {
             for i in 0..g.kh {
                 let Some(sh) = Geom::src(oh, i, g.p, g.h) else { continue };
                 for j in 0..g.kw {
-                    f(out, plane, oh, sh, wc[i * g.kw + j], valid(g.wo, j, g.p, g.w));
+                    (self.f)(self.out, self.plane, oh, sh, self.wc[i * g.kw + j], valid(g.wo, j, g.p, g.w));
                 }
             }
         }
-    });
-    out
+    }
 }
 
 /// The depthwise conv on CPU: (x (B, C, H, W), w (C, 1, kh, kw)) → (B, C, Ho, Wo).

@@ -1,10 +1,11 @@
 //! The run-time SIMD dispatch (`advent_nn::simd`): every kernel routed through it gives the
 //! same bits at every vector extension this machine has (AVX2+FMA, AVX-512) as the portable
 //! path, in f32 and f64, for BatchNorm (+ReLU) forward and backward in training and
-//! evaluation, the pixel cross-entropy and its gradient, and the dense conv. A machine
-//! without an extension tests the ones it has (the portable path always).
+//! evaluation, the pixel cross-entropy and its gradient, and the dense and depthwise convs
+//! (im2col, col2im and the plane kernels). A machine without an extension tests the ones it
+//! has (the portable path always).
 
-use advent_nn::conv::{conv2d, ConvParams};
+use advent_nn::conv::{conv2d, depthwise_conv2d, ConvParams};
 use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};
 use advent_nn::norm::BatchNorm2d;
 use advent_nn::simd::{available, pool, Level};
@@ -49,6 +50,14 @@ fn outputs(dtype: DType) -> Result<Vec<Vec<f64>>> {
     out.push(flat(&y)?);
     out.push(flat(g.get(x.as_tensor()).expect("dx"))?);
     out.push(flat(g.get(k.as_tensor()).expect("dw"))?);
+    // The depthwise conv, dilated (its own plane kernels).
+    let kd = Var::from_tensor(&rand_tensor(&[4, 1, 3, 3], 8, &dev)?.to_dtype(dtype)?)?;
+    let p = ConvParams { stride: 1, padding: 2, dilation: 2 };
+    let y = depthwise_conv2d(x.as_tensor(), kd.as_tensor(), p)?;
+    let g = (&y * &r)?.sum_all()?.backward()?;
+    out.push(flat(&y)?);
+    out.push(flat(g.get(x.as_tensor()).expect("dx"))?);
+    out.push(flat(g.get(kd.as_tensor()).expect("dw"))?);
     Ok(out)
 }
 
