@@ -3,10 +3,29 @@
 //! them: they change the whole process (an environment variable, the C allocator's policy).
 //! Measured on the two-core AVX-512 machine of `docs/BENCHMARKS.md`.
 
-/// Both settings below; returns the thread count.
+/// The three settings below; returns the thread count.
 pub fn tune() -> usize {
     keep_freed_memory();
+    short_candle_spin();
     pin_thread_count()
+}
+
+/// How many spin iterations candle's elementwise worker threads wait for the next op before
+/// they sleep, set by [`short_candle_spin`]. candle's default is 25 000.
+pub const CANDLE_SPIN_LIMIT: u32 = 100;
+
+/// Sets `CANDLE_BARRIER_POOL_SPIN_LIMIT` to [`CANDLE_SPIN_LIMIT`] when it is unset.
+///
+/// Why: candle 0.11 runs its elementwise ops (the gradient additions of every backward, the
+/// broadcasts) on a pool of its own beside rayon's (`candle_core::utils::BarrierPool`), whose
+/// workers spin 25 000 times after each op before they park. Our convs, BatchNorm and loss
+/// run on rayon between those ops, so on a two-core machine the spinning worker takes a core
+/// from them: `perf` put it at 3% of a DeepLabv3+ training step's samples, gone with a limit
+/// of 100 (docs/BENCHMARKS.md).
+pub fn short_candle_spin() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT.to_string());
+    }
 }
 
 /// Sets `RAYON_NUM_THREADS` to candle's own CPU thread count when it is unset, and returns the
