@@ -85,6 +85,7 @@ impl Real for f32 {
     fn exp_(self) -> Self {
         crate::simd::exp_f32(self)
     }
+    #[inline(always)]
     fn sqrt_(self) -> Self {
         self.sqrt()
     }
@@ -105,6 +106,7 @@ impl Real for f64 {
     fn exp_(self) -> Self {
         self.exp()
     }
+    #[inline(always)]
     fn sqrt_(self) -> Self {
         self.sqrt()
     }

@@ -18,6 +18,7 @@ use candle_nn::VarMap;
 use rayon::prelude::*;
 
 use crate::cpu::{slice, slice_mut, Real};
+use crate::simd::{vectorized, Simd, WithSimd};
 
 /// Variables that share a weight decay and a learning-rate multiplier.
 #[derive(Clone, Debug)]
@@ -418,6 +419,7 @@ struct Moment {
 }
 
 impl Elementwise3 for Moment {
+    #[inline(always)]
     fn apply<T: Real>(&self, d: &mut [T], grad: &[T], theta: &[T]) {
         let beta = T::from_f64(if self.second { self.c.beta2 } else { self.c.beta1 });
         let (keep, l2) = (T::one() - beta, T::from_f64(self.c.l2));
@@ -435,6 +437,7 @@ struct Update {
 }
 
 impl Elementwise3 for Update {
+    #[inline(always)]
     fn apply<T: Real>(&self, d: &mut [T], m: &[T], v: &[T]) {
         let c = &self.c;
         let (shrink, step) = (T::from_f64(c.shrink), T::from_f64(c.step_size));
@@ -466,9 +469,26 @@ impl<K: Elementwise3> InPlace<K> {
             bail!("Adam {}: operands of {}, {} and {} elements", self.name, d.len(), a.len(), b.len())
         }
         d.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(d, (a, b))| {
-            self.kernel.apply(d, a, b);
+            vectorized(Chunk { kernel: &self.kernel, d, a, b });
         });
         Ok(())
+    }
+}
+
+/// One chunk of an [`Elementwise3`] kernel, vectorised.
+struct Chunk<'a, K, T> {
+    kernel: &'a K,
+    d: &'a mut [T],
+    a: &'a [T],
+    b: &'a [T],
+}
+
+impl<K: Elementwise3, T: Real> WithSimd for Chunk<'_, K, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        self.kernel.apply(self.d, self.a, self.b);
     }
 }
 

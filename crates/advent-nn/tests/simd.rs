@@ -2,12 +2,13 @@
 //! same bits at every vector extension this machine has (AVX2+FMA, AVX-512) as the portable
 //! path, in f32 and f64, for BatchNorm (+ReLU) forward and backward in training and
 //! evaluation, the pixel cross-entropy and its gradient, and the dense and depthwise convs
-//! (im2col, col2im and the plane kernels). A machine without an extension tests the ones it
-//! has (the portable path always).
+//! (im2col, col2im and the plane kernels), and Adam's update. A machine without an extension
+//! tests the ones it has (the portable path always).
 
 use advent_nn::conv::{conv2d, depthwise_conv2d, ConvParams};
 use advent_nn::loss::{cross_entropy2d, IGNORE_INDEX};
 use advent_nn::norm::BatchNorm2d;
+use advent_nn::optim::{Adam, AdamConfig, ParamGroup};
 use advent_nn::simd::{available, pool, Level};
 use advent_testkit::rand_tensor;
 use candle_core::{DType, Device, Result, Tensor, Var};
@@ -58,6 +59,16 @@ fn outputs(dtype: DType) -> Result<Vec<Vec<f64>>> {
     out.push(flat(&y)?);
     out.push(flat(g.get(x.as_tensor()).expect("dx"))?);
     out.push(flat(g.get(kd.as_tensor()).expect("dw"))?);
+    // Two Adam steps with weight decay (its in-place moment and update kernels), on a
+    // variable of 70 001 values (more than one of its parallel chunks, and a remainder).
+    let theta = Var::from_tensor(&rand_tensor(&[70_001], 9, &dev)?.to_dtype(dtype)?)?;
+    let target = rand_tensor(&[70_001], 10, &dev)?.to_dtype(dtype)?;
+    let group = ParamGroup::new(vec![("theta".into(), theta.clone())], 1e-2);
+    let mut adam = Adam::new(vec![group], AdamConfig::adam(1e-2))?;
+    for _ in 0..2 {
+        adam.backward_step(&(theta.as_tensor() - &target)?.sqr()?.sum_all()?)?;
+    }
+    out.push(flat(theta.as_tensor())?);
     Ok(out)
 }
 
