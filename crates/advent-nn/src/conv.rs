@@ -506,6 +506,9 @@ const WEIGHT_GRAD_RUNS: usize = 2;
 /// block rather than once per image.
 const WEIGHT_GRAD_MIN_K: usize = 512;
 
+/// Up to this many output channels, [`ConvWeightGrad`] builds the transposed sum.
+const WEIGHT_GRAD_TRANSPOSED_COUT: usize = 64;
+
 /// The weight gradient of [`Conv2dGemm`]: (x (B, C, H, W), grad (B, Cout, Ho, Wo)) →
 /// (Cout, C, kh, kw), `Σ_b G_b · cols_bᵀ`. The batch is cut into [`WEIGHT_GRAD_RUNS`] runs of
 /// images computed in parallel, each accumulating blocks of its images in order into a
@@ -522,6 +525,9 @@ impl ConvWeightGrad {
         let runs = b.clamp(1, WEIGHT_GRAD_RUNS);
         let (len, threads) = (b.div_ceil(runs), (rayon::current_num_threads() / runs).max(1));
         let block = WEIGHT_GRAD_MIN_K.div_ceil(howo).clamp(1, len);
+        // Few output channels: the sum is built as dWᵀ, (C·kh·kw, Cout), the orientation gemm
+        // runs faster for them (examples/bench_gemm), and transposed once at the end.
+        let transposed = cout <= WEIGHT_GRAD_TRANSPOSED_COUT;
         let partial = |r: usize| -> Result<Vec<T>> {
             let mut acc = vec![T::zero(); cout * k];
             let images = r * len..((r + 1) * len).min(b);
@@ -550,7 +556,12 @@ impl ConvWeightGrad {
                             (&gs[..cout * kb], &cols[..k * kb])
                         }
                     };
-                    gemm(&mut acc, i > 0, Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb).t(), threads)?;
+                    let (grads, cols) = (Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb));
+                    if transposed {
+                        gemm(&mut acc, i > 0, cols, grads.t(), threads)?;
+                    } else {
+                        gemm(&mut acc, i > 0, grads, cols.t(), threads)?;
+                    }
                 }
                 Ok(acc)
             })
@@ -560,6 +571,10 @@ impl ConvWeightGrad {
         let mut dw = parts.next().unwrap_or_else(|| vec![T::zero(); cout * k]);
         for p in parts {
             dw.iter_mut().zip(&p).for_each(|(d, &v)| *d += v);
+        }
+        if transposed {
+            // (C·kh·kw, Cout) → (Cout, C·kh·kw)
+            dw = (0..cout * k).map(|i| dw[(i % k) * cout + i / k]).collect();
         }
         Ok((T::to_cpu_storage_owned(dw), Shape::from((cout, g.c, g.kh, g.kw))))
     }

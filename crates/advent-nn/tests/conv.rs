@@ -81,6 +81,9 @@ const CONV_CASES: &[([usize; 4], [usize; 4], Spd)] = &[
     ([1, 2, 12, 23], [3, 2, 3, 3], (1, 1, 1)),
     ([1, 2, 25, 23], [2, 2, 3, 3], (2, 1, 1)),
     ([1, 3, 12, 23], [2, 3, 1, 1], (1, 0, 1)),
+    // More than 64 output channels: the weight gradient in its direct orientation (fewer
+    // build its transpose).
+    ([3, 2, 4, 5], [65, 2, 3, 3], (1, 1, 1)),
     // Dilation beyond the map (DeepLabv3+'s ASPP at rate 12 on a 4×6 stride-16 map): whole
     // kernel taps fall in the padding, on both axes.
     ([1, 2, 4, 6], [2, 2, 3, 3], (1, 12, 12)),
@@ -210,8 +213,9 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
 /// 3 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is cut
 /// into 2 or 3 tiles of positions when it has 128 or more), strided and pointwise.
 fn case_thread_count_independent(dev: &Device) -> Result<()> {
-    let cases: [([usize; 4], [usize; 4], Spd); 7] = [
+    let cases: [([usize; 4], [usize; 4], Spd); 8] = [
         ([5, 3, 9, 10], [4, 3, 3, 3], (1, 1, 1)),
+        ([5, 2, 4, 5], [70, 2, 3, 3], (1, 1, 1)),
         ([1, 3, 9, 10], [4, 3, 3, 3], (1, 2, 2)),
         ([1, 3, 12, 23], [4, 3, 3, 3], (1, 1, 1)),
         ([1, 3, 25, 23], [4, 3, 3, 3], (2, 1, 1)),
