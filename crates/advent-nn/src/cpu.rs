@@ -17,7 +17,7 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use crate::simd::vectorized;
+use crate::simd::{vectorized, Simd, WithSimd};
 
 /// Whether `t` takes the CPU kernels (a CPU tensor in f32 or f64).
 pub(crate) fn fast(t: &Tensor) -> bool {
@@ -473,11 +473,11 @@ struct MaxAndSum<'a, T> {
     hw: usize,
 }
 
-impl<T: Real> pulp::WithSimd for MaxAndSum<'_, T> {
+impl<T: Real> WithSimd for MaxAndSum<'_, T> {
     type Output = (Vec<T>, Vec<T>);
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) -> Self::Output {
+    fn with_simd<S: Simd>(self, _: S) -> Self::Output {
         let (x, hw) = (self.x, self.hw);
         let mut max = vec![T::NEG_INFINITY; hw];
         for row in x.chunks(hw) {
@@ -507,11 +507,11 @@ struct SoftmaxGrad<'a, T> {
     den: f64,
 }
 
-impl<T: Real> pulp::WithSimd for SoftmaxGrad<'_, T> {
+impl<T: Real> WithSimd for SoftmaxGrad<'_, T> {
     type Output = Result<()>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _: S) -> Result<()> {
+    fn with_simd<S: Simd>(self, _: S) -> Result<()> {
         let (ce, g, x, t, hw, den) = (self.ce, self.g, self.x, self.t, self.hw, self.den);
         let c = x.len() / hw.max(1);
         let mut max = vec![T::NEG_INFINITY; hw];

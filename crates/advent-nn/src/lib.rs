@@ -7,7 +7,8 @@
 //! differentiable ops (the `*_portable` functions), which is what non-CPU devices run; where
 //! that is slow on CPU, a custom op with its own backward (modules `cpu`, `act`, `conv`,
 //! `norm`, `optim`) takes over for CPU tensors in f32/f64, each kernel written the same way
-//! (a generic `run` behind one `float_dispatch!` line, below). Both paths have
+//! (a generic `run` behind one `float_dispatch!` line, below), its loops compiled for AVX2
+//! and AVX-512 as well and picked at run time ([`simd`]). Both paths have
 //! finite-difference gradient tests in `tests/`. ReLU, the residual `relu(a + b)` and
 //! BatchNorm followed by ReLU are single passes with a one-pass backward (`act`, `norm`),
 //! because candle's ReLU backward alone is five passes over the activations. Dropout draws its
@@ -52,4 +53,5 @@ pub mod optim;
 pub mod pool;
 pub mod process;
 pub mod resize;
-pub mod simd;
+/// The run-time SIMD dispatch its CPU kernels run through (the `advent-simd` crate).
+pub use advent_simd as simd;

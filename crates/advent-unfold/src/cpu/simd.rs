@@ -2,7 +2,7 @@
 //! vector routines each kernel calls (`exp`, reductions, the attention's product) and the
 //! f32 reductions written with pulp's SIMD types. The f32 `exp` without a libm call
 //! ([`exp_f32`]) and the run-time dispatch ([`vectorized`], which honours a level forced by
-//! `advent_nn::simd::pool`) are advent-nn's, shared with its kernels. It knows nothing of the
+//! `advent_simd::pool`) are the `advent-simd` crate's, shared with advent-nn's kernels. It knows nothing of the
 //! kernels above it; only the product of [`super::mm`] sits below it.
 //!
 //! The rules every kernel of [`crate::cpu`] follows. Every per-tile (or per-block) loop runs
@@ -19,7 +19,7 @@
 use candle_core::WithDType;
 use pulp::Simd;
 
-pub(crate) use advent_nn::simd::{exp_f32, exp_f32_in_range, vectorized};
+pub(crate) use advent_simd::{exp_f32, exp_f32_in_range, vectorized};
 
 use super::mm::{lin_comb_f32, lin_comb_plain, Strided};
 

@@ -1,13 +1,17 @@
-//! Run-time dispatch of the CPU kernels to the machine's widest vector extension, and the
-//! f32 `exp` they share. The crates compile for baseline x86-64 (SSE2), so that one binary
-//! runs everywhere; a kernel written as a [`pulp::WithSimd`] struct whose `with_simd` is
+//! Run-time dispatch of the workspace's CPU kernels (advent-nn's and advent-unfold's) to the
+//! machine's widest vector extension, and the f32 `exp` they share. The crates compile for
+//! baseline x86-64 (SSE2), so that one binary runs everywhere; a kernel written as a [`pulp::WithSimd`] struct whose `with_simd` is
 //! `#[inline(always)]` and run through [`vectorized`] is compiled again for AVX2+FMA
 //! (pulp's x86-v3) and AVX-512 (x86-v4), and the best one the machine has is picked at run
 //! time. Plain Rust loops inside vectorise for that extension; closures handed to iterator
 //! adapters may stay calls into baseline code, so kernels use `for` loops.
 //!
 //! [`pool`] builds a rayon pool whose threads run every kernel at one [`Level`]: the tests
-//! compare the AVX2 and AVX-512 paths with the portable one through it. The kernels keep
+//! compare the AVX2 and AVX-512 paths with the portable one through it. The environment
+//! variable `ADVENT_SIMD` (`portable`, `avx2` or `avx512`) holds the whole process to one
+//! level, for benchmarks (`docs/BENCHMARKS.md`); a level the machine lacks is refused with
+//! a message on first use and the best one is used. It steers our kernels only: gemm's
+//! products pick their kernels themselves. The kernels keep
 //! the order of every float operation the same at every level (no reassociation; `mul_add`
 //! is fused at every level, in hardware or by libm), so their results agree bit for bit.
 
@@ -31,6 +35,33 @@ thread_local! {
     static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
 }
 
+/// The level `ADVENT_SIMD` asks for, read once; `None` when unset (or unusable, said once).
+fn from_env() -> Option<Level> {
+    static LEVEL: std::sync::OnceLock<Option<Level>> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        let v = std::env::var("ADVENT_SIMD").ok()?;
+        let level = match v.to_ascii_lowercase().as_str() {
+            "portable" => Level::Portable,
+            "avx2" => Level::Avx2,
+            "avx512" => Level::Avx512,
+            _ => {
+                eprintln!("ADVENT_SIMD={v}: not one of portable, avx2, avx512; using the best level");
+                return None;
+            }
+        };
+        if arch(level).is_none() {
+            eprintln!("ADVENT_SIMD={v}: this machine has no {level:?}; using the best level");
+            return None;
+        }
+        Some(level)
+    })
+}
+
+/// The level forced on this thread ([`pool`]), else by `ADVENT_SIMD`.
+fn forced() -> Option<Level> {
+    FORCED.with(Cell::get).or_else(from_env)
+}
+
 /// pulp's dispatch for a level, or `None` where the machine lacks it.
 fn arch(level: Level) -> Option<pulp::Arch> {
     match level {
@@ -51,27 +82,38 @@ pub fn available() -> Vec<Level> {
 
 /// The level kernels run at on this thread: the forced one, else the best available.
 pub fn current() -> Level {
-    FORCED.with(Cell::get).unwrap_or_else(|| *available().last().unwrap_or(&Level::Portable))
+    forced().unwrap_or_else(|| *available().last().unwrap_or(&Level::Portable))
+}
+
+/// Why [`pool`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum PoolError {
+    /// The machine lacks the level asked for.
+    #[error("this machine has no {0:?}")]
+    Unavailable(Level),
+    /// rayon could not build the pool.
+    #[error("a rayon pool at {0:?}: {1}")]
+    Build(Level, rayon::ThreadPoolBuildError),
 }
 
 /// A rayon pool of `threads` threads on which every kernel runs at `level` (its worker
 /// threads hold it; run work there with `ThreadPool::install`). An error if the machine
 /// lacks the level.
-pub fn pool(level: Level, threads: usize) -> candle_core::Result<rayon::ThreadPool> {
+pub fn pool(level: Level, threads: usize) -> Result<rayon::ThreadPool, PoolError> {
     if arch(level).is_none() {
-        candle_core::bail!("this machine has no {level:?}")
+        return Err(PoolError::Unavailable(level));
     }
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .start_handler(move |_| FORCED.with(|f| f.set(Some(level))))
         .build()
-        .map_err(|e| candle_core::Error::Msg(format!("a rayon pool at {level:?}: {e}")))
+        .map_err(|e| PoolError::Build(level, e))
 }
 
 /// Runs a kernel compiled for the current [`Level`] of this thread.
 #[inline(always)]
 pub fn vectorized<K: WithSimd>(kernel: K) -> K::Output {
-    match FORCED.with(Cell::get).and_then(arch) {
+    match forced().and_then(arch) {
         Some(arch) => arch.dispatch(kernel),
         None => pulp::Arch::new().dispatch(kernel),
     }
@@ -136,7 +178,23 @@ fn exp_reduced(x: f32, n: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::{exp_f32, exp_f32_in_range};
+    use super::{available, current, exp_f32, exp_f32_in_range, pool, Level, PoolError};
+
+    /// A pool's threads run at its level; the portable path is always there; a level the
+    /// machine lacks is refused.
+    #[test]
+    fn a_pool_runs_at_its_level() {
+        let levels = available();
+        assert_eq!(levels[0], Level::Portable);
+        for &level in &levels {
+            assert_eq!(pool(level, 1).expect("a pool").install(current), level);
+        }
+        for level in [Level::Avx2, Level::Avx512] {
+            if !levels.contains(&level) {
+                assert!(matches!(pool(level, 1), Err(PoolError::Unavailable(l)) if l == level));
+            }
+        }
+    }
 
     /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
     #[test]
