@@ -75,6 +75,28 @@ pub(crate) fn lin_comb_f32<S: Simd>(
     }
 }
 
+/// The first vector of `s` (zeros past its end when it is shorter). A full vector is a
+/// plain load; pulp's partial load is an indirect call on AVX2 (it showed up at 3–4% of the
+/// unfolding's samples), so it is kept for the last, short one.
+#[inline(always)]
+fn load<S: Simd>(simd: S, s: &[f32]) -> S::f32s {
+    if s.len() >= S::F32_LANES {
+        S::as_simd_f32s(s).0[0]
+    } else {
+        simd.partial_load_f32s(s)
+    }
+}
+
+/// `v` into the first `min(len, lanes)` cells of `d`, as [`load`].
+#[inline(always)]
+fn store<S: Simd>(simd: S, d: &mut [f32], v: S::f32s) {
+    if d.len() >= S::F32_LANES {
+        S::as_mut_simd_f32s(d).0[0] = v;
+    } else {
+        simd.partial_store_f32s(d, v);
+    }
+}
+
 /// [`lin_comb_f32`] with register blocks of `NR` rows.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -102,7 +124,7 @@ fn lin_comb_nr<S: Simd, const NR: usize>(
         let w0 = w.min(lanes);
         for (k, p) in panel.iter_mut().enumerate() {
             let src = &rhs[k * n + j0..k * n + j0 + w];
-            *p = [simd.partial_load_f32s(&src[..w0]), simd.partial_load_f32s(&src[w0..])];
+            *p = [load(simd, &src[..w0]), load(simd, &src[w0..])];
         }
         for i0 in (0..rows).step_by(NR) {
             let nr = NR.min(rows - i0);
@@ -126,12 +148,9 @@ fn lin_comb_nr<S: Simd, const NR: usize>(
                     if d.is_empty() {
                         continue;
                     }
-                    let v = if accumulate {
-                        simd.mul_add_f32s(v, vscale, simd.partial_load_f32s(d))
-                    } else {
-                        simd.mul_f32s(v, vscale)
-                    };
-                    simd.partial_store_f32s(d, v);
+                    let v =
+                        if accumulate { simd.mul_add_f32s(v, vscale, load(simd, d)) } else { simd.mul_f32s(v, vscale) };
+                    store(simd, d, v);
                 }
             }
         }
