@@ -384,10 +384,12 @@ impl Conv2dGemm {
     }
 
     /// The forward for fewer images than threads (inference): each image's output positions
-    /// cut into `tiles` ranges, each range's columns built and multiplied on one thread (no
-    /// thread waits inside a product), then the tiles copied into place.
+    /// cut into `tiles` ranges, each range's columns built and multiplied on its own thread
+    /// (no thread waits inside a product; where the map is too small for a tile a thread,
+    /// each tile's product takes the threads left over), then the tiles copied into place.
     fn tiled<T: Real>(&self, x: &[T], weight: Mat<'_, T>, b: usize, tiles: usize) -> CpuOut {
         let g = self.0;
+        let inner = (rayon::current_num_threads() / (b * tiles).max(1)).max(1);
         let (cout, k, howo, chw) = (weight.rows, g.k(), g.ho * g.wo, g.c * g.h * g.w);
         let width = howo.div_ceil(tiles);
         let range = |t: usize| (t % tiles) * width..((t % tiles + 1) * width).min(howo);
@@ -412,10 +414,10 @@ impl Conv2dGemm {
                 let (out, cols) = buf.split_at_mut(cout * len);
                 if pointwise {
                     let rhs = Mat { data: &xb[at.start..], rows: k, cols: len, rs: howo, cs: 1 };
-                    gemm(out, false, weight, rhs, 1)?;
+                    gemm(out, false, weight, rhs, inner)?;
                 } else {
-                    im2col(xb, g, cols, len, at, 1);
-                    gemm(out, false, weight, Mat::rows(cols, k, len), 1)?;
+                    im2col(xb, g, cols, len, at, inner);
+                    gemm(out, false, weight, Mat::rows(cols, k, len), inner)?;
                 }
                 for (row, o) in rows.into_iter().zip(out.chunks(len)) {
                     row.copy_from_slice(o);

@@ -209,9 +209,10 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
 }
 
 /// The CPU conv cuts the batch among the threads (and a lone image's products among them),
-/// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2 and
-/// 3 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is cut
-/// into 2 or 3 tiles of positions when it has 128 or more), strided and pointwise.
+/// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2, 3
+/// and 5 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is
+/// cut into 2 or 3 tiles of positions when it has 128 or more; with 5 threads a 156-position
+/// image has 2 tiles of 2 threads each), strided and pointwise.
 fn case_thread_count_independent(dev: &Device) -> Result<()> {
     let cases: [([usize; 4], [usize; 4], Spd); 8] = [
         ([5, 3, 9, 10], [4, 3, 3, 3], (1, 1, 1)),
@@ -237,7 +238,7 @@ fn case_thread_count_independent(dev: &Device) -> Result<()> {
             })
         };
         let one = run(1)?;
-        for threads in [2, 3] {
+        for threads in [2, 3, 5] {
             assert_eq!(one, run(threads)?, "case {n}: {threads} threads against 1");
         }
     }
