@@ -15,13 +15,16 @@
 //!
 //! How: image by image, our im2col and one gemm (the gemm crate, called through `matmul`
 //! with the operands read in place) straight into NCHW; the backward is `Wᵀ · G` and col2im
-//! for the input gradient and `G · colsᵀ` accumulated over the images for the weight's. The
-//! images run in parallel, a run of them on each thread with one reused columns buffer, so
-//! the batch's columns never exist at once and each product stays in cache (a lone image's
-//! products use all the threads instead). On other devices [`conv2d`] is
-//! candle's conv2d ([`conv2d_taps`] for shapes where candle's backward fails) and
-//! [`depthwise_conv2d`] a composition of shifted strided views (module `pool`'s windows),
-//! both differentiable there.
+//! for the input gradient and `G · colsᵀ` accumulated over the images for the weight's
+//! (small images side by side, and built transposed for few output channels: the
+//! orientations gemm runs fastest, `examples/bench_gemm`). The images run in parallel, a run
+//! of them on each thread with its columns in a reused per-thread buffer, so the batch's
+//! columns never exist at once and each product stays in cache; with fewer images than
+//! threads, each image's output positions are cut into one tile a thread instead. The loops
+//! run through advent-simd's dispatch (AVX2 or AVX-512 where the machine has them). On other
+//! devices [`conv2d`] is candle's conv2d ([`conv2d_taps`] for shapes where candle's backward
+//! fails) and [`depthwise_conv2d`] a composition of shifted strided views (module `pool`'s
+//! windows), both differentiable there.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
