@@ -18,7 +18,7 @@ use std::sync::Arc;
 
 use advent_models::count;
 use advent_models::{BaSeg, BaSegConfig, EdgeSource, Mode};
-use advent_testkit::{max_abs_diff, names_and_shapes, trainable_params};
+use advent_testkit::{assert_rms_near, max_abs_diff, names_and_shapes, trainable_params};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use common::{check_close, fill_by_formula, formula_input, rand_tensor};
@@ -102,22 +102,20 @@ device_tests!(case_outputs_match_the_reference);
 
 /// The initialisation: the encoder as torchvision's ResNet (N(0, 2/(k²·Cout))), every other conv
 /// PyTorch's default U(±1/sqrt(fan_in)) for weight and bias (standard deviation bound/√3), every
-/// BatchNorm weight 1 (sample standard deviations within 10 %).
+/// BatchNorm weight 1 (root mean squares within sampling error, `assert_rms_near`).
 #[test]
 fn initialisation() -> Result<()> {
     let (vm, _) = build(&cfg(3, 19, 1.0), DType::F64, &Device::Cpu)?;
     let data = vm.data().lock().unwrap();
     let values = |name: &str| -> Result<Vec<f64>> { data[name].as_tensor().flatten_all()?.to_vec1() };
-    let std = |name: &str| -> Result<f64> {
-        let v = values(name)?;
-        Ok((v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt())
-    };
-    let near =
-        |got: f64, want: f64, what: &str| assert!((got / want - 1.0).abs() < 0.1, "{what}: std {got}, want {want}");
-    near(std("layer0.0.weight")?, (2.0f64 / (9.0 * 64.0)).sqrt(), "stem conv1");
-    near(std("layer3.7.conv2.weight")?, (2.0f64 / (9.0 * 256.0)).sqrt(), "layer3 3×3");
-    near(std("conv_sege.0.weight")?, (1.0f64 / (9.0 * 2048.0)).sqrt() / 3f64.sqrt(), "conv_sege 3×3");
-    near(std("cont_aggreg.v.weight")?, (1.0f64 / 2048.0).sqrt() / 3f64.sqrt(), "context V");
+    assert_rms_near(data["layer0.0.weight"].as_tensor(), (2.0f64 / (9.0 * 64.0)).sqrt(), "stem conv1")?;
+    assert_rms_near(data["layer3.7.conv2.weight"].as_tensor(), (2.0f64 / (9.0 * 256.0)).sqrt(), "layer3 3×3")?;
+    assert_rms_near(
+        data["conv_sege.0.weight"].as_tensor(),
+        (1.0f64 / (9.0 * 2048.0)).sqrt() / 3f64.sqrt(),
+        "conv_sege 3×3",
+    )?;
+    assert_rms_near(data["cont_aggreg.v.weight"].as_tensor(), (1.0f64 / 2048.0).sqrt() / 3f64.sqrt(), "context V")?;
     let bias = values("cont_aggreg.m.bias")?;
     let bound = (1.0f64 / 512.0).sqrt();
     assert!(bias.iter().all(|b| b.abs() <= bound) && bias.iter().any(|&b| b != 0.0), "m.bias in ±{bound}");

@@ -148,7 +148,7 @@ device_tests!(case_outputs_match_the_reference);
 
 /// The reference's initialisation: LayerNorm weights 1 and every bias 0; Linear weights
 /// N(0, 0.02²), convs N(0, 2/(k²·Cout/groups)) (sample standard deviations within 5 %, means
-/// near 0).
+/// near 0, or within six standard errors of the sample's where that is wider).
 #[test]
 fn initialisation_is_the_references() -> Result<()> {
     let (vm, _) = build(&MitConfig::new(MitVariant::B0, 3, 1.0), DType::F64, &Device::Cpu)?;
@@ -166,8 +166,10 @@ fn initialisation_is_the_references() -> Result<()> {
         let n = t.elem_count() as f64;
         let mean = t.sum_all()?.to_scalar::<f64>()? / n;
         let std = (t.sqr()?.sum_all()?.to_scalar::<f64>()? / n - mean * mean).sqrt();
-        assert!((std / want - 1.0).abs() < 0.05, "{name}: std {std}, want {want}");
-        assert!(mean.abs() < 0.05 * want, "{name}: mean {mean}");
+        // 5 %, or six standard errors where the weight is small enough to need more.
+        let (tol_std, tol_mean) = ((6.0 / (2.0 * n).sqrt()).max(0.05), (6.0 / n.sqrt()).max(0.05));
+        assert!((std / want - 1.0).abs() < tol_std, "{name}: std {std}, want {want}");
+        assert!(mean.abs() < tol_mean * want, "{name}: mean {mean}");
         Ok(())
     };
     check("block3.0.mlp.fc1.weight", 0.02)?;

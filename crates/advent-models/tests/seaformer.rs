@@ -17,7 +17,7 @@ use std::path::PathBuf;
 
 use advent_models::count;
 use advent_models::{Mode, SeaFormer, SeaFormerConfig, SeaFormerVariant};
-use advent_testkit::{max_abs_diff, names_and_shapes, trainable_params};
+use advent_testkit::{assert_rms_near, max_abs_diff, names_and_shapes, trainable_params};
 use candle_core::{DType, Device, Result};
 use candle_nn::{VarBuilder, VarMap};
 use common::{check_close, fill_by_formula, formula_input, rand_tensor};
@@ -96,17 +96,11 @@ device_tests!(case_logits_match_the_reference);
 /// The reference's initialisation: the attention's three projection BatchNorms start at 0,
 /// every other BatchNorm weight at 1; the positional embeddings N(0, 1), the depthwise convs
 /// N(0, 2/k²), the head's depthwise 1×1 N(0, 2/Cout) (mmcv's fan-out), `conv_seg` N(0, 0.01²)
-/// (sample standard deviations within 10 %).
+/// (root mean squares within sampling error, `assert_rms_near`).
 #[test]
 fn initialisation_is_the_references() -> Result<()> {
     let (vm, _) = build(&cfg(SeaFormerVariant::Base, 3, 19, 1.0), DType::F64, &Device::Cpu)?;
     let data = vm.data().lock().unwrap();
-    let std = |name: &str| -> Result<f64> {
-        let t = data[name].as_tensor().flatten_all()?;
-        Ok((t.sqr()?.sum_all()?.to_scalar::<f64>()? / t.elem_count() as f64).sqrt())
-    };
-    let near =
-        |got: f64, want: f64, what: &str| assert!((got / want - 1.0).abs() < 0.1, "{what}: std {got}, want {want}");
     let mut zeros = 0;
     for (name, t) in data.iter() {
         if name.ends_with("bn.weight") {
@@ -119,11 +113,15 @@ fn initialisation_is_the_references() -> Result<()> {
     }
     assert_eq!(zeros, 3 * 8, "three projections in each of the eight blocks");
     let attn = "backbone.trans2.transformer_blocks.1.attn";
-    near(std(&format!("{attn}.pos_emb_columnk.pos_embed"))?, 1.0, "positional embedding");
-    near(std(&format!("{attn}.dwconv.c.weight"))?, (2.0f64 / 9.0).sqrt(), "detail depthwise");
-    near(std("backbone.smb4.layer1.conv.2.c.weight")?, (2.0f64 / 25.0).sqrt(), "5×5 depthwise");
-    near(std("decode_head.linear_fuse.conv.weight")?, (2.0f64 / 160.0).sqrt(), "head depthwise 1×1");
-    near(std("decode_head.conv_seg.weight")?, 0.01, "conv_seg");
+    assert_rms_near(data[&format!("{attn}.pos_emb_columnk.pos_embed")].as_tensor(), 1.0, "positional embedding")?;
+    assert_rms_near(data[&format!("{attn}.dwconv.c.weight")].as_tensor(), (2.0f64 / 9.0).sqrt(), "detail depthwise")?;
+    assert_rms_near(data["backbone.smb4.layer1.conv.2.c.weight"].as_tensor(), (2.0f64 / 25.0).sqrt(), "5×5 depthwise")?;
+    assert_rms_near(
+        data["decode_head.linear_fuse.conv.weight"].as_tensor(),
+        (2.0f64 / 160.0).sqrt(),
+        "head depthwise 1×1",
+    )?;
+    assert_rms_near(data["decode_head.conv_seg.weight"].as_tensor(), 0.01, "conv_seg")?;
     Ok(())
 }
 

@@ -17,7 +17,7 @@ use std::path::PathBuf;
 
 use advent_models::count;
 use advent_models::{Mode, TopFormer, TopFormerConfig};
-use advent_testkit::{max_abs_diff, names_and_shapes, trainable_params};
+use advent_testkit::{assert_rms_near, max_abs_diff, names_and_shapes, trainable_params};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use common::{check_close, fill_by_formula, formula_input, rand_tensor};
@@ -90,18 +90,12 @@ device_tests!(case_outputs_match_the_reference);
 
 /// The reference's initialisation: the attention's output BatchNorm weights start at 0, every
 /// other BatchNorm weight at 1; the depthwise convs at N(0, 2/k²), the dense ones at
-/// N(0, 2/(k²·Cout)), `conv_seg` at N(0, 0.01²) (sample standard deviations within 10 %).
+/// N(0, 2/(k²·Cout)), `conv_seg` at N(0, 0.01²) (root mean squares within sampling error,
+/// `assert_rms_near`).
 #[test]
 fn initialisation_is_the_references() -> Result<()> {
     let (vm, _) = build(&TopFormerConfig::base(3, 19, 1.0), DType::F64, &Device::Cpu)?;
     let data = vm.data().lock().unwrap();
-    let std = |name: &str| -> Result<f64> {
-        let t = data[name].as_tensor().flatten_all()?;
-        let n = t.elem_count() as f64;
-        Ok((t.sqr()?.sum_all()?.to_scalar::<f64>()? / n).sqrt())
-    };
-    let near =
-        |got: f64, want: f64, what: &str| assert!((got / want - 1.0).abs() < 0.1, "{what}: std {got}, want {want}");
     for (name, t) in data.iter() {
         if name.ends_with("bn.weight") {
             let v: Vec<f64> = t.as_tensor().to_vec1()?;
@@ -109,11 +103,23 @@ fn initialisation_is_the_references() -> Result<()> {
             assert!(v.iter().all(|&x| x == want), "{name}");
         }
     }
-    near(std("backbone.tpm.layer9.conv.2.c.weight")?, (2.0f64 / 25.0).sqrt(), "5×5 depthwise");
-    near(std("backbone.trans.transformer_blocks.0.mlp.dwconv.weight")?, (2.0f64 / 9.0).sqrt(), "MLP depthwise");
-    near(std("backbone.trans.transformer_blocks.0.mlp.fc1.c.weight")?, (2.0f64 / 768.0).sqrt(), "1×1 to 768");
-    near(std("backbone.SIM.1.global_act.conv.weight")?, (2.0f64 / 128.0).sqrt(), "injection 1×1");
-    near(std("decode_head.conv_seg.weight")?, 0.01, "conv_seg");
+    assert_rms_near(data["backbone.tpm.layer9.conv.2.c.weight"].as_tensor(), (2.0f64 / 25.0).sqrt(), "5×5 depthwise")?;
+    assert_rms_near(
+        data["backbone.trans.transformer_blocks.0.mlp.dwconv.weight"].as_tensor(),
+        (2.0f64 / 9.0).sqrt(),
+        "MLP depthwise",
+    )?;
+    assert_rms_near(
+        data["backbone.trans.transformer_blocks.0.mlp.fc1.c.weight"].as_tensor(),
+        (2.0f64 / 768.0).sqrt(),
+        "1×1 to 768",
+    )?;
+    assert_rms_near(
+        data["backbone.SIM.1.global_act.conv.weight"].as_tensor(),
+        (2.0f64 / 128.0).sqrt(),
+        "injection 1×1",
+    )?;
+    assert_rms_near(data["decode_head.conv_seg.weight"].as_tensor(), 0.01, "conv_seg")?;
     Ok(())
 }
 

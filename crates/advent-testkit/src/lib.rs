@@ -49,6 +49,19 @@ pub fn assert_close(got: &[f64], want: &[f64], tol: f64, what: &str) {
     }
 }
 
+/// Asserts that the root mean square of `t`'s values (a freshly initialised weight drawn with
+/// mean 0) is `want` to within sampling error: 10 %, or six standard errors of a normal
+/// sample's RMS, `6 / sqrt(2n)`, where `n` values make that wider (a 160-value depthwise
+/// weight: 34 %), so that the check does not fail by chance on small weights.
+pub fn assert_rms_near(t: &Tensor, want: f64, what: &str) -> Result<()> {
+    let v = to_vec(t)?;
+    let n = v.len().max(1) as f64;
+    let got = (v.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    let tol = (6.0 / (2.0 * n).sqrt()).max(0.1);
+    assert!((got / want - 1.0).abs() < tol, "{what}: RMS {got} of {n} values, want {want} (± {:.0} %)", 100.0 * tol);
+    Ok(())
+}
+
 /// The largest disagreement `|a − n| / (1 + |n|)` between candle's autograd `a` of
 /// `L(x) = sum(f(x) · R)`, for a fixed pseudo-random `R` of the output's shape, and central
 /// finite differences `n = (L(x + h·e_i) − L(x − h·e_i)) / 2h` over every element `i` of `x`
