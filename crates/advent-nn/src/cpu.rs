@@ -466,6 +466,21 @@ impl CrossEntropyGrad {
     }
 }
 
+/// Per pixel of one image `x` (C, HW), the maximum over classes; inlined into the vectorised
+/// kernels that call it.
+#[inline(always)]
+fn class_max<T: Real>(x: &[T], hw: usize) -> Vec<T> {
+    let mut max = vec![T::NEG_INFINITY; hw];
+    for row in x.chunks(hw) {
+        for (m, &v) in max.iter_mut().zip(row) {
+            if v > *m {
+                *m = v;
+            }
+        }
+    }
+    max
+}
+
 /// Per pixel of one image `x` (C, HW): the maximum over classes and the sum of
 /// `exp(x − max)`, computed in `T` (one exp per element), vectorised.
 struct MaxAndSum<'a, T> {
@@ -479,14 +494,7 @@ impl<T: Real> WithSimd for MaxAndSum<'_, T> {
     #[inline(always)]
     fn with_simd<S: Simd>(self, _: S) -> Self::Output {
         let (x, hw) = (self.x, self.hw);
-        let mut max = vec![T::NEG_INFINITY; hw];
-        for row in x.chunks(hw) {
-            for (m, &v) in max.iter_mut().zip(row) {
-                if v > *m {
-                    *m = v;
-                }
-            }
-        }
+        let max = class_max(x, hw);
         let mut sum = vec![T::zero(); hw];
         for row in x.chunks(hw) {
             for ((s, &m), &v) in sum.iter_mut().zip(&max).zip(row) {
@@ -514,14 +522,7 @@ impl<T: Real> WithSimd for SoftmaxGrad<'_, T> {
     fn with_simd<S: Simd>(self, _: S) -> Result<()> {
         let (ce, g, x, t, hw, den) = (self.ce, self.g, self.x, self.t, self.hw, self.den);
         let c = x.len() / hw.max(1);
-        let mut max = vec![T::NEG_INFINITY; hw];
-        for row in x.chunks(hw) {
-            for (m, &v) in max.iter_mut().zip(row) {
-                if v > *m {
-                    *m = v;
-                }
-            }
-        }
+        let max = class_max(x, hw);
         // g ← exp(x − max), summed per pixel; then g ← scale·(g/sum − onehot).
         let mut sum = vec![T::zero(); hw];
         for (g, x) in g.chunks_mut(hw).zip(x.chunks(hw)) {
