@@ -75,29 +75,22 @@ fn run(label: &str, (m, n, k): (usize, usize, usize), threads: usize) {
 }
 
 fn main() {
-    if std::env::args().nth(1).as_deref() == Some("image") {
-        // One image's products, as each thread runs them (m × n × k).
-        let shapes = [
-            ("l1 fwd", (64, 2048, 576)),
-            ("l4 fwd", (512, 128, 4608)),
-            ("l1 dW", (64, 576, 2048)),
-            ("l1 dWᵀ", (576, 64, 2048)),
-            ("stem dW", (64, 147, 8192)),
-            ("stem dWᵀ", (147, 64, 8192)),
-            ("l4 dW", (512, 4608, 128)),
-            ("l1 dX", (576, 2048, 64)),
-            ("l4 dX", (4608, 128, 512)),
-            ("l4 dW ×4", (512, 4608, 512)),
-            ("dec 1×1 dX", (304, 2048, 256)),
-            ("dec 1×1 dW", (256, 304, 2048)),
-        ];
-        for (label, shape) in shapes {
-            run(label, shape, 1);
-        }
-        return;
-    }
-    let threads = rayon::current_num_threads();
-    let shapes = [
+    // One image's products, as each thread runs them, or the batch's on all threads (m × n × k).
+    let image: &[(&str, (usize, usize, usize))] = &[
+        ("l1 fwd", (64, 2048, 576)),
+        ("l4 fwd", (512, 128, 4608)),
+        ("l1 dW", (64, 576, 2048)),
+        ("l1 dWᵀ", (576, 64, 2048)),
+        ("stem dW", (64, 147, 8192)),
+        ("stem dWᵀ", (147, 64, 8192)),
+        ("l4 dW", (512, 4608, 128)),
+        ("l1 dX", (576, 2048, 64)),
+        ("l4 dX", (4608, 128, 512)),
+        ("l4 dW ×4", (512, 4608, 512)),
+        ("dec 1×1 dX", (304, 2048, 256)),
+        ("dec 1×1 dW", (256, 304, 2048)),
+    ];
+    let batch: &[(&str, (usize, usize, usize))] = &[
         ("square", (1024, 1024, 1024)),
         ("l1 fwd", (64, 16384, 576)),
         ("l4 fwd", (512, 1024, 4608)),
@@ -107,7 +100,12 @@ fn main() {
         ("l4 dX", (4608, 1024, 512)),
         ("dec 1×1 dW", (256, 304, 16384)),
     ];
-    for (label, shape) in shapes {
+    let (shapes, threads) = if std::env::args().nth(1).as_deref() == Some("image") {
+        (image, 1)
+    } else {
+        (batch, rayon::current_num_threads())
+    };
+    for &(label, shape) in shapes {
         run(label, shape, threads);
     }
 }
