@@ -318,14 +318,11 @@ impl CustomOp3 for BnApply {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
         let c = self.mean.len();
+        let host = |t: &Tensor| t.to_dtype(DType::F64)?.to_vec1::<f64>();
+        let wv = host(w)?;
         // With the ReLU, its mask [y > 0] is recomputed from x by the forward's own affine map,
         // bit for bit, inside both passes below: no pass of its own, and y is not read.
-        let relu = if self.relu {
-            let host = |t: &Tensor| t.to_dtype(DType::F64)?.to_vec1::<f64>();
-            Some(affine(&self.mean, &self.invstd, &host(w)?, &host(bias)?))
-        } else {
-            None
-        };
+        let relu = if self.relu { Some(affine(&self.mean, &self.invstd, &wv, &host(bias)?)) } else { None };
         // (2, C): Σ g and Σ g·x̂ per channel.
         let sums = x.apply_op2_no_bwd(
             &grad,
@@ -334,7 +331,6 @@ impl CustomOp3 for BnApply {
         let sums_host = sums.to_dtype(DType::F64)?.to_vec2::<f64>()?;
         let db = sums.get(0)?;
         let dw = sums.get(1)?;
-        let wv = w.to_dtype(DType::F64)?.to_vec1::<f64>()?;
         let (b, _, h, wd) = x.dims4()?;
         let n = (b * h * wd) as f64;
         // dx = k_c · (g − a_c − x̂·s_c), with k = w·σ⁻¹ and, in training, a = Σg/n, s = Σg·x̂/n.
