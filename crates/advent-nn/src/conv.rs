@@ -27,14 +27,20 @@
 //! windows), both differentiable there.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, TensorId, WithDType};
+use std::any::Any;
+use std::cell::RefCell;
+use std::collections::HashMap;
 use std::ops::Range;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
 use crate::cpu::{slice, with_scratch, CpuOut, Real};
 use crate::matmul::{gemm, Mat};
 use crate::simd::{vectorized, Simd, WithSimd};
+
+mod winograd;
 
 /// Stride, padding and dilation of a convolution (the same along both axes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -170,7 +176,61 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, p: ConvParams) -> Result<Tensor> {
     if !fast(x, weight) {
         return conv2d_portable(x, weight, p);
     }
-    x.contiguous()?.apply_op2(&weight.contiguous()?, Conv2dGemm(geom))
+    let cout = weight.dim(0)?;
+    let frozen = if weight.is_variable() && winograd::shape_applies(&geom, cout) { frozen(weight)? } else { None };
+    x.contiguous()?.apply_op2(&weight.contiguous()?, Conv2dGemm(geom, frozen))
+}
+
+/// Transformed weights kept by [`with_frozen_weights`], by the variable they came from.
+type FrozenCache = HashMap<TensorId, Arc<dyn Any + Send + Sync>>;
+
+thread_local! {
+    static FROZEN: RefCell<Option<FrozenCache>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` with this thread's CPU convs keeping what they derive from each weight variable
+/// they see (its Winograd transform) until `f` returns, instead of deriving it at every
+/// call: for inference over many frames, where it then costs once and not once a frame
+/// (one image at a time the transform of ResNet's layer4 weights costs more than the
+/// products it saves; docs/BENCHMARKS.md). Nothing else changes: the values are the same as
+/// outside. Inside `f` no weight variable may change (no optimiser step, no `Var::set`), or
+/// the convs would go on using its old transform. Nested calls share the outermost scope,
+/// which frees what it kept when it ends, also when `f` panics.
+pub fn with_frozen_weights<R>(f: impl FnOnce() -> R) -> R {
+    /// Ends the scope it opened.
+    struct Scope(bool);
+    impl Drop for Scope {
+        fn drop(&mut self) {
+            if self.0 {
+                FROZEN.with(|c| *c.borrow_mut() = None);
+            }
+        }
+    }
+    let opened = FROZEN.with(|c| {
+        let mut c = c.borrow_mut();
+        let open = c.is_none();
+        if open {
+            *c = Some(HashMap::new());
+        }
+        open
+    });
+    let _scope = Scope(opened);
+    f()
+}
+
+/// The kept transform of the weight variable `w` inside a [`with_frozen_weights`] scope
+/// (made now if it is the first call with `w`); `None` outside one.
+fn frozen(w: &Tensor) -> Result<Option<Arc<dyn Any + Send + Sync>>> {
+    FROZEN.with(|c| {
+        let mut c = c.borrow_mut();
+        let Some(cache) = c.as_mut() else { return Ok(None) };
+        if let Some(u) = cache.get(&w.id()) {
+            return Ok(Some(u.clone()));
+        }
+        let u = winograd::transform(w)?;
+        cache.insert(w.id(), u.clone());
+        Ok(Some(u))
+    })
 }
 
 /// [`conv2d`] without the CPU backward (what non-CPU devices run): candle's conv2d where its
@@ -355,13 +415,21 @@ impl<T: WithDType> WithSimd for Col2imPlanes<'_, T> {
 /// (C·kh·kw, Ho·Wo) is written straight into the image's NCHW output; images run in parallel,
 /// each run of them reusing one columns buffer, so the batch's columns never exist at once.
 /// Backward: [`ConvInputGrad`] and [`ConvWeightGrad`], each left out when nothing needs it.
-struct Conv2dGemm(Geom);
+struct Conv2dGemm(Geom, Option<Arc<dyn Any + Send + Sync>>);
 
 impl Conv2dGemm {
     fn run<T: Real>(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CpuOut {
         let g = self.0;
         let (x, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
         let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[0], g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        let kept = self.1.as_ref().and_then(|u| u.downcast_ref::<Vec<T>>());
+        if kept.is_some() || winograd::applies(&g, cout, b) {
+            let y = match kept {
+                Some(u) => winograd::forward_transformed(x, u, b, g, cout)?,
+                None => winograd::forward(x, w, b, g, cout)?,
+            };
+            return Ok((T::to_cpu_storage_owned(y), Shape::from((b, cout, g.ho, g.wo))));
+        }
         let weight = Mat::rows(w, cout, k);
         let tiles = rayon::current_num_threads() / b.max(1);
         if tiles > 1 && howo >= 2 * TILE_MIN {
@@ -470,6 +538,10 @@ impl ConvInputGrad {
         let g = self.0;
         let (dy, w) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
         let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[0], g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        if winograd::applies_input_grad(&g, cout, b) {
+            let dx = winograd::input_grad(dy, w, b, g, cout)?;
+            return Ok((T::to_cpu_storage_owned(dx), Shape::from((b, g.c, g.h, g.w))));
+        }
         let wt = Mat::rows(w, cout, k).t(); // (C·kh·kw, Cout)
         let mut dx = vec![T::zero(); b * chw];
         in_runs(&mut dx, chw, b, |first, dxs, threads| {

@@ -7,7 +7,7 @@ use advent_testkit::device_tests;
 
 use advent_nn::conv::{
     conv2d, conv2d_portable, conv2d_taps, depthwise_conv2d, depthwise_conv2d_multiplier, depthwise_conv2d_portable,
-    ConvParams,
+    with_frozen_weights, ConvParams,
 };
 
 type Dense = fn(&Tensor, &Tensor, ConvParams) -> Result<Tensor>;
@@ -159,6 +159,76 @@ fn case_agrees_with_candle(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// The Winograd F(2×2, 3×3) path of the CPU conv (stride-1 3×3 kernels with at least 16
+/// channels each side, batches of at least 128 output tiles): forward, input and weight
+/// gradients equal candle's conv2d and its backward, in f64 to rounding and in f32 to 1e-4,
+/// at dilations 1 and 2 and padding 0 to 2d; a shape below the tile count (one small image,
+/// which takes im2col + gemm) agrees too.
+fn case_winograd_agrees_with_candle(dev: &Device) -> Result<()> {
+    let cases: [([usize; 4], usize, Spd); 5] = [
+        ([2, 16, 16, 16], 16, (1, 1, 1)),
+        ([4, 16, 13, 15], 20, (1, 0, 1)),
+        ([2, 17, 24, 24], 16, (1, 2, 2)),
+        ([2, 16, 18, 20], 16, (1, 3, 2)),
+        ([1, 16, 8, 8], 16, (1, 1, 1)),
+    ];
+    for (n, (xs, cout, (s, p, d))) in cases.into_iter().enumerate() {
+        for (dtype, tol) in [(DType::F64, 1e-10), (DType::F32, 1e-4)] {
+            let x = rand_tensor(&xs, 60 + n as u64, dev)?.to_dtype(dtype)?;
+            let w = (rand_tensor(&[cout, xs[1], 3, 3], 70 + n as u64, dev)? * 0.3)?.to_dtype(dtype)?;
+            let grads = |f: &dyn Fn(&Tensor, &Tensor) -> Result<Tensor>| -> Result<[Vec<f64>; 3]> {
+                let (xv, wv) = (Var::from_tensor(&x)?, Var::from_tensor(&w)?);
+                let y = f(xv.as_tensor(), wv.as_tensor())?;
+                let r = rand_tensor(y.dims(), 80 + n as u64, dev)?.to_dtype(dtype)?;
+                let g = (&y * r)?.sum_all()?.backward()?;
+                Ok([
+                    to_vec(&y)?,
+                    to_vec(g.get(xv.as_tensor()).expect("dx"))?,
+                    to_vec(g.get(wv.as_tensor()).expect("dw"))?,
+                ])
+            };
+            let ours = grads(&|x, w| conv2d(x, w, params(s, p, d)))?;
+            let theirs = grads(&|x, w| x.conv2d(w, p, s, d, 1))?;
+            for (what, a, b) in
+                [("forward", &ours[0], &theirs[0]), ("dx", &ours[1], &theirs[1]), ("dw", &ours[2], &theirs[2])]
+            {
+                assert_close(a, b, tol, &format!("case {n} {dtype:?} {what}"));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Inside `with_frozen_weights` a weight variable's Winograd transform is kept from the first
+/// call: the values are those of the call outside the scope (bit for bit where both take the
+/// Winograd path; to rounding for one image, which outside takes im2col + gemm), and after
+/// the scope a changed weight is used, not its kept transform.
+fn case_frozen_weights(dev: &Device) -> Result<()> {
+    let p = params(1, 1, 1);
+    let w = Var::from_tensor(&(rand_tensor(&[16, 16, 3, 3], 90, dev)? * 0.3)?.to_dtype(DType::F32)?)?;
+    let batch = rand_tensor(&[2, 16, 16, 16], 91, dev)?.to_dtype(DType::F32)?;
+    let one = rand_tensor(&[1, 16, 8, 8], 92, dev)?.to_dtype(DType::F32)?;
+    let flat = |t: Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let outside = (flat(conv2d(&batch, w.as_tensor(), p)?)?, to_vec(&conv2d(&one, w.as_tensor(), p)?)?);
+    let inside = with_frozen_weights(|| -> Result<_> {
+        let first = flat(conv2d(&batch, w.as_tensor(), p)?)?;
+        assert_eq!(first, flat(conv2d(&batch, w.as_tensor(), p)?)?, "second call in the scope");
+        Ok((first, to_vec(&conv2d(&one, w.as_tensor(), p)?)?))
+    })?;
+    assert_eq!(outside.0, inside.0, "a batch inside and outside the scope");
+    assert_close(&inside.1, &outside.1, 1e-5, "one image inside and outside the scope");
+    w.set(&(w.as_tensor() * 2.0)?)?;
+    let after = with_frozen_weights(|| conv2d(&batch, w.as_tensor(), p).and_then(flat))?;
+    let want: Vec<f32> = outside.0.iter().map(|v| v * 2.0).collect();
+    assert_close(
+        &after.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+        &want.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+        1e-5,
+        "after the weight changed",
+    );
+    Ok(())
+}
+
 /// An input that depends on no variable (the image) gets no gradient computed; the weight's
 /// gradient is unchanged by that.
 fn case_skips_input_gradient(dev: &Device) -> Result<()> {
@@ -212,9 +282,13 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
 /// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2, 3
 /// and 5 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is
 /// cut into 2 or 3 tiles of positions when it has 128 or more; with 5 threads a 156-position
-/// image has 2 tiles of 2 threads each), strided and pointwise.
+/// image has 2 tiles of 2 threads each), strided and pointwise, and two shapes of the Winograd
+/// path (a batch of 5, whose blocks of images do not depend on the pool; one image, whose
+/// transforms and products are split among the threads).
 fn case_thread_count_independent(dev: &Device) -> Result<()> {
-    let cases: [([usize; 4], [usize; 4], Spd); 8] = [
+    let cases: [([usize; 4], [usize; 4], Spd); 10] = [
+        ([5, 16, 12, 14], [16, 16, 3, 3], (1, 1, 1)),
+        ([1, 16, 24, 24], [16, 16, 3, 3], (1, 2, 2)),
         ([5, 3, 9, 10], [4, 3, 3, 3], (1, 1, 1)),
         ([5, 2, 4, 5], [70, 2, 3, 3], (1, 1, 1)),
         ([1, 3, 9, 10], [4, 3, 3, 3], (1, 2, 2)),
@@ -246,6 +320,8 @@ fn case_thread_count_independent(dev: &Device) -> Result<()> {
 }
 
 device_tests!(
+    case_winograd_agrees_with_candle,
+    case_frozen_weights,
     case_thread_count_independent,
     case_depthwise_multiplier,
     case_conv_box_sum,

@@ -11,6 +11,7 @@
 use std::time::Instant;
 
 use advent_data::world::{RenderConfig, Scene};
+use advent_nn::conv::with_frozen_weights;
 use advent_nn::optim::{split_decay, Adam, AdamConfig};
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -159,7 +160,9 @@ impl Timed {
         })
     }
 
-    /// Seconds of one batch-1 inference, to the predicted classes on the host.
+    /// Seconds of one batch-1 inference, to the predicted classes on the host. The callers
+    /// run the warm-up and the timed calls in one [`with_frozen_weights`] scope, as
+    /// `predict` runs a sequence, so the weights' transforms are made in the warm-up.
     fn infer(&self) -> Result<f64> {
         let t = Instant::now();
         let y = self.net.eval_logits(&self.one, EvalLabels::LabelFree, None, &[0])?;
@@ -204,7 +207,7 @@ impl Timed {
 pub fn bench(cfg: &Config, iterations: usize, labels: BenchLabels) -> Result<BenchReport> {
     check_iterations(iterations)?;
     let mut t = Timed::new(cfg, labels)?;
-    let inference = (0..=iterations).map(|_| t.infer()).collect::<Result<Vec<_>>>()?;
+    let inference = with_frozen_weights(|| (0..=iterations).map(|_| t.infer()).collect::<Result<Vec<_>>>())?;
     let train = (0..=iterations).map(|_| t.train()).collect::<Result<Vec<_>>>()?;
     Ok(t.report(inference[1..].to_vec(), train[1..].to_vec()))
 }
@@ -256,7 +259,7 @@ pub fn compare(base: &Config, other: &Config, iterations: usize, labels: BenchLa
     check_iterations(iterations)?;
     let mut a = Timed::new(base, labels)?;
     let mut b = Timed::new(other, labels)?;
-    let (ia, ib) = alternate(&mut a, &mut b, iterations, |t| t.infer())?;
+    let (ia, ib) = with_frozen_weights(|| alternate(&mut a, &mut b, iterations, |t| t.infer()))?;
     let (ta, tb) = alternate(&mut a, &mut b, iterations, Timed::train)?;
     let ratios = |x: &[f64], y: &[f64]| median(x.iter().zip(y).map(|(x, y)| y / x).collect());
     Ok(Comparison {

@@ -148,32 +148,36 @@ pub fn evaluate(
         WINDOWS.iter().map(|&k| Consistency::new(k, ignore)).collect::<std::result::Result<Vec<_>, _>>()?;
     let mut weather_of = BTreeMap::new();
     let mut done = 0;
-    for chunk in segs.chunks(cfg.eval.batch_size) {
-        let batch = batcher.batch(ds, chunk, None, device)?;
-        let truth = (labels == EvalLabels::Oracle).then_some(&batch.labels);
-        let keys: Vec<u64> = chunk.iter().map(|s| Network::frame_key(s.seq, s.t)).collect();
-        let logits = net.eval_logits(&batch.frames, labels, truth, &keys)?;
-        // (B, H, W)
-        let pred = logits.argmax(1)?.to_dtype(DType::U32)?.to_device(&Device::Cpu)?;
-        let (b, h, w) = pred.dims3()?;
-        let pred = pred.flatten_all()?.to_vec1::<u32>()?;
-        let gt = batch.labels.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<u32>()?;
-        for (i, seg) in chunk.iter().enumerate().take(b) {
-            let r = i * h * w..(i + 1) * h * w;
-            overall.accumulate(&pred[r.clone()], &gt[r.clone()], ignore)?;
-            for c in &mut consistency {
-                c.push(seg.seq as u64, seg.t as u64, &pred[r.clone()], &gt[r.clone()])?;
+    // No weight changes while scoring, so the convs keep what they derive from the weights.
+    advent_nn::conv::with_frozen_weights(|| -> Result<()> {
+        for chunk in segs.chunks(cfg.eval.batch_size) {
+            let batch = batcher.batch(ds, chunk, None, device)?;
+            let truth = (labels == EvalLabels::Oracle).then_some(&batch.labels);
+            let keys: Vec<u64> = chunk.iter().map(|s| Network::frame_key(s.seq, s.t)).collect();
+            let logits = net.eval_logits(&batch.frames, labels, truth, &keys)?;
+            // (B, H, W)
+            let pred = logits.argmax(1)?.to_dtype(DType::U32)?.to_device(&Device::Cpu)?;
+            let (b, h, w) = pred.dims3()?;
+            let pred = pred.flatten_all()?.to_vec1::<u32>()?;
+            let gt = batch.labels.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<u32>()?;
+            for (i, seg) in chunk.iter().enumerate().take(b) {
+                let r = i * h * w..(i + 1) * h * w;
+                overall.accumulate(&pred[r.clone()], &gt[r.clone()], ignore)?;
+                for c in &mut consistency {
+                    c.push(seg.seq as u64, seg.t as u64, &pred[r.clone()], &gt[r.clone()])?;
+                }
+                let weather = ds.sequences[seg.seq].weather.clone().unwrap_or_else(|| "unknown".to_string());
+                weather_of.insert(seg.seq, weather.clone());
+                let m = match by_weather.entry(weather) {
+                    Entry::Occupied(e) => e.into_mut(),
+                    Entry::Vacant(e) => e.insert(ConfusionMatrix::new(c)?),
+                };
+                m.accumulate(&pred[r.clone()], &gt[r], ignore)?;
             }
-            let weather = ds.sequences[seg.seq].weather.clone().unwrap_or_else(|| "unknown".to_string());
-            weather_of.insert(seg.seq, weather.clone());
-            let m = match by_weather.entry(weather) {
-                Entry::Occupied(e) => e.into_mut(),
-                Entry::Vacant(e) => e.insert(ConfusionMatrix::new(c)?),
-            };
-            m.accumulate(&pred[r.clone()], &gt[r], ignore)?;
+            done += chunk.len();
+            observer.eval_progress(split, done, segs.len());
         }
-        done += chunk.len();
-        observer.eval_progress(split, done, segs.len());
-    }
+        Ok(())
+    })?;
     Ok(Evaluation { split, labels, frames: segs.len(), overall, by_weather, skipped, consistency, weather_of })
 }

@@ -202,53 +202,57 @@ pub fn predict(
         None => None,
     };
     let (mut scored, mut present) = (0, vec![false; classes.len()]);
-    for (i, (path, name)) in frames.iter().zip(&stems).enumerate() {
-        let rgb = advent_data::dataset::read_rgb(path)?;
-        let mut planes = resize_bilinear(&rgb, h, w);
-        normalise(&mut planes, bc.mean, bc.std);
-        // (1, 3, H, W)
-        let x = Tensor::from_vec(planes.data, (1, 3, h, w), &device)?;
-        let x0 = match &mut stream {
-            Some(s) => net.model.forward_units(&s.push(&x)?, Mode::Eval)?,
-            None => net.model.forward_frame(&x, Mode::Eval)?,
-        };
-        let logits = net.finish(&x0, EvalLabels::LabelFree, None, &[Network::frame_key(0, i)])?;
-        let ids: Vec<u32> =
-            logits.argmax(1)?.to_dtype(DType::U32)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
-        let small = LabelMap { width: w as u32, height: h as u32, data: ids.iter().map(|&v| v as u8).collect() };
-        let label = resize_nearest(&small, rgb.height as usize, rgb.width as usize);
-        let gt = match (&truth_dir, &format) {
-            (Some(dir), Some(format)) => read_truth(dir, name, format, &rgb)?,
-            _ => None,
-        };
-        if let (Some(gt), Some(m)) = (&gt, confusion.as_mut()) {
-            // Scored as `eval` scores: at the model's input size.
-            m.accumulate(&small.data, &resize_nearest(gt, h, w).data, u32::from(advent_data::IGNORE))?;
-            scored += 1;
-        }
-        for &id in label.data.iter().chain(gt.iter().flat_map(|g| &g.data)) {
-            if let Some(p) = present.get_mut(id as usize) {
-                *p = true;
+    // The weights are fixed for the whole sequence, so the convs keep what they derive from them.
+    advent_nn::conv::with_frozen_weights(|| -> Result<()> {
+        for (i, (path, name)) in frames.iter().zip(&stems).enumerate() {
+            let rgb = advent_data::dataset::read_rgb(path)?;
+            let mut planes = resize_bilinear(&rgb, h, w);
+            normalise(&mut planes, bc.mean, bc.std);
+            // (1, 3, H, W)
+            let x = Tensor::from_vec(planes.data, (1, 3, h, w), &device)?;
+            let x0 = match &mut stream {
+                Some(s) => net.model.forward_units(&s.push(&x)?, Mode::Eval)?,
+                None => net.model.forward_frame(&x, Mode::Eval)?,
+            };
+            let logits = net.finish(&x0, EvalLabels::LabelFree, None, &[Network::frame_key(0, i)])?;
+            let ids: Vec<u32> =
+                logits.argmax(1)?.to_dtype(DType::U32)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
+            let small = LabelMap { width: w as u32, height: h as u32, data: ids.iter().map(|&v| v as u8).collect() };
+            let label = resize_nearest(&small, rgb.height as usize, rgb.width as usize);
+            let gt = match (&truth_dir, &format) {
+                (Some(dir), Some(format)) => read_truth(dir, name, format, &rgb)?,
+                _ => None,
+            };
+            if let (Some(gt), Some(m)) = (&gt, confusion.as_mut()) {
+                // Scored as `eval` scores: at the model's input size.
+                m.accumulate(&small.data, &resize_nearest(gt, h, w).data, u32::from(advent_data::IGNORE))?;
+                scored += 1;
             }
-        }
-        let target = out.join(format!("{name}.png"));
-        let saved = match output {
-            Output::Ids => image::GrayImage::from_raw(label.width, label.height, label.data)
-                .expect("a label map holds width × height ids")
-                .save(&target),
-            Output::Colour => render(&[Panel::Labels(&label)], &rgb, &classes).save(&target),
-            Output::SideBySide => {
-                let mut panels = vec![Panel::Frame];
-                if truth_dir.is_some() {
-                    panels.push(gt.as_ref().map_or(Panel::Missing, Panel::Labels));
+            for &id in label.data.iter().chain(gt.iter().flat_map(|g| &g.data)) {
+                if let Some(p) = present.get_mut(id as usize) {
+                    *p = true;
                 }
-                panels.push(Panel::Labels(&label));
-                render(&panels, &rgb, &classes).save(&target)
             }
-        };
-        saved.map_err(|e| TrainError::io(&target, std::io::Error::other(e)))?;
-        observer.eval_progress(advent_data::Split::Test, i + 1, frames.len());
-    }
+            let target = out.join(format!("{name}.png"));
+            let saved = match output {
+                Output::Ids => image::GrayImage::from_raw(label.width, label.height, label.data)
+                    .expect("a label map holds width × height ids")
+                    .save(&target),
+                Output::Colour => render(&[Panel::Labels(&label)], &rgb, &classes).save(&target),
+                Output::SideBySide => {
+                    let mut panels = vec![Panel::Frame];
+                    if truth_dir.is_some() {
+                        panels.push(gt.as_ref().map_or(Panel::Missing, Panel::Labels));
+                    }
+                    panels.push(Panel::Labels(&label));
+                    render(&panels, &rgb, &classes).save(&target)
+                }
+            };
+            saved.map_err(|e| TrainError::io(&target, std::io::Error::other(e)))?;
+            observer.eval_progress(advent_data::Split::Test, i + 1, frames.len());
+        }
+        Ok(())
+    })?;
     if let Some(path) = &legend {
         let entries: Vec<(String, [u8; 3])> = classes
             .classes
