@@ -37,7 +37,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 
 use crate::cpu::{slice, with_scratch, CpuOut, Real};
-use crate::matmul::{gemm, Mat};
+use crate::matmul::{gemm, gemm_ld, Mat};
 use crate::simd::{vectorized, Simd, WithSimd};
 
 mod winograd;
@@ -436,17 +436,20 @@ impl Conv2dGemm {
             return self.tiled::<T>(x, weight, b, tiles.min(howo / TILE_MIN));
         }
         let mut y = vec![T::zero(); b * cout * howo];
+        let block = column_block::<T>(k, howo, COLS_BLOCK_BYTES);
         in_runs(&mut y, cout * howo, b, |first, ys, threads| {
-            with_scratch(if g.pointwise() { 0 } else { k * howo }, |cols| {
+            with_scratch(if g.pointwise() { 0 } else { k * block }, |cols| {
                 for (n, yb) in ys.chunks_mut(cout * howo).enumerate() {
                     let xb = &x[(first + n) * chw..(first + n + 1) * chw];
-                    let rhs = if g.pointwise() {
-                        xb
-                    } else {
-                        im2col(xb, g, cols, howo, 0..howo, threads);
-                        &*cols
-                    };
-                    gemm(yb, false, weight, Mat::rows(rhs, k, howo), threads)?;
+                    if g.pointwise() {
+                        gemm(yb, false, weight, Mat::rows(xb, k, howo), threads)?;
+                        continue;
+                    }
+                    for p0 in (0..howo).step_by(block) {
+                        let p1 = (p0 + block).min(howo);
+                        im2col(xb, g, cols, p1 - p0, p0..p1, threads);
+                        gemm_ld(&mut yb[p0..], howo, false, weight, Mat::rows(cols, k, p1 - p0), threads)?;
+                    }
                 }
                 Ok(())
             })
@@ -481,14 +484,19 @@ impl Conv2dGemm {
             if len == 0 {
                 return Ok(());
             }
-            with_scratch(cout * len + if pointwise { 0 } else { k * len }, |buf: &mut [T]| {
+            let block = column_block::<T>(k, len, COLS_BLOCK_BYTES);
+            with_scratch(cout * len + if pointwise { 0 } else { k * block }, |buf: &mut [T]| {
                 let (out, cols) = buf.split_at_mut(cout * len);
                 if pointwise {
                     let rhs = Mat { data: &xb[at.start..], rows: k, cols: len, rs: howo, cs: 1 };
                     gemm(out, false, weight, rhs, inner)?;
                 } else {
-                    im2col(xb, g, cols, len, at, inner);
-                    gemm(out, false, weight, Mat::rows(cols, k, len), inner)?;
+                    for p0 in (at.start..at.end).step_by(block) {
+                        let p1 = (p0 + block).min(at.end);
+                        im2col(xb, g, cols, p1 - p0, p0..p1, inner);
+                        let dst = &mut out[p0 - at.start..];
+                        gemm_ld(dst, len, false, weight, Mat::rows(cols, k, p1 - p0), inner)?;
+                    }
                 }
                 for (row, o) in rows.into_iter().zip(out.chunks(len)) {
                     row.copy_from_slice(o);
@@ -502,6 +510,30 @@ impl Conv2dGemm {
 
 /// The fewest output positions a thread's tile of [`Conv2dGemm::tiled`] has.
 const TILE_MIN: usize = 64;
+
+/// Columns matrices up to this size are built whole; larger ones (the stem's: 4.8 MB an
+/// image at 128×256 in f32, 14 MB with CE's 9 channels) block by block of output positions,
+/// each block's product taken before the next is built, so that gemm reads the columns from
+/// cache rather than memory (`examples/bench_resnet_convs`, docs/BENCHMARKS.md).
+const COLS_WHOLE_BYTES: usize = 2 << 20;
+
+/// The size of one such block of columns.
+const COLS_BLOCK_BYTES: usize = 256 << 10;
+
+/// The weight gradient's blocks are larger: each block's product adds into the whole
+/// (Cout, C·kh·kw) sum, which more blocks would read and write more often.
+const WEIGHT_GRAD_BLOCK_BYTES: usize = 1 << 20;
+
+/// Output positions per block of columns for `k` rows and `len` positions: all of them up to
+/// [`COLS_WHOLE_BYTES`], else about `block_bytes` worth (at least 128 positions).
+fn column_block<T>(k: usize, len: usize, block_bytes: usize) -> usize {
+    let bytes = k * std::mem::size_of::<T>();
+    if bytes * len <= COLS_WHOLE_BYTES {
+        len.max(1)
+    } else {
+        (block_bytes / bytes.max(1)).max(128).min(len)
+    }
+}
 
 impl CustomOp2 for Conv2dGemm {
     fn name(&self) -> &'static str {
@@ -605,16 +637,36 @@ impl ConvWeightGrad {
         // Few output channels: the sum is built as dWᵀ, (C·kh·kw, Cout), the orientation gemm
         // runs faster for them (examples/bench_gemm), and transposed once at the end.
         let transposed = cout <= WEIGHT_GRAD_TRANSPOSED_COUT;
+        // A large image's columns are built and multiplied block by block of positions, as
+        // in the forward (a fixed cut, so the sum's order does not depend on the threads).
+        let positions =
+            if block == 1 && !g.pointwise() { column_block::<T>(k, howo, WEIGHT_GRAD_BLOCK_BYTES) } else { howo };
+        let product = |acc: &mut [T], accumulate: bool, grads: Mat<'_, T>, cols: Mat<'_, T>| {
+            if transposed {
+                gemm(acc, accumulate, cols, grads.t(), threads)
+            } else {
+                gemm(acc, accumulate, grads, cols.t(), threads)
+            }
+        };
         let partial = |r: usize| -> Result<Vec<T>> {
             let mut acc = vec![T::zero(); cout * k];
             let images = r * len..((r + 1) * len).min(b);
-            let most = block.min(images.len()) * howo;
+            let most = if positions < howo { positions } else { block.min(images.len()) * howo };
             with_scratch((k + cout) * most, |buf: &mut [T]| {
                 let (cols, gs) = buf.split_at_mut(k * most);
                 for (i, n0) in images.clone().step_by(block).enumerate() {
                     let n1 = (n0 + block).min(images.end);
                     let kb = (n1 - n0) * howo;
                     let grad = |n: usize| &dy[n * cout * howo..(n + 1) * cout * howo];
+                    if positions < howo {
+                        for (j, p0) in (0..howo).step_by(positions).enumerate() {
+                            let p1 = (p0 + positions).min(howo);
+                            im2col(&x[n0 * chw..(n0 + 1) * chw], g, cols, p1 - p0, p0..p1, threads);
+                            let grads = Mat { data: &grad(n0)[p0..], rows: cout, cols: p1 - p0, rs: howo, cs: 1 };
+                            product(&mut acc, i > 0 || j > 0, grads, Mat::rows(cols, k, p1 - p0))?;
+                        }
+                        continue;
+                    }
                     let (lhs, rhs) = if n1 - n0 == 1 && g.pointwise() {
                         (grad(n0), &x[n0 * chw..(n0 + 1) * chw])
                     } else {
@@ -633,12 +685,7 @@ impl ConvWeightGrad {
                             (&gs[..cout * kb], &cols[..k * kb])
                         }
                     };
-                    let (grads, cols) = (Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb));
-                    if transposed {
-                        gemm(&mut acc, i > 0, cols, grads.t(), threads)?;
-                    } else {
-                        gemm(&mut acc, i > 0, grads, cols.t(), threads)?;
-                    }
+                    product(&mut acc, i > 0, Mat::rows(lhs, cout, kb), Mat::rows(rhs, k, kb))?;
                 }
                 Ok(acc)
             })

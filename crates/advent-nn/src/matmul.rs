@@ -48,11 +48,28 @@ pub(crate) fn gemm<T: Real>(
     b: Mat<'_, T>,
     threads: usize,
 ) -> Result<()> {
+    gemm_ld(dst, b.cols, accumulate, a, b, threads)
+}
+
+/// [`gemm`] into a `dst` whose rows start `ld` ≥ b.cols cells apart (a block of columns of a
+/// wider matrix).
+pub(crate) fn gemm_ld<T: Real>(
+    dst: &mut [T],
+    ld: usize,
+    accumulate: bool,
+    a: Mat<'_, T>,
+    b: Mat<'_, T>,
+    threads: usize,
+) -> Result<()> {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if b.rows != k {
         bail!("advent-nn gemm: ({m}×{k}) · ({}×{n}) do not chain", b.rows)
     }
-    if dst.len() < m * n || !fits(a.data.len(), m, k, a.rs, a.cs) || !fits(b.data.len(), k, n, b.rs, b.cs) {
+    if ld < n
+        || !fits(dst.len(), m, n, ld, 1)
+        || !fits(a.data.len(), m, k, a.rs, a.cs)
+        || !fits(b.data.len(), k, n, b.rs, b.cs)
+    {
         bail!("advent-nn gemm: an operand of ({m}×{k}) · ({k}×{n}) lies outside its slice")
     }
     if m == 0 || n == 0 {
@@ -60,16 +77,16 @@ pub(crate) fn gemm<T: Real>(
     }
     if k == 0 {
         if !accumulate {
-            dst[..m * n].fill(T::zero());
+            dst.chunks_mut(ld).take(m).for_each(|row| row[..n].fill(T::zero()));
         }
         return Ok(());
     }
     let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     let stride = |s: usize| s as isize;
     // SAFETY: every index the product reads, (i·rs + j·cs) for i < rows, j < cols, is inside
-    // its operand's slice (checked by `fits` above) and every index it writes, i·n + j, is
-    // inside `dst`, which the `&mut` borrow keeps from aliasing `a` and `b`. `T` is f32 or
-    // f64 (`Real`), both of which gemm implements.
+    // its operand's slice and every index it writes, i·ld + j, is inside `dst` (all checked
+    // by `fits` above), which the `&mut` borrow keeps from aliasing `a` and `b`. `T` is f32
+    // or f64 (`Real`), both of which gemm implements.
     #[allow(unsafe_code)]
     unsafe {
         gemm::gemm(
@@ -78,7 +95,7 @@ pub(crate) fn gemm<T: Real>(
             k,
             dst.as_mut_ptr(),
             1,
-            stride(n),
+            stride(ld),
             accumulate,
             a.data.as_ptr(),
             stride(a.cs),

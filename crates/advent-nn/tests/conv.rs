@@ -141,6 +141,18 @@ fn case_agrees_with_candle(dev: &Device) -> Result<()> {
         Ok([to_vec(&y)?, to_vec(g.get(xv.as_tensor()).expect("dx"))?, to_vec(g.get(wv.as_tensor()).expect("dw"))?])
     };
     let w1 = f32(rand_tensor(&[5, 4, 1, 1], 5, dev)?)?;
+    // A stem whose columns (147 rows × 65·65 positions, 2.5 MB) are built block by block.
+    let (xs, ws) = (f32(rand_tensor(&[2, 3, 130, 130], 6, dev)?)?, f32(rand_tensor(&[8, 3, 7, 7], 7, dev)?)?);
+    let wv = Var::from_tensor(&ws)?;
+    let r = f32(rand_tensor(&[2, 8, 65, 65], 8, dev)?)?;
+    let stem = |y: Tensor| -> Result<[Vec<f64>; 2]> {
+        let g = (&y * &r)?.sum_all()?.backward()?;
+        Ok([to_vec(&y)?, to_vec(g.get(wv.as_tensor()).expect("dw"))?])
+    };
+    let ours = stem(conv2d(&xs, wv.as_tensor(), params(2, 3, 1))?)?;
+    let theirs = stem(xs.conv2d(wv.as_tensor(), 3, 2, 1, 1)?)?;
+    assert_close(&ours[0], &theirs[0], 1e-4, "blocked stem forward");
+    assert_close(&ours[1], &theirs[1], 1e-4, "blocked stem weight gradient");
     for (w, (s, p, d)) in [(&w, (1, 1, 1)), (&w, (2, 1, 1)), (&w, (1, 2, 2)), (&w1, (1, 0, 1)), (&w1, (2, 0, 1))] {
         let ours = grads(&|x, w| conv2d(x, w, params(s, p, d)), w)?;
         let theirs = grads(&|x, w| x.conv2d(w, p, s, d, 1), w)?;
@@ -282,11 +294,14 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
 /// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2, 3
 /// and 5 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is
 /// cut into 2 or 3 tiles of positions when it has 128 or more; with 5 threads a 156-position
-/// image has 2 tiles of 2 threads each), strided and pointwise, and two shapes of the Winograd
+/// image has 2 tiles of 2 threads each), strided and pointwise, a 7×7 stem whose columns are
+/// built block by block of positions (a batch, and one image cut into tiles), two shapes of the Winograd
 /// path (a batch of 5, whose blocks of images do not depend on the pool; one image, whose
 /// transforms and products are split among the threads).
 fn case_thread_count_independent(dev: &Device) -> Result<()> {
-    let cases: [([usize; 4], [usize; 4], Spd); 10] = [
+    let cases: [([usize; 4], [usize; 4], Spd); 12] = [
+        ([3, 3, 130, 130], [8, 3, 7, 7], (2, 3, 1)),
+        ([1, 3, 130, 130], [8, 3, 7, 7], (2, 3, 1)),
         ([5, 16, 12, 14], [16, 16, 3, 3], (1, 1, 1)),
         ([1, 16, 24, 24], [16, 16, 3, 3], (1, 2, 2)),
         ([5, 3, 9, 10], [4, 3, 3, 3], (1, 1, 1)),

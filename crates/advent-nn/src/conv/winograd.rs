@@ -31,7 +31,7 @@ use crate::matmul::{gemm, Mat};
 use crate::simd::{vectorized, Simd, WithSimd};
 
 /// The fewest input and output channels for which the transforms pay for themselves
-/// (`examples/bench_winograd`, docs/BENCHMARKS.md).
+/// (`examples/bench_resnet_convs`, docs/BENCHMARKS.md).
 const MIN_CHANNELS: usize = 16;
 
 /// Images are taken together until a block has at least this many tiles, so that each of the

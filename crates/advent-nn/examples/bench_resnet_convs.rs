@@ -1,9 +1,11 @@
-//! Times the dense 3×3 stride-1 convs of DeepLabv3+ ResNet-18 at 128×256 (output stride 16)
-//! on CPU in f32, and two with few channels: forward at batch 8 and batch 1, and forward + backward (input and weight
-//! gradients) at batch 8, median of `--runs` (default 7) after one warm-up, in ms. Run it once
-//! as it is (Winograd F(2×2, 3×3) where `advent_nn::conv` takes it) and once with
-//! `ADVENT_CONV=gemm` (im2col + gemm everywhere) to compare the two:
-//! `cargo run --release -p advent-nn --example bench_winograd [-- --runs N]`.
+//! Times the dense convs of DeepLabv3+ ResNet-18 at 128×256 (output stride 16) that cost the
+//! most, on CPU in f32: the 7×7 stride-2 stem on an image of 3 channels and of CE's 9 (no
+//! input gradient), the stride-1 3×3 convs of each stage, and two 3×3 convs with few
+//! channels; forward at batch 8 and batch 1, and forward + backward (input and weight
+//! gradients) at batch 8, median of `--runs` (default 7) after one warm-up, in ms. Run it
+//! once as it is (Winograd F(2×2, 3×3) where `advent_nn::conv` takes it) and once with
+//! `ADVENT_CONV=gemm` (im2col + gemm everywhere) to compare the two, or build it at two
+//! commits: `cargo run --release -p advent-nn --example bench_resnet_convs [-- --runs N]`.
 //! A benchmark, not a test: the numbers depend on the machine and its load.
 
 use std::time::Instant;
@@ -42,6 +44,16 @@ fn main() -> Result<()> {
     ];
     println!("{mode}: median of {runs} runs, ms");
     println!("{:<20} {:>10} {:>10} {:>14}", "conv", "fwd b8", "fwd b1", "fwd+bwd b8");
+    for c in [3, 9] {
+        let p = ConvParams { stride: 2, padding: 3, dilation: 1 };
+        let x = Tensor::randn(0f32, 1., (8, c, 128, 256), &dev)?;
+        let x1 = x.narrow(0, 0, 1)?.contiguous()?;
+        let k = Var::from_tensor(&Tensor::randn(0f32, 0.05, (64, c, 7, 7), &dev)?)?;
+        let f8 = median_ms(runs, || conv2d(&x, k.as_tensor(), p).map(|_| ()))?;
+        let f1 = median_ms(runs, || conv2d(&x1, k.as_tensor(), p).map(|_| ()))?;
+        let fb = median_ms(runs, || conv2d(&x, k.as_tensor(), p)?.sum_all()?.backward().map(|_| ()))?;
+        println!("{:<20} {f8:>10.2} {f1:>10.2} {fb:>14.2}", format!("stem 7×7 s2 {c}→64"));
+    }
     for (name, c, co, h, w, d) in shapes {
         let p = ConvParams { stride: 1, padding: d, dilation: d };
         let x = Var::from_tensor(&Tensor::randn(0f32, 1., (8, c, h, w), &dev)?)?;
