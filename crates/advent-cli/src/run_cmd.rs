@@ -131,8 +131,10 @@ pub struct BenchArgs {
     /// Timed repetitions of each measurement (their median is reported).
     #[arg(long, default_value_t = 5)]
     iterations: usize,
-    /// Labels of the training step: `world` (the built-in weather world's, about 15 classes
-    /// a frame) or `random` (every class in every image: the unfolding's worst case).
+    /// Labels of the training step, and the labels an unfolding sees in the timed inference
+    /// (standing in for a trained network's predictions): `world` (the built-in weather
+    /// world's, about 15 classes a frame) or `random` (every class in every image: the
+    /// unfolding's worst case).
     #[arg(long, default_value = "world")]
     labels: advent_train::bench::BenchLabels,
     /// Also time the config with this key overridden, e.g. `--against reg.kind=urs`

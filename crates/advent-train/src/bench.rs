@@ -1,9 +1,11 @@
 //! The cost of a config's network, measured: parameters and GFLOPs (advent-models'
 //! counting), inference frames per second (batch 1, evaluation mode, the whole output
-//! including a label-free unfolding) and training images per second (forward, backward and
+//! including the unfolding, with the labels below standing in for a trained network's
+//! predictions) and training images per second (forward, backward and
 //! Adam step at `train.batch_size`), as medians over repeated runs on synthetic inputs. No
 //! data set is read: the training step's labels are the built-in weather world's, rendered
-//! on the fly, or uniformly random ([`BenchLabels`]). They matter only with the unfolding,
+//! on the fly, or uniformly random ([`BenchLabels`]); the first map also serves the timed
+//! inference's unfolding as its labels. They matter only with the unfolding,
 //! whose InfoNCE cost grows with the square of the anchors an image has (at most M for each
 //! class present). [`compare`] times two configs in one process, alternating their runs, for
 //! the cost of one change on a machine whose load drifts.
@@ -163,9 +165,20 @@ impl Timed {
     /// Seconds of one batch-1 inference, to the predicted classes on the host. The callers
     /// run the warm-up and the timed calls in one [`with_frozen_weights`] scope, as
     /// `predict` runs a sequence, so the weights' transforms are made in the warm-up.
+    ///
+    /// An unfolding is handed the first training label map as its labels ŷ (the oracle path:
+    /// the same computation with ŷ given): predicting, it sees `argmax x⁽⁰⁾`, which for the
+    /// untrained network timed here is a handful of classes, where a trained one predicts
+    /// about as many as the frame has, and the InfoNCE term's cost grows with the square of
+    /// the classes present. So the time is that of a network that predicts the labels.
     fn infer(&self) -> Result<f64> {
         let t = Instant::now();
-        let y = self.net.eval_logits(&self.one, EvalLabels::LabelFree, None, &[0])?;
+        let y = if self.net.has_unfolding() {
+            let truth = self.labels.narrow(0, 0, 1)?;
+            self.net.eval_logits(&self.one, EvalLabels::Oracle, Some(&truth), &[0])?
+        } else {
+            self.net.eval_logits(&self.one, EvalLabels::LabelFree, None, &[0])?
+        };
         let _ = y.argmax(1)?.to_device(&candle_core::Device::Cpu)?;
         Ok(t.elapsed().as_secs_f64())
     }
