@@ -2,7 +2,7 @@
 //! same bits at every vector extension this machine has (AVX2+FMA, AVX-512) as the portable
 //! path, in f32 and f64, for BatchNorm (+ReLU) forward and backward in training and
 //! evaluation, the pixel cross-entropy and its gradient, and the dense and depthwise convs
-//! (im2col, col2im and the plane kernels), and Adam's update. A machine without an extension
+//! (im2col, col2im, Winograd's transforms and the plane kernels), and Adam's update. A machine without an extension
 //! tests the ones it has (the portable path always).
 
 use advent_nn::conv::{conv2d, depthwise_conv2d, ConvParams};
@@ -51,6 +51,21 @@ fn outputs(dtype: DType) -> Result<Vec<Vec<f64>>> {
     out.push(flat(&y)?);
     out.push(flat(g.get(x.as_tensor()).expect("dx"))?);
     out.push(flat(g.get(k.as_tensor()).expect("dw"))?);
+    // The Winograd path of the dense conv (16 channels, a batch of 128 tiles) and a stem
+    // whose columns are built block by block.
+    let xw = Var::from_tensor(&rand_tensor(&[2, 16, 16, 15], 11, &dev)?.to_dtype(dtype)?)?;
+    let kw = Var::from_tensor(&(rand_tensor(&[16, 16, 3, 3], 12, &dev)? * 0.3)?.to_dtype(dtype)?)?;
+    let y = conv2d(xw.as_tensor(), kw.as_tensor(), ConvParams { stride: 1, padding: 2, dilation: 2 })?;
+    let g = (&y * &rand_tensor(y.dims(), 13, &dev)?.to_dtype(dtype)?)?.sum_all()?.backward()?;
+    out.push(flat(&y)?);
+    out.push(flat(g.get(xw.as_tensor()).expect("dx"))?);
+    out.push(flat(g.get(kw.as_tensor()).expect("dw"))?);
+    let stem = rand_tensor(&[1, 3, 130, 130], 14, &dev)?.to_dtype(dtype)?;
+    let ks = Var::from_tensor(&rand_tensor(&[8, 3, 7, 7], 15, &dev)?.to_dtype(dtype)?)?;
+    let y = conv2d(&stem, ks.as_tensor(), ConvParams { stride: 2, padding: 3, dilation: 1 })?;
+    let g = (&y * &rand_tensor(y.dims(), 16, &dev)?.to_dtype(dtype)?)?.sum_all()?.backward()?;
+    out.push(flat(&y)?);
+    out.push(flat(g.get(ks.as_tensor()).expect("dw"))?);
     // The depthwise conv, dilated (its own plane kernels).
     let kd = Var::from_tensor(&rand_tensor(&[4, 1, 3, 3], 8, &dev)?.to_dtype(dtype)?)?;
     let p = ConvParams { stride: 1, padding: 2, dilation: 2 };
