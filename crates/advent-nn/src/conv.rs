@@ -622,8 +622,9 @@ const WEIGHT_GRAD_TRANSPOSED_COUT: usize = 64;
 /// (Cout, C, kh, kw), `Σ_b G_b · cols_bᵀ`. The batch is cut into [`WEIGHT_GRAD_RUNS`] runs of
 /// images computed in parallel, each accumulating blocks of its images in order into a
 /// partial sum (gemm with β = 1, the columns read transposed in place; a block is one image,
-/// or a few small ones side by side, [`WEIGHT_GRAD_MIN_K`]), and the partial sums are added
-/// in order.
+/// or a few small ones side by side, [`WEIGHT_GRAD_MIN_K`]; a large image block by block of
+/// positions), and the partial sums are added in order. The convs the forward runs through
+/// Winograd (stride-1 3×3) take `winograd::weight_grad`, in the same number of fixed runs.
 struct ConvWeightGrad(Geom);
 
 impl ConvWeightGrad {
@@ -631,6 +632,10 @@ impl ConvWeightGrad {
         let g = self.0;
         let (x, dy) = (slice::<T>(s1, l1)?, slice::<T>(s2, l2)?);
         let (b, cout, k, howo, chw) = (l1.dims()[0], l2.dims()[1], g.k(), g.ho * g.wo, g.c * g.h * g.w);
+        if winograd::applies(&g, cout, b) {
+            let dw = winograd::weight_grad(x, dy, b, g, cout, WEIGHT_GRAD_RUNS)?;
+            return Ok((T::to_cpu_storage_owned(dw), Shape::from((cout, g.c, g.kh, g.kw))));
+        }
         let runs = b.clamp(1, WEIGHT_GRAD_RUNS);
         let (len, threads) = (b.div_ceil(runs), (rayon::current_num_threads() / runs).max(1));
         let block = WEIGHT_GRAD_MIN_K.div_ceil(howo).clamp(1, len);

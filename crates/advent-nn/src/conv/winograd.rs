@@ -14,7 +14,8 @@
 //!
 //! The input gradient of a stride-1 conv is itself a stride-1 conv of the output gradient
 //! with the kernel flipped and its channels swapped, at padding `2d − p`, so
-//! [`input_grad`] is the same routine. Values differ from im2col + gemm by rounding only
+//! [`input_grad`] is the same routine; the weight gradient ([`weight_grad`]) runs the
+//! forward's products backwards, `Ū_ξ = Σ M̄_ξ V_ξᵀ` with `M̄ = A Ȳ Aᵀ`, then `Gᵀ Ū G`. Values differ from im2col + gemm by rounding only
 //! (the tests hold the two together in f64 and measure the f32 error against f64); blocks
 //! of images are cut by a rule that does not depend on the thread count, so neither do the
 //! results.
@@ -27,7 +28,7 @@ use rayon::prelude::*;
 
 use super::{read_cells, write_cells, Geom};
 use crate::cpu::{with_scratch, Real};
-use crate::matmul::{gemm, Mat};
+use crate::matmul::{gemm, gemm_ld, Mat};
 use crate::simd::{vectorized, Simd, WithSimd};
 
 /// The fewest input and output channels for which the transforms pay for themselves
@@ -163,6 +164,62 @@ pub(super) fn input_grad<T: Real>(dy: &[T], w: &[T], b: usize, g: Geom, cout: us
     conv(dy, &weights(w, cout, g.c, true), true, b, &plan)
 }
 
+/// The weight gradient of the conv `g`: `x` (B, C, H, W), `dy` (B, Cout, Ho, Wo) →
+/// (Cout, C, 3, 3). Through the forward's `M_ξ = U_ξ V_ξ`: per block of images, the input
+/// transform `V` (as the forward's) and the output gradient's `M̄ = A Ȳ Aᵀ` per tile
+/// ([`GradTiles`]), then `Ū_ξ += M̄_ξ V_ξᵀ` (16 gemms, Cout × C), and at the end
+/// `∂g = Gᵀ Ū G`. The blocks are summed in `runs` fixed runs of consecutive blocks, in
+/// parallel, and the runs added in order, so the result does not depend on the threads.
+pub(super) fn weight_grad<T: Real>(x: &[T], dy: &[T], b: usize, g: Geom, cout: usize, runs: usize) -> Result<Vec<T>> {
+    let plan = Plan::new(g.c, g.h, g.w, cout, g.p.padding, g.p.dilation, g.ho, g.wo);
+    let (c, tiles) = (plan.c, plan.tiles);
+    let (chw, per_out) = (c * g.h * g.w, cout * g.ho * g.wo);
+    let nb = MIN_TILES.div_ceil(tiles.max(1)).clamp(1, b.max(1));
+    let blocks: Vec<(usize, usize)> = (0..b).step_by(nb).map(|n0| (n0, (n0 + nb).min(b))).collect();
+    let runs = runs.clamp(1, blocks.len().max(1));
+    let per_run = blocks.len().div_ceil(runs);
+    let threads = (rayon::current_num_threads() / runs).max(1);
+    let plan = &plan;
+    let partial = |r: usize| -> Result<Vec<T>> {
+        // Ū, (Cout, 16, C): each kernel's 16 values per input channel together for the end.
+        let mut du = vec![T::zero(); 16 * cout * c];
+        let mine = &blocks[(r * per_run).min(blocks.len())..((r + 1) * per_run).min(blocks.len())];
+        for (i, &(n0, n1)) in mine.iter().enumerate() {
+            let (n, tb) = (n1 - n0, (n1 - n0) * tiles);
+            let (xb, dyb) = (&x[n0 * chw..n1 * chw], &dy[n0 * per_out..n1 * per_out]);
+            with_scratch(16 * tb * (c + cout), |buf: &mut [T]| {
+                let (v, mb) = buf.split_at_mut(16 * tb * c);
+                each_chunk(v, 16 * tb, threads, |q, vq| {
+                    vectorized(InputTiles { x: xb, plan, n, q, v: vq });
+                    Ok(())
+                })?;
+                each_chunk(mb, 16 * tb, threads, |o, mo| {
+                    vectorized(GradTiles { dy: dyb, plan, n, o, m: mo });
+                    Ok(())
+                })?;
+                for xi in 0..16 {
+                    let lhs = Mat { data: &mb[xi * tb..], rows: cout, cols: tb, rs: 16 * tb, cs: 1 };
+                    let rhs = Mat { data: &v[xi * tb..], rows: c, cols: tb, rs: 16 * tb, cs: 1 }.t();
+                    gemm_ld(&mut du[xi * c..], 16 * c, i > 0, lhs, rhs, threads)?;
+                }
+                Ok::<(), candle_core::Error>(())
+            })?;
+        }
+        Ok(du)
+    };
+    let parts = (0..runs).into_par_iter().map(partial).collect::<Result<Vec<_>>>()?;
+    let mut parts = parts.into_iter();
+    let mut du = parts.next().unwrap_or_else(|| vec![T::zero(); 16 * cout * c]);
+    for p in parts {
+        du.iter_mut().zip(&p).for_each(|(d, &v)| *d += v);
+    }
+    let mut dw = vec![T::zero(); cout * c * 9];
+    dw.par_chunks_mut(c * 9).zip(du.par_chunks(16 * c)).for_each(|(dwo, duo)| {
+        vectorized(KernelGrads { du: duo, dw: dwo, c });
+    });
+    Ok(dw)
+}
+
 /// The transformed weights `U_ξ = (G g Gᵀ)_ξ` of the kernels of `w` (Cout, C, 3, 3), laid out
 /// (Cout, 16, C), with every kernel flipped in both axes when `flip` (the input gradient's
 /// kernels, whose channels [`lhs`] swaps by reading the same memory transposed). Output
@@ -228,9 +285,7 @@ impl<T: Real> WithSimd for WeightRow<'_, T> {
                 &gg[(3 * i + 2) * cols..(3 * i + 3) * cols],
             );
             let row = &mut u[4 * i * cols..4 * (i + 1) * cols];
-            let (u0, rest) = row.split_at_mut(cols);
-            let (u1, rest) = rest.split_at_mut(cols);
-            let (u2, u3) = rest.split_at_mut(cols);
+            let [u0, u1, u2, u3] = four(row, cols, cols);
             for q in 0..cols {
                 u0[q] = a[q];
                 u1[q] = (a[q] + b[q] + e[q]) * half;
@@ -303,6 +358,15 @@ fn each_chunk<T: Send>(
     }
 }
 
+/// Four strips of `len` cells of `s`, `stride` apart from its start (`stride` ≥ `len`).
+#[inline(always)]
+fn four<T>(s: &mut [T], stride: usize, len: usize) -> [&mut [T]; 4] {
+    let (a, rest) = s.split_at_mut(stride);
+    let (b, rest) = rest.split_at_mut(stride);
+    let (c, d) = rest.split_at_mut(stride);
+    [&mut a[..len], &mut b[..len], &mut c[..len], &mut d[..len]]
+}
+
 /// `out[k] = line[start + step·k]`, 0 where that is outside the line (or there is no line).
 #[inline(always)]
 fn gather<T: Real>(line: Option<&[T]>, start: isize, step: usize, out: &mut [T]) {
@@ -360,11 +424,7 @@ impl<T: Real> WithSimd for InputTiles<'_, T> {
                     gather(Some(line), x0, 2 * d, e);
                     gather(Some(line), x0 + d as isize, 2 * d, o);
                     // [r0 − r2, r1 + r2, r2 − r1, r1 − r3] with r0..r3 = e_t, o_t, e_t+1, o_t+1.
-                    let rest = &mut hrow[4 * iy * tx + rx.off..];
-                    let (h0, rest) = rest.split_at_mut(tx);
-                    let (h1, rest) = rest.split_at_mut(tx);
-                    let (h2, h3) = rest.split_at_mut(tx);
-                    let (h0, h1, h2, h3) = (&mut h0[..nx], &mut h1[..nx], &mut h2[..nx], &mut h3[..nx]);
+                    let [h0, h1, h2, h3] = four(&mut hrow[4 * iy * tx + rx.off..], tx, nx);
                     let cells = e[..nx].iter().zip(&e[1..]).zip(o[..nx].iter().zip(&o[1..]));
                     let outs = h0.iter_mut().zip(h1.iter_mut()).zip(h2.iter_mut().zip(h3.iter_mut()));
                     for (((a, b), (c, d)), ((&e0, &e1), (&o0, &o1))) in outs.zip(cells) {
@@ -390,11 +450,7 @@ impl<T: Real> WithSimd for InputTiles<'_, T> {
                     // 4 + j, 8 + j, 12 + j of v, at the tile row's tiles.
                     for j in 0..4 {
                         let (r0, r1, r2, r3) = (strip(0, j), strip(1, j), strip(2, j), strip(3, j));
-                        let rest = &mut v[j * tb + at..];
-                        let (v0, rest) = rest.split_at_mut(4 * tb);
-                        let (v1, rest) = rest.split_at_mut(4 * tb);
-                        let (v2, v3) = rest.split_at_mut(4 * tb);
-                        let (v0, v1, v2, v3) = (&mut v0[..tx], &mut v1[..tx], &mut v2[..tx], &mut v3[..tx]);
+                        let [v0, v1, v2, v3] = four(&mut v[j * tb + at..], 4 * tb, tx);
                         let ins = r0.iter().zip(r1).zip(r2.iter().zip(r3));
                         let outs = v0.iter_mut().zip(v1.iter_mut()).zip(v2.iter_mut().zip(v3.iter_mut()));
                         for (((a, b), (c, d)), ((&x0, &x1), (&x2, &x3))) in outs.zip(ins) {
@@ -479,9 +535,125 @@ impl<T: Real> WithSimd for OutputTiles<'_, T> {
     }
 }
 
+/// `∂g = Gᵀ Ū G` for the kernels of one output channel: `du` (16, C) into `dw` (C, 3, 3),
+/// with `Gᵀ = [[1, ½, ½, 0], [0, ½, −½, 0], [0, ½, ½, 1]]`, as vector operations over the
+/// input channels.
+struct KernelGrads<'a, T> {
+    du: &'a [T],
+    dw: &'a mut [T],
+    c: usize,
+}
+
+impl<T: Real> WithSimd for KernelGrads<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Self { du, dw, c } = self;
+        let half = T::from_f64(0.5);
+        let strip = |xi: usize| &du[xi * c..(xi + 1) * c];
+        // Gᵀ Ū: rows k of (3, 4) strips, t[4k + j].
+        let mut t = vec![T::zero(); 12 * c];
+        for j in 0..4 {
+            let (u0, u1, u2, u3) = (strip(j), strip(4 + j), strip(8 + j), strip(12 + j));
+            let (t0, rest) = t[j * c..].split_at_mut(4 * c);
+            let (t1, t2) = rest.split_at_mut(4 * c);
+            let (t0, t1, t2) = (&mut t0[..c], &mut t1[..c], &mut t2[..c]);
+            let ins = u0.iter().zip(u1).zip(u2.iter().zip(u3));
+            for (((a, b), e), ((&x0, &x1), (&x2, &x3))) in t0.iter_mut().zip(t1.iter_mut()).zip(t2.iter_mut()).zip(ins)
+            {
+                *a = x0 + (x1 + x2) * half;
+                *b = (x1 - x2) * half;
+                *e = (x1 + x2) * half + x3;
+            }
+        }
+        // (Gᵀ Ū) G: each row k's 3 taps l.
+        for k in 0..3 {
+            let (r0, r1, r2, r3) = (
+                &t[(4 * k) * c..(4 * k + 1) * c],
+                &t[(4 * k + 1) * c..(4 * k + 2) * c],
+                &t[(4 * k + 2) * c..(4 * k + 3) * c],
+                &t[(4 * k + 3) * c..(4 * k + 4) * c],
+            );
+            for (q, kernel) in dw.chunks_exact_mut(9).enumerate() {
+                let (x0, x1, x2, x3) = (r0[q], r1[q], r2[q], r3[q]);
+                kernel[3 * k] = x0 + (x1 + x2) * half;
+                kernel[3 * k + 1] = (x1 - x2) * half;
+                kernel[3 * k + 2] = (x1 + x2) * half + x3;
+            }
+        }
+    }
+}
+
+/// The output gradient's transform of output channel `o` of a block's `n` images:
+/// `M̄ = A Ȳ Aᵀ` for every tile, `Ȳ` its 2×2 outputs' gradients (0 outside the map), into
+/// the 16 rows `m` (16, n·tiles), with `A = [[1, 0], [1, 1], [1, −1], [0, −1]]`.
+struct GradTiles<'a, T> {
+    dy: &'a [T],
+    plan: &'a Plan,
+    n: usize,
+    o: usize,
+    m: &'a mut [T],
+}
+
+impl<T: Real> WithSimd for GradTiles<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Self { dy, plan, n, o, m } = self;
+        let (d, ho, wo, tx, tb) = (plan.d, plan.ho, plan.wo, plan.tx, n * plan.tiles);
+        // Ȳ[a][b] (4 strips), then s[a][j] = (Ȳ Aᵀ)[a][j] (8 strips), each a tile row long.
+        let mut yab = vec![T::zero(); 4 * tx];
+        let mut s = vec![T::zero(); 8 * tx];
+        for img in 0..n {
+            let plane = &dy[(img * plan.cout + o) * ho * wo..(img * plan.cout + o + 1) * ho * wo];
+            for ry in &plan.ys {
+                for ty in 0..ry.n {
+                    let at = img * plan.tiles + (ry.off + ty) * tx;
+                    for a in 0..2 {
+                        let oy = ry.r + 2 * d * ty + d * a;
+                        let line = (oy < ho).then(|| &plane[oy * wo..(oy + 1) * wo]);
+                        for rx in &plan.xs {
+                            for b in 0..2 {
+                                let dst = &mut yab[(2 * a + b) * tx + rx.off..(2 * a + b) * tx + rx.off + rx.n];
+                                gather(line, (rx.r + d * b) as isize, 2 * d, dst);
+                            }
+                        }
+                    }
+                    // Along x: s[a] = [y_a0, y_a0 + y_a1, y_a0 − y_a1, −y_a1].
+                    for (a, sa) in s.chunks_exact_mut(4 * tx).enumerate() {
+                        let (y0, y1) = (&yab[2 * a * tx..(2 * a + 1) * tx], &yab[(2 * a + 1) * tx..(2 * a + 2) * tx]);
+                        let [s0, s1, s2, s3] = four(sa, tx, tx);
+                        let outs = s0.iter_mut().zip(s1.iter_mut()).zip(s2.iter_mut().zip(s3.iter_mut()));
+                        for (((p, q), (r, t)), (&u, &v)) in outs.zip(y0.iter().zip(y1)) {
+                            *p = u;
+                            *q = u + v;
+                            *r = u - v;
+                            *t = T::zero() - v;
+                        }
+                    }
+                    // Along y: rows ξ = 4i + j of m from s[0][j] and s[1][j].
+                    for j in 0..4 {
+                        let (s0, s1) = (&s[j * tx..(j + 1) * tx], &s[(4 + j) * tx..(5 + j) * tx]);
+                        let [m0, m1, m2, m3] = four(&mut m[j * tb + at..], 4 * tb, tx);
+                        let outs = m0.iter_mut().zip(m1.iter_mut()).zip(m2.iter_mut().zip(m3.iter_mut()));
+                        for (((p, q), (r, t)), (&u, &v)) in outs.zip(s0.iter().zip(s1)) {
+                            *p = u;
+                            *q = u + v;
+                            *r = u - v;
+                            *t = T::zero() - v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{forward, input_grad, MIN_CHANNELS};
+    use super::{forward, input_grad, weight_grad, MIN_CHANNELS};
     use crate::conv::{ConvParams, Geom};
 
     /// Deterministic values in [−1, 1).
@@ -558,6 +730,33 @@ mod tests {
         dx
     }
 
+    /// The weight gradient of [`direct`]: every output's gradient times each cell it read.
+    fn direct_weight_grad(x: &[f64], dy: &[f64], b: usize, g: Geom, cout: usize) -> Vec<f64> {
+        let mut dw = vec![0.0; cout * g.c * 9];
+        for n in 0..b {
+            for o in 0..cout {
+                for oy in 0..g.ho {
+                    for ox in 0..g.wo {
+                        let v = dy[((n * cout + o) * g.ho + oy) * g.wo + ox];
+                        for c in 0..g.c {
+                            for k in 0..3 {
+                                for l in 0..3 {
+                                    let iy = (oy + g.p.dilation * k) as isize - g.p.padding as isize;
+                                    let ix = (ox + g.p.dilation * l) as isize - g.p.padding as isize;
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < g.h && (ix as usize) < g.w {
+                                        dw[((o * g.c + c) * 3 + k) * 3 + l] +=
+                                            v * x[((n * g.c + c) * g.h + iy as usize) * g.w + ix as usize];
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        dw
+    }
+
     /// The largest difference relative to the largest magnitude of `want`.
     fn rel_err(got: &[f64], want: &[f64]) -> f64 {
         assert_eq!(got.len(), want.len());
@@ -579,7 +778,7 @@ mod tests {
     ];
 
     #[test]
-    fn forward_and_input_gradient_match_the_definition() -> candle_core::Result<()> {
+    fn forward_and_gradients_match_the_definition() -> candle_core::Result<()> {
         for (i, &(b, c, h, w, cout, pad, d)) in CASES.iter().enumerate() {
             assert!(c >= MIN_CHANNELS && cout >= MIN_CHANNELS);
             let g = geom(c, h, w, pad, d);
@@ -595,8 +794,12 @@ mod tests {
             let y32: Vec<f64> = forward(&x32, &w32, b, g, cout)?.into_iter().map(f64::from).collect();
             let e32 = rel_err(&y32, &want);
             assert!(e32 < 2e-6, "case {i}: f32 forward error {e32:e}");
+            let dy = values(b * cout * g.ho * g.wo, 200 + i as u64);
+            for runs in [1, 2] {
+                let e = rel_err(&weight_grad(&x, &dy, b, g, cout, runs)?, &direct_weight_grad(&x, &dy, b, g, cout));
+                assert!(e < 1e-13, "case {i}: f64 weight gradient error {e:e} in {runs} runs");
+            }
             if pad <= 2 * d {
-                let dy = values(b * cout * g.ho * g.wo, 200 + i as u64);
                 let want = direct_input_grad(&dy, &wt, b, g, cout);
                 let e = rel_err(&input_grad(&dy, &wt, b, g, cout)?, &want);
                 assert!(e < 1e-13, "case {i}: f64 input gradient error {e:e}");
