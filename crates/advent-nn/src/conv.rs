@@ -194,8 +194,9 @@ thread_local! {
 /// (one image at a time the transform of ResNet's layer4 weights costs more than the
 /// products it saves; docs/BENCHMARKS.md). Nothing else changes: the values are the same as
 /// outside. Inside `f` no weight variable may change (no optimiser step, no `Var::set`), or
-/// the convs would go on using its old transform. Nested calls share the outermost scope,
-/// which frees what it kept when it ends, also when `f` panics.
+/// the convs would go on using its old transform. What is kept, 16/9 of each such weight's
+/// size (about 75 MB for DeepLabv3+ ResNet-18 in f32), is freed when the outermost scope
+/// ends (nested calls share it), also when `f` panics.
 pub fn with_frozen_weights<R>(f: impl FnOnce() -> R) -> R {
     /// Ends the scope it opened.
     struct Scope(bool);
