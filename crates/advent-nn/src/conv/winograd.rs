@@ -367,6 +367,46 @@ fn four<T>(s: &mut [T], stride: usize, len: usize) -> [&mut [T]; 4] {
     [&mut a[..len], &mut b[..len], &mut c[..len], &mut d[..len]]
 }
 
+/// `e[k] = line[x0 + 2k]` and `o[k] = line[x0 + 2k + 1]`, 0 outside the line: [`gather`] of
+/// both phases at dilation 1, the interior in one pass over pairs of cells (which
+/// vectorises, where two strided reads do not).
+#[inline(always)]
+fn deinterleave<T: Real>(line: &[T], x0: isize, e: &mut [T], o: &mut [T]) {
+    // The k whose both cells are inside: lo..hi; the edges through `gather`.
+    let len = line.len() as isize;
+    let lo = if x0 >= 0 { 0 } else { ((-x0) + 1) / 2 };
+    let hi = ((len - x0) / 2).clamp(lo, e.len() as isize);
+    let (lo, hi) = (lo.min(hi) as usize, hi as usize);
+    if lo >= hi {
+        gather(Some(line), x0, 2, e);
+        gather(Some(line), x0 + 1, 2, o);
+        return;
+    }
+    gather(Some(line), x0, 2, &mut e[..lo]);
+    gather(Some(line), x0 + 1, 2, &mut o[..lo]);
+    let start = (x0 + 2 * lo as isize) as usize;
+    let pairs = line[start..start + 2 * (hi - lo)].chunks_exact(2);
+    for ((ev, ov), p) in e[lo..hi].iter_mut().zip(o[lo..hi].iter_mut()).zip(pairs) {
+        *ev = p[0];
+        *ov = p[1];
+    }
+    gather(Some(line), x0 + 2 * hi as isize, 2, &mut e[hi..]);
+    gather(Some(line), x0 + 2 * hi as isize + 1, 2, &mut o[hi..]);
+}
+
+/// `line[2t] = y0[t]` and `line[2t + 1] = y1[t]` for the cells the line has.
+#[inline(always)]
+fn interleave<T: Real>(line: &mut [T], y0: &[T], y1: &[T]) {
+    let full = line.len() / 2;
+    for (p, (&a, &b)) in line.chunks_exact_mut(2).zip(y0.iter().zip(y1)).take(full) {
+        p[0] = a;
+        p[1] = b;
+    }
+    if line.len() % 2 == 1 {
+        line[2 * full] = y0[full];
+    }
+}
+
 /// `out[k] = line[start + step·k]`, 0 where that is outside the line (or there is no line).
 #[inline(always)]
 fn gather<T: Real>(line: Option<&[T]>, start: isize, step: usize, out: &mut [T]) {
@@ -421,8 +461,12 @@ impl<T: Real> WithSimd for InputTiles<'_, T> {
                     let x0 = rx.r as isize - pad;
                     let (e, o) = eo.split_at_mut(most + 1);
                     let (e, o) = (&mut e[..nx + 1], &mut o[..nx + 1]);
-                    gather(Some(line), x0, 2 * d, e);
-                    gather(Some(line), x0 + d as isize, 2 * d, o);
+                    if d == 1 {
+                        deinterleave(line, x0, e, o);
+                    } else {
+                        gather(Some(line), x0, 2 * d, e);
+                        gather(Some(line), x0 + d as isize, 2 * d, o);
+                    }
                     // [r0 − r2, r1 + r2, r2 − r1, r1 − r3] with r0..r3 = e_t, o_t, e_t+1, o_t+1.
                     let [h0, h1, h2, h3] = four(&mut hrow[4 * iy * tx + rx.off..], tx, nx);
                     let cells = e[..nx].iter().zip(&e[1..]).zip(o[..nx].iter().zip(&o[1..]));
@@ -518,6 +562,12 @@ impl<T: Real> WithSimd for OutputTiles<'_, T> {
                         continue;
                     }
                     let line = &mut y[oy * wo..(oy + 1) * wo];
+                    if d == 1 {
+                        // One run of tiles: its outputs (a, 0) and (a, 1) alternate along the row.
+                        let (y0, y1) = (&out[a * tx..(a + 1) * tx], &out[(2 + a) * tx..(3 + a) * tx]);
+                        interleave(line, y0, y1);
+                        continue;
+                    }
                     for rx in &plan.xs {
                         for b in 0..2 {
                             let first = rx.r + d * b;
@@ -614,6 +664,12 @@ impl<T: Real> WithSimd for GradTiles<'_, T> {
                     for a in 0..2 {
                         let oy = ry.r + 2 * d * ty + d * a;
                         let line = (oy < ho).then(|| &plane[oy * wo..(oy + 1) * wo]);
+                        if let (1, Some(line)) = (d, line) {
+                            // One run of tiles: outputs (a, 0) and (a, 1) alternate along the row.
+                            let (y0, y1) = yab[2 * a * tx..(2 * a + 2) * tx].split_at_mut(tx);
+                            deinterleave(line, 0, y0, y1);
+                            continue;
+                        }
                         for rx in &plan.xs {
                             for b in 0..2 {
                                 let dst = &mut yab[(2 * a + b) * tx + rx.off..(2 * a + b) * tx + rx.off + rx.n];
