@@ -15,10 +15,10 @@
 //! The input gradient of a stride-1 conv is itself a stride-1 conv of the output gradient
 //! with the kernel flipped and its channels swapped, at padding `2d − p`, so
 //! [`input_grad`] is the same routine; the weight gradient ([`weight_grad`]) runs the
-//! forward's products backwards, `Ū_ξ = Σ M̄_ξ V_ξᵀ` with `M̄ = A Ȳ Aᵀ`, then `Gᵀ Ū G`. Values differ from im2col + gemm by rounding only
-//! (the tests hold the two together in f64 and measure the f32 error against f64); blocks
-//! of images are cut by a rule that does not depend on the thread count, so neither do the
-//! results.
+//! forward's products backwards, `Ū_ξ = Σ M̄_ξ V_ξᵀ` with `M̄ = A Ȳ Aᵀ`, then `Gᵀ Ū G`.
+//! Values differ from im2col + gemm by rounding only (the tests hold them to the definition
+//! in f64 and to candle's conv, and measure the f32 error); blocks of images are cut by a
+//! rule that does not depend on the thread count, so neither do the results.
 
 use std::any::Any;
 use std::sync::Arc;
