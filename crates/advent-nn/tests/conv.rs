@@ -294,10 +294,10 @@ fn case_depthwise_multiplier(dev: &Device) -> Result<()> {
 /// but every value, forward and both gradients, is the same bit for bit in pools of 1, 2, 3
 /// and 5 threads: a batch of 5 (runs of 5, 3 + 2, 2 + 2 + 1), one image (whose forward is
 /// cut into 2 or 3 tiles of positions when it has 128 or more; with 5 threads a 156-position
-/// image has 2 tiles of 2 threads each), strided and pointwise, a 7×7 stem whose columns are
-/// built block by block of positions (a batch, and one image cut into tiles), two shapes of the Winograd
-/// path (a batch of 5, whose blocks of images do not depend on the pool; one image, whose
-/// transforms and products are split among the threads).
+/// image has 2 tiles of 2 threads each), strided and pointwise, a 7×7 stem whose columns
+/// are built block by block of positions (a batch, and one image cut into tiles), and two
+/// shapes of the Winograd path (a batch of 5, whose blocks of images do not depend on the
+/// pool; one image, whose transforms and products are split among the threads).
 fn case_thread_count_independent(dev: &Device) -> Result<()> {
     let cases: [([usize; 4], [usize; 4], Spd); 12] = [
         ([3, 3, 130, 130], [8, 3, 7, 7], (2, 3, 1)),
