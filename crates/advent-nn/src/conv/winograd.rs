@@ -358,6 +358,42 @@ fn each_chunk<T: Send>(
     }
 }
 
+/// `Bᵀ` along one axis, element by element over strips: `[r0 − r2, r1 + r2, r2 − r1,
+/// r1 − r3]` into the four outputs (as long as the shortest strip).
+#[inline(always)]
+fn bt_rows<T: Real>([o0, o1, o2, o3]: [&mut [T]; 4], [r0, r1, r2, r3]: [&[T]; 4]) {
+    let ins = r0.iter().zip(r1).zip(r2.iter().zip(r3));
+    let outs = o0.iter_mut().zip(o1.iter_mut()).zip(o2.iter_mut().zip(o3.iter_mut()));
+    for (((a, b), (c, d)), ((&x0, &x1), (&x2, &x3))) in outs.zip(ins) {
+        *a = x0 - x2;
+        *b = x1 + x2;
+        *c = x2 - x1;
+        *d = x1 - x3;
+    }
+}
+
+/// `Aᵀ` along one axis over strips: `[m0 + m1 + m2, m1 − m2 − m3]` into the two outputs.
+#[inline(always)]
+fn at_rows<T: Real>(o0: &mut [T], o1: &mut [T], [m0, m1, m2, m3]: [&[T]; 4]) {
+    let ins = m0.iter().zip(m1).zip(m2.iter().zip(m3));
+    for ((a, b), ((&x0, &x1), (&x2, &x3))) in o0.iter_mut().zip(o1.iter_mut()).zip(ins) {
+        *a = x0 + x1 + x2;
+        *b = x1 - x2 - x3;
+    }
+}
+
+/// `A` along one axis over strips: `[u, u + v, u − v, −v]` into the four outputs.
+#[inline(always)]
+fn a_rows<T: Real>([o0, o1, o2, o3]: [&mut [T]; 4], u: &[T], v: &[T]) {
+    let outs = o0.iter_mut().zip(o1.iter_mut()).zip(o2.iter_mut().zip(o3.iter_mut()));
+    for (((p, q), (r, t)), (&x, &y)) in outs.zip(u.iter().zip(v)) {
+        *p = x;
+        *q = x + y;
+        *r = x - y;
+        *t = T::zero() - y;
+    }
+}
+
 /// Four strips of `len` cells of `s`, `stride` apart from its start (`stride` ≥ `len`).
 #[inline(always)]
 fn four<T>(s: &mut [T], stride: usize, len: usize) -> [&mut [T]; 4] {
@@ -467,16 +503,9 @@ impl<T: Real> WithSimd for InputTiles<'_, T> {
                         gather(Some(line), x0, 2 * d, e);
                         gather(Some(line), x0 + d as isize, 2 * d, o);
                     }
-                    // [r0 − r2, r1 + r2, r2 − r1, r1 − r3] with r0..r3 = e_t, o_t, e_t+1, o_t+1.
-                    let [h0, h1, h2, h3] = four(&mut hrow[4 * iy * tx + rx.off..], tx, nx);
-                    let cells = e[..nx].iter().zip(&e[1..]).zip(o[..nx].iter().zip(&o[1..]));
-                    let outs = h0.iter_mut().zip(h1.iter_mut()).zip(h2.iter_mut().zip(h3.iter_mut()));
-                    for (((a, b), (c, d)), ((&e0, &e1), (&o0, &o1))) in outs.zip(cells) {
-                        *a = e0 - e1;
-                        *b = o0 + e1;
-                        *c = e1 - o0;
-                        *d = o0 - o1;
-                    }
+                    // Cells r0..r3 of tile t are e_t, o_t, e_t+1, o_t+1.
+                    let cells = [&e[..nx], &o[..nx], &e[1..], &o[1..]];
+                    bt_rows(four(&mut hrow[4 * iy * tx + rx.off..], tx, nx), cells);
                 }
             }
             let hrow = &hrow[..];
@@ -493,16 +522,8 @@ impl<T: Real> WithSimd for InputTiles<'_, T> {
                     // Bᵀ along y, for each of the 4 x-transformed positions j: rows ξ = j,
                     // 4 + j, 8 + j, 12 + j of v, at the tile row's tiles.
                     for j in 0..4 {
-                        let (r0, r1, r2, r3) = (strip(0, j), strip(1, j), strip(2, j), strip(3, j));
-                        let [v0, v1, v2, v3] = four(&mut v[j * tb + at..], 4 * tb, tx);
-                        let ins = r0.iter().zip(r1).zip(r2.iter().zip(r3));
-                        let outs = v0.iter_mut().zip(v1.iter_mut()).zip(v2.iter_mut().zip(v3.iter_mut()));
-                        for (((a, b), (c, d)), ((&x0, &x1), (&x2, &x3))) in outs.zip(ins) {
-                            *a = x0 - x2;
-                            *b = x1 + x2;
-                            *c = x2 - x1;
-                            *d = x1 - x3;
-                        }
+                        let rows = [strip(0, j), strip(1, j), strip(2, j), strip(3, j)];
+                        bt_rows(four(&mut v[j * tb + at..], 4 * tb, tx), rows);
                     }
                 }
             }
@@ -539,21 +560,13 @@ impl<T: Real> WithSimd for OutputTiles<'_, T> {
                 // M A along x: [m0 + m1 + m2, m1 − m2 − m3] for each row u.
                 for (u, su) in s.chunks_exact_mut(2 * tx).enumerate() {
                     let (s0, s1) = su.split_at_mut(tx);
-                    let ins = mrow(4 * u).iter().zip(mrow(4 * u + 1)).zip(mrow(4 * u + 2).iter().zip(mrow(4 * u + 3)));
-                    for ((a, b), ((&m0, &m1), (&m2, &m3))) in s0.iter_mut().zip(s1.iter_mut()).zip(ins) {
-                        *a = m0 + m1 + m2;
-                        *b = m1 - m2 - m3;
-                    }
+                    at_rows(s0, s1, [mrow(4 * u), mrow(4 * u + 1), mrow(4 * u + 2), mrow(4 * u + 3)]);
                 }
                 // Aᵀ along y.
                 for (b, yb) in out.chunks_exact_mut(2 * tx).enumerate() {
                     let (y0, y1) = yb.split_at_mut(tx);
                     let sr = |u: usize| &s[(2 * u + b) * tx..(2 * u + b + 1) * tx];
-                    let ins = sr(0).iter().zip(sr(1)).zip(sr(2).iter().zip(sr(3)));
-                    for ((a, c), ((&s0, &s1), (&s2, &s3))) in y0.iter_mut().zip(y1.iter_mut()).zip(ins) {
-                        *a = s0 + s1 + s2;
-                        *c = s1 - s2 - s3;
-                    }
+                    at_rows(y0, y1, [sr(0), sr(1), sr(2), sr(3)]);
                 }
                 // Tile t of run rx has its output (a, b) at (ry + 2d·ty + d·a, rx + 2d·t + d·b).
                 for a in 0..2 {
@@ -680,26 +693,12 @@ impl<T: Real> WithSimd for GradTiles<'_, T> {
                     // Along x: s[a] = [y_a0, y_a0 + y_a1, y_a0 − y_a1, −y_a1].
                     for (a, sa) in s.chunks_exact_mut(4 * tx).enumerate() {
                         let (y0, y1) = (&yab[2 * a * tx..(2 * a + 1) * tx], &yab[(2 * a + 1) * tx..(2 * a + 2) * tx]);
-                        let [s0, s1, s2, s3] = four(sa, tx, tx);
-                        let outs = s0.iter_mut().zip(s1.iter_mut()).zip(s2.iter_mut().zip(s3.iter_mut()));
-                        for (((p, q), (r, t)), (&u, &v)) in outs.zip(y0.iter().zip(y1)) {
-                            *p = u;
-                            *q = u + v;
-                            *r = u - v;
-                            *t = T::zero() - v;
-                        }
+                        a_rows(four(sa, tx, tx), y0, y1);
                     }
                     // Along y: rows ξ = 4i + j of m from s[0][j] and s[1][j].
                     for j in 0..4 {
                         let (s0, s1) = (&s[j * tx..(j + 1) * tx], &s[(4 + j) * tx..(5 + j) * tx]);
-                        let [m0, m1, m2, m3] = four(&mut m[j * tb + at..], 4 * tb, tx);
-                        let outs = m0.iter_mut().zip(m1.iter_mut()).zip(m2.iter_mut().zip(m3.iter_mut()));
-                        for (((p, q), (r, t)), (&u, &v)) in outs.zip(s0.iter().zip(s1)) {
-                            *p = u;
-                            *q = u + v;
-                            *r = u - v;
-                            *t = T::zero() - v;
-                        }
+                        a_rows(four(&mut m[j * tb + at..], 4 * tb, tx), s0, s1);
                     }
                 }
             }
