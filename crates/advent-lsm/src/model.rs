@@ -1,7 +1,9 @@
 //! The segmentation model with or without the LSM (`shared/design/SPEC.md` §1, §4):
 //! - **off**: a plain `DeepLabV3Plus` on `I_t`, with smp's variable names;
 //! - **CE**: one `DeepLabV3Plus` on the 9-channel `concat(I_t, Ī_t, Δ_t)`, names unchanged
-//!   (only `encoder.conv1.weight` is (w, 9, 7, 7));
+//!   (only `encoder.conv1.weight` is (w, 9, 7, 7)). With `Δ = I_t − Ī_t` (the default) the
+//!   input is linear in `(I_t, Ī_t)`, so the stem runs on those 6 channels with its weight
+//!   folded (`ResNet::forward_features_mixed`): the same network, two thirds of the stem's work;
 //! - **FI**: three ResNet encoders, `encoder.*` (InsU, the DeepLabV3Plus's own, so smp's names
 //!   stay), `encoder_integral.*` (IntU) and `encoder_derivative.*` (DU); at layer1 and layer4
 //!   the three maps are concatenated and fused back to one encoder's width by
@@ -373,7 +375,11 @@ impl LsmModel {
     }
 
     /// Logits of given units (from [`crate::Stream::push`] when predicting on a stream). An
-    /// error when the LSM is off.
+    /// error when the LSM is off. A DeepLabv3+ under CE with the vs-integral derivative reads
+    /// `instant` and `integral` only: its stem takes `Δ = I − Ī` as their difference (6 input
+    /// channels' work in place of 9, the same network up to rounding), so the units must be
+    /// those of the model's own derivative form, as [`crate::units`] and [`crate::Stream`]
+    /// make them.
     pub fn forward_units(&self, u: &Units, mode: Mode) -> Result<Tensor> {
         Ok(self.forward_units_aux(u, mode, false)?.logits)
     }
@@ -394,6 +400,13 @@ impl LsmModel {
         // `fi` is built exactly when the policy is FI (and the head has an encoder).
         let Some(fi) = &self.fi else {
             debug_assert_eq!(lsm.policy, Policy::Ce);
+            if let (Head::DeepLab(d), Derivative::VsIntegral) = (&self.head, lsm.derivative) {
+                // `(I, Ī, I − Ī)` is linear in `(I, Ī)`: the stem folds it and takes 6 channels.
+                let x = Tensor::cat(&[&u.instant, &u.integral], 1)?;
+                let f = d.0.encoder().forward_features_mixed(&x, &ce_mix(u.instant.dim(1)?), mode.is_train())?;
+                let logits = d.0.decode(&f[2], &f[5], mode)?;
+                return Ok(Outputs { logits, aux: Vec::new(), edge: None, detail: None });
+            }
             return self.head.forward_mode(&u.concat()?, mode, aux);
         };
         let train = mode.is_train();
@@ -448,6 +461,23 @@ impl LsmModel {
             _ => net,
         }
     }
+}
+
+/// CE's input `(I, Ī, I − Ī)` as a mix of `(I, Ī)` with `c` channels each (see
+/// `ResNet::forward_features_mixed`): 3c rows of 2c.
+fn ce_mix(c: usize) -> Vec<Vec<f64>> {
+    (0..3 * c)
+        .map(|i| {
+            let mut row = vec![0.0; 2 * c];
+            let (unit, ch) = (i / c, i % c);
+            match unit {
+                0 => row[ch] = 1.0,
+                1 => row[c + ch] = 1.0,
+                _ => (row[ch], row[c + ch]) = (1.0, -1.0),
+            }
+            row
+        })
+        .collect()
 }
 
 /// The input channels of the network under `lsm`, given the plain model's `in_channels`

@@ -128,6 +128,42 @@ fn lsm_off_is_deeplab(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// CE is the DeepLabV3Plus with 9 input channels on the same variables, run on
+/// `concat(I, Ī, Δ)`: with `Δ = I − Ī` the model folds the stem to `(I, Ī)`, which must give
+/// the same logits and the same gradient of every variable up to f64 rounding, in eval and in
+/// training (batch statistics, seeded dropout); the backward-difference form, which does not
+/// fold, equals it too.
+fn ce_is_deeplab_on_the_concatenation(dev: &Device) -> Result<()> {
+    for derivative in [Derivative::VsIntegral, Derivative::BackwardDifference] {
+        let vm = VarMap::new();
+        let l = Some(LsmConfig { depth: 3, policy: Policy::Ce, derivative });
+        let model = LsmModel::new(&head(0.125), l, VarBuilder::from_varmap(&vm, DType::F64, dev))?;
+        let cfg9 = DeepLabV3PlusConfig { in_channels: 9, ..head(0.125) };
+        let plain = DeepLabV3Plus::new(&cfg9, VarBuilder::from_varmap(&vm, DType::F64, dev))?;
+        let w = window(4, 2, DType::F64, dev)?;
+        let x9 = advent_lsm::units(&w, derivative)?.concat()?;
+        for mode in [Mode::Eval, Mode::Train { dropout_seed: 5 }] {
+            let (got, want) = (model.forward(&w, mode)?, plain.forward_mode(&x9, mode)?);
+            let scale = want.abs()?.max_keepdim(0)?.max_all()?.to_scalar::<f64>()?;
+            let d = max_abs_diff(&got, &want)?;
+            assert!(d <= 1e-12 * scale.max(1.0), "{derivative:?} {mode:?}: logits differ by {d}");
+            let r = rand_tensor(got.dims(), 77, dev)?.to_dtype(DType::F64)?;
+            let (gg, gw) = ((&got * &r)?.sum_all()?.backward()?, (&want * &r)?.sum_all()?.backward()?);
+            for (name, var) in vm.data().lock().unwrap().iter() {
+                let (a, b) = (gg.get(var.as_tensor()), gw.get(var.as_tensor()));
+                let (Some(a), Some(b)) = (a, b) else {
+                    assert!(a.is_none() && b.is_none(), "{name}: a gradient on one side only");
+                    continue;
+                };
+                let scale = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?;
+                let d = max_abs_diff(a, b)?;
+                assert!(d <= 1e-10 * scale.max(1e-3), "{derivative:?} {mode:?} {name}: gradients differ by {d}");
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Training mode is a pure function of the seed: the same seed gives the same logits, another
 /// seed other logits (the ASPP dropout), and eval differs from both.
 fn train_mode_is_seeded(dev: &Device) -> Result<()> {
@@ -279,6 +315,7 @@ fn bad_input(dev: &Device) -> Result<()> {
 device_tests!(
     forward_shapes,
     lsm_off_is_deeplab,
+    ce_is_deeplab_on_the_concatenation,
     train_mode_is_seeded,
     fi_gradients_reach_every_encoder,
     stream_forward_matches_window,

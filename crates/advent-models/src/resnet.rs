@@ -353,10 +353,35 @@ impl ResNet {
     /// s = 1, 2, 4, 8, min(16, os), min(32, os) for output stride os. `train` selects
     /// BatchNorm's batch statistics (and updates its running ones).
     pub fn forward_features(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
+        self.features(x, self.conv1.forward(x)?, train)
+    }
+
+    /// [`ResNet::forward_features`] of the input `mix · x`, whose channel `i` is
+    /// `Σ_j mix[i][j] x_j`, without building it: the stem's conv is linear in its input, so it
+    /// runs on `x` with its weight folded through `mix` (see `Conv2d::forward_mixed`).
+    /// `mix` has one row per input channel of the network, each with one entry per channel
+    /// of `x` (B, J, H, W); feature map 0 is `x` itself. CE's `(I, Ī, I − Ī)` is the mix
+    /// of `(I, Ī)` that makes the stem take 6 channels in place of 9. Equal to the forward of
+    /// the mixed input up to rounding.
+    pub fn forward_features_mixed(&self, x: &Tensor, mix: &[Vec<f64>], train: bool) -> Result<Vec<Tensor>> {
+        let j = x.dim(1)?;
+        if mix.len() != self.cfg.in_channels || mix.iter().any(|r| r.len() != j) {
+            candle_core::bail!(
+                "ResNet::forward_features_mixed: the mix must have {} rows of {j} (the input's channels)",
+                self.cfg.in_channels
+            );
+        }
+        let flat: Vec<f64> = mix.concat();
+        let m = Tensor::from_vec(flat, (mix.len(), j), x.device())?.to_dtype(x.dtype())?;
+        self.features(x, self.conv1.forward_mixed(x, &m)?, train)
+    }
+
+    /// The feature maps from the input `x` and the stem conv's output `stem`.
+    fn features(&self, x: &Tensor, stem: Tensor, train: bool) -> Result<Vec<Tensor>> {
         let mut feats = Vec::with_capacity(6);
         feats.push(x.clone());
         // (B, stem, H/2, W/2)
-        let mut y = self.bn1.forward_relu_t(&self.conv1.forward(x)?, train)?;
+        let mut y = self.bn1.forward_relu_t(&stem, train)?;
         feats.push(y.clone());
         // (B, stem, H/4, W/4): nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
         y = advent_nn::pool::max_pool2d(&y, 3, 2, 1)?;

@@ -1,7 +1,7 @@
 //! Forward passes of tiny models: output shapes (sizes multiples of 32, 3 or 9 input
 //! channels, every backbone), the encoder's feature strides at output stride 32/16/8, train
 //! vs eval (BatchNorm batch statistics and running-stat updates, dropout), eval determinism,
-//! and the errors.
+//! the stem's folded input mix against the mixed input, and the errors.
 
 mod common;
 use advent_testkit::device_tests;
@@ -100,6 +100,35 @@ fn case_batch_statistics(dev: &Device) -> Result<()> {
     Ok(())
 }
 
+/// `forward_features_mixed(x, mix)` is `forward_features` of the mixed input `mix · x`, built
+/// here channel by channel, for a mix of arbitrary real entries taking 2 channels to 4: every
+/// feature map after the input equal up to f64 rounding, in eval and with batch statistics.
+/// A mix of the wrong shape is an error that names it.
+fn case_mixed_input(dev: &Device) -> Result<()> {
+    let cfg = ResNetConfig { in_channels: 4, width: 0.125, ..ResNetConfig::new(Backbone::ResNet18) };
+    let enc = ResNet::new(&cfg, VarBuilder::from_varmap(&VarMap::new(), DType::F64, dev))?;
+    let x = rand_tensor(&[2, 2, 32, 64], 8, dev)?.to_dtype(DType::F64)?;
+    let mix = vec![vec![1.0, 0.0], vec![0.5, -2.0], vec![0.0, 1.0], vec![-0.25, 0.75]];
+    let channel = |j: usize| x.narrow(1, j, 1);
+    let rows: Vec<Tensor> = mix
+        .iter()
+        .map(|r| channel(0)?.affine(r[0], 0.0)? + channel(1)?.affine(r[1], 0.0)?)
+        .collect::<Result<_>>()?;
+    let mixed = Tensor::cat(&rows, 1)?;
+    for train in [false, true] {
+        let got = enc.forward_features_mixed(&x, &mix, train)?;
+        let want = enc.forward_features(&mixed, train)?;
+        assert_eq!(got[0].dims(), x.dims(), "feature 0 is the input as given");
+        for i in 1..6 {
+            let d = max_abs_diff(&got[i], &want[i])?;
+            assert!(d < 1e-11, "train={train} feature {i}: {d}");
+        }
+    }
+    let m = enc.forward_features_mixed(&x, &mix[..3], false).unwrap_err().to_string();
+    assert!(m.contains("4 rows of 2"), "{m}");
+    Ok(())
+}
+
 fn case_errors(dev: &Device) -> Result<()> {
     let (_, model) = build(&deeplab(Backbone::ResNet18, 3, 5, 0.125), dev)?;
     assert!(model.forward_t(&rand_tensor(&[1, 3, 40, 64], 1, dev)?, false).is_err(), "40 is not a multiple of 16");
@@ -116,4 +145,11 @@ fn case_errors(dev: &Device) -> Result<()> {
     Ok(())
 }
 
-device_tests!(case_logits_shape, case_feature_strides, case_train_eval, case_batch_statistics, case_errors);
+device_tests!(
+    case_logits_shape,
+    case_feature_strides,
+    case_train_eval,
+    case_batch_statistics,
+    case_mixed_input,
+    case_errors
+);

@@ -1,8 +1,9 @@
 //! Times the dense convs of DeepLabv3+ ResNet-18 at 128×256 (output stride 16) that cost the
-//! most, on CPU in f32: the 7×7 stride-2 stem on an image of 3 channels and of CE's 9 (no
-//! input gradient), the stride-1 3×3 convs of each stage, and two 3×3 convs with few
-//! channels; forward at batch 8 and batch 1, and forward + backward (input and weight
-//! gradients) at batch 8, median of `--runs` (default 7) after one warm-up, in ms. Run it
+//! most, on CPU in f32: the 7×7 stride-2 stem on an image of 3 channels, of CE's 9 and of
+//! the 6 that CE's folded stem takes (no input gradient), the stride-1 3×3 convs of each
+//! stage, and two 3×3 convs with few channels; forward at batch 8 and batch 1, and forward +
+//! backward (input and weight gradients) at batch 8, median of `--runs` (default 7) after
+//! one warm-up, in ms. Run it
 //! once as it is (Winograd F(2×2, 3×3) where `advent_nn::conv` takes it) and once with
 //! `ADVENT_CONV=gemm` (im2col + gemm everywhere) to compare the two, or build it at two
 //! commits: `cargo run --release -p advent-nn --example bench_resnet_convs [-- --runs N]`.
@@ -44,7 +45,7 @@ fn main() -> Result<()> {
     ];
     println!("{mode}: median of {runs} runs, ms");
     println!("{:<20} {:>10} {:>10} {:>14}", "conv", "fwd b8", "fwd b1", "fwd+bwd b8");
-    for c in [3, 9] {
+    for c in [3, 6, 9] {
         let p = ConvParams { stride: 2, padding: 3, dilation: 1 };
         let x = Tensor::randn(0f32, 1., (8, c, 128, 256), &dev)?;
         let x1 = x.narrow(0, 0, 1)?.contiguous()?;

@@ -2,9 +2,10 @@
 //! `Σ out · R`, median over several runs after one warm-up, in ms per call.
 //!
 //! `cargo run --release -p advent-unfold --example bench_unfold -- [--layers K] [--anchors M]
-//! [--batch B] [--runs N] [--classes K] [--predicted]`; defaults K = 5, M = 64, B = 8, N = 5,
-//! logits (B, 23, 128, 256) f32, labels in blocks of `--classes` classes (default all 23;
-//! a weather-world frame has about 16) with about 10% ignored. `--anchors 0`
+//! [--batch B] [--runs N] [--classes K] [--predicted] [--forward-only]`; defaults K = 5,
+//! M = 64, B = 8, N = 5, logits (B, 23, 128, 256) f32, labels in blocks of `--classes`
+//! classes (default all 23; a weather-world frame has about 16) with about 10% ignored.
+//! `--forward-only` skips the backward's timing (for a profile of inference). `--anchors 0`
 //! turns the InfoNCE term off (no anchors), which separates its cost from the Bhattacharyya
 //! term's. Runs on CUDA device 0 when built with `--features cuda` and one is present.
 //! A benchmark, not a test: the numbers depend on the machine and its load.
@@ -73,6 +74,7 @@ fn main() -> Result<()> {
         (flag("--layers", 5), flag("--anchors", 64), flag("--batch", 8), flag("--runs", 5).max(1));
     let classes = flag("--classes", C).clamp(1, C);
     let predicted = args.iter().any(|a| a == "--predicted");
+    let forward_only = args.iter().any(|a| a == "--forward-only");
     let dev = Device::cuda_if_available(0)?;
     let sync = |t: &Tensor| -> Result<()> { t.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>().map(|_| ()) };
 
@@ -98,15 +100,19 @@ fn main() -> Result<()> {
         },
         runs,
     )?;
-    let fwd_bwd = median_ms(
-        || {
-            step += 1;
-            let out = unfold.forward(x.as_tensor(), lab(), step)?;
-            let grads = (out * &r)?.sum_all()?.backward()?;
-            sync(grads.get(x.as_tensor()).expect("logits gradient"))
-        },
-        runs,
-    )?;
+    let fwd_bwd = if forward_only {
+        f64::NAN
+    } else {
+        median_ms(
+            || {
+                step += 1;
+                let out = unfold.forward(x.as_tensor(), lab(), step)?;
+                let grads = (out * &r)?.sum_all()?.backward()?;
+                sync(grads.get(x.as_tensor()).expect("logits gradient"))
+            },
+            runs,
+        )?
+    };
     println!(
         "URs({layers}) on logits {:?} f32, M = {m}, {} labels of {classes} classes, {dev:?}, median of {runs}: \
          forward {fwd:.1} ms, forward+backward {fwd_bwd:.1} ms",
