@@ -282,6 +282,28 @@ struct BlockScratch<T> {
     b: Vec<T>,
 }
 
+thread_local! {
+    /// Each thread's [`BlockScratch`]es, one per dtype, kept from call to call: at most two
+    /// (2·ROWS, n) matrices, 3 MB for a training image's n ≈ 1500 anchors in f32. Why: a
+    /// scratch made per rayon split was zero-filled on first use, once or more per layer
+    /// (5% of a single-image unfolding's time in memset).
+    static SCRATCH: std::cell::RefCell<Vec<Box<dyn std::any::Any>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `f` with this thread's [`BlockScratch`] of dtype `T`, taken out of [`SCRATCH`] while `f`
+/// runs (so a nested call gets a fresh one instead of a borrow error) and put back after.
+fn with_scratch<T: Real, R>(f: impl FnOnce(&mut BlockScratch<T>) -> R) -> R {
+    let kept = SCRATCH.with(|v| {
+        let mut v = v.borrow_mut();
+        let i = v.iter().position(|b| b.is::<BlockScratch<T>>())?;
+        v.swap_remove(i).downcast::<BlockScratch<T>>().ok()
+    });
+    let mut sc = kept.unwrap_or_else(|| Box::new(BlockScratch::new()));
+    let out = f(&mut sc);
+    SCRATCH.with(|v| v.borrow_mut().push(sc));
+    out
+}
+
 impl<T: Real> BlockScratch<T> {
     fn new() -> Self {
         Self { a: Vec::new(), b: Vec::new() }
@@ -388,7 +410,7 @@ pub(crate) fn forward_all<T: Real>(e: &[T], c: usize, images: &[ImageRuns], tau:
     let blks = blocks_of(&ims);
     let ys: Vec<Vec<T>> = blks
         .par_iter()
-        .map_init(BlockScratch::new, |sc, &blk| vectorized(ForwardBlock { im: &ims[blk.img], blk, c, tau, sc }))
+        .map(|&blk| with_scratch(|sc| vectorized(ForwardBlock { im: &ims[blk.img], blk, c, tau, sc })))
         .collect();
     let mut out = vec![T::zero(); e.len()];
     for (b, y) in blks.iter().zip(&ys) {
@@ -406,10 +428,10 @@ pub(crate) fn backward_all<T: Real>(e: &[T], grad: &[T], c: usize, images: &[Ima
     let blks = blocks_of(&ims);
     let parts: Vec<(Vec<T>, Vec<T>)> = blks
         .par_iter()
-        .map_init(BlockScratch::new, |sc, &blk| {
+        .map(|&blk| {
             let runs = ims[blk.img].runs;
             let ybar = &grad[runs.start * c..(runs.start + runs.n) * c];
-            vectorized(BackwardBlock { im: &ims[blk.img], ybar, blk, c, tau, sc })
+            with_scratch(|sc| vectorized(BackwardBlock { im: &ims[blk.img], ybar, blk, c, tau, sc }))
         })
         .collect();
     // Per image, in parallel: its blocks' own rows and key contributions added in block
