@@ -110,10 +110,8 @@ fn case_mixed_input(dev: &Device) -> Result<()> {
     let x = rand_tensor(&[2, 2, 32, 64], 8, dev)?.to_dtype(DType::F64)?;
     let mix = vec![vec![1.0, 0.0], vec![0.5, -2.0], vec![0.0, 1.0], vec![-0.25, 0.75]];
     let channel = |j: usize| x.narrow(1, j, 1);
-    let rows: Vec<Tensor> = mix
-        .iter()
-        .map(|r| channel(0)?.affine(r[0], 0.0)? + channel(1)?.affine(r[1], 0.0)?)
-        .collect::<Result<_>>()?;
+    let rows: Vec<Tensor> =
+        mix.iter().map(|r| channel(0)?.affine(r[0], 0.0)? + channel(1)?.affine(r[1], 0.0)?).collect::<Result<_>>()?;
     let mixed = Tensor::cat(&rows, 1)?;
     for train in [false, true] {
         let got = enc.forward_features_mixed(&x, &mix, train)?;

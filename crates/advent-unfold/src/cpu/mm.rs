@@ -7,8 +7,9 @@
 //! `C ≈ 23` and `n` the image's anchors (several hundred), products `(128, C) = (128, n)·(n, C)`
 //! and key gradients `(C, n) = (C, 128)·(128, n)`. A general gemm spends much of such calls
 //! on set-up (candle's matmul also zero-fills its output and dispatches per call); this
-//! kernel packs the right operand into panels of two vectors of columns, zero-padded, and
-//! computes [`NR_WIDE`] rows of a panel at a time in registers with fused multiply-adds,
+//! kernel packs the right operand into panels of two vectors of columns (three on AVX2 for
+//! the products with C columns), zero-padded, and computes a few rows of a panel at a time
+//! in registers with fused multiply-adds,
 //! written with pulp's SIMD types: the same loops in plain Rust were unrolled by LLVM into
 //! scalar code with the accumulators on the stack (measured: four times slower than candle's
 //! matmul). It is `#[inline(always)]` so that it is compiled into the caller's
@@ -19,10 +20,14 @@ use candle_core::WithDType;
 use pulp::Simd;
 
 /// Rows of a register block with AVX-512 (32 vector registers: 16 accumulators, two panel
-/// vectors and a broadcast), and with narrower vectors (AVX2 has 16 registers: 8
-/// accumulators). The tests size their shapes by the larger one.
+/// vectors and a broadcast), and with narrower vectors (AVX2 has 16 registers: 12
+/// accumulators, two panel vectors and a broadcast; 6 rows measured 4–12% faster than 4 on
+/// the attention's shapes). The tests size their shapes by the largest.
 const NR_WIDE: usize = 8;
-const NR_NARROW: usize = 4;
+const NR_NARROW: usize = 6;
+/// Rows of a narrow block three vectors wide (12 accumulators), for a right operand of 17 to
+/// 24 columns (the C ≈ 23 classes of the products with `E`), which two-vector panels pad to 32.
+const NR_NARROW_3: usize = 4;
 
 /// A matrix read in place: element `(i, k)` at `data[i·row + k·col]`, so that a transposed
 /// operand is the same data with the strides swapped.
@@ -53,9 +58,10 @@ impl<'a, T> Strided<'a, T> {
 /// `out[i·n + j] (+)= scale · Σ_k lhs(i, k) · rhs[k·n + j]` for `i < rows`, `j < n`,
 /// `k < inner`: `rhs` is (inner, n) row-major, `out` (rows, n) row-major, overwritten, or
 /// added to when `accumulate`. In f32 with the vector registers of `simd`: blocks of
-/// [`NR_WIDE`] rows (with 16-lane vectors; [`NR_NARROW`] otherwise) by two vectors of columns
-/// in registers, fused multiply-adds, the left operand's elements broadcast from where they
-/// are. Whole blocks of a row-major or transposed left operand run without bounds checks in
+/// [`NR_WIDE`] rows by two vectors of columns with 16-lane vectors; with narrower ones,
+/// [`NR_NARROW`] rows by two vectors, or [`NR_NARROW_3`] by three where `n` fits three
+/// vectors but not two; in registers, fused multiply-adds, the left operand's elements
+/// broadcast from where they are. Whole blocks of a row-major or transposed left operand run without bounds checks in
 /// the inner loop, which bounds checks made issue-bound (docs/BENCHMARKS.md).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -68,10 +74,13 @@ pub(crate) fn lin_comb_f32<S: Simd>(
     scale: f32,
     accumulate: bool,
 ) {
+    let n = shape.2;
     if S::F32_LANES >= 16 {
-        lin_comb_nr::<S, NR_WIDE>(simd, shape, lhs, rhs, out, scale, accumulate);
+        lin_comb_nr::<S, NR_WIDE, 2>(simd, shape, lhs, rhs, out, scale, accumulate);
+    } else if n > 2 * S::F32_LANES && n <= 3 * S::F32_LANES {
+        lin_comb_nr::<S, NR_NARROW_3, 3>(simd, shape, lhs, rhs, out, scale, accumulate);
     } else {
-        lin_comb_nr::<S, NR_NARROW>(simd, shape, lhs, rhs, out, scale, accumulate);
+        lin_comb_nr::<S, NR_NARROW, 2>(simd, shape, lhs, rhs, out, scale, accumulate);
     }
 }
 
@@ -97,10 +106,10 @@ fn store<S: Simd>(simd: S, d: &mut [f32], v: S::f32s) {
     }
 }
 
-/// [`lin_comb_f32`] with register blocks of `NR` rows.
+/// [`lin_comb_f32`] with register blocks of `NR` rows by `PV` vectors of columns.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn lin_comb_nr<S: Simd, const NR: usize>(
+fn lin_comb_nr<S: Simd, const NR: usize, const PV: usize>(
     simd: S,
     (rows, inner, n): (usize, usize, usize),
     lhs: Strided<'_, f32>,
@@ -117,14 +126,15 @@ fn lin_comb_nr<S: Simd, const NR: usize>(
     let zero = simd.splat_f32s(0.0);
     let vscale = simd.splat_f32s(scale);
     let Strided { data: l, row: lr, col: lc } = lhs;
-    // The right operand's panel of two vectors of columns, zero past the last column.
-    let mut panel = vec![[zero; 2]; inner];
-    for j0 in (0..n).step_by(2 * lanes) {
-        let w = (2 * lanes).min(n - j0);
-        let w0 = w.min(lanes);
+    // The right operand's panel of `PV` vectors of columns, zero past the last column.
+    let mut panel = vec![[zero; PV]; inner];
+    for j0 in (0..n).step_by(PV * lanes) {
+        let w = (PV * lanes).min(n - j0);
         for (k, p) in panel.iter_mut().enumerate() {
             let src = &rhs[k * n + j0..k * n + j0 + w];
-            *p = [load(simd, &src[..w0]), load(simd, &src[w0..])];
+            for (v, pv) in p.iter_mut().enumerate() {
+                *pv = if v * lanes < w { load(simd, &src[v * lanes..w.min((v + 1) * lanes)]) } else { zero };
+            }
         }
         for i0 in (0..rows).step_by(NR) {
             let nr = NR.min(rows - i0);
@@ -136,18 +146,14 @@ fn lin_comb_nr<S: Simd, const NR: usize>(
                 }
                 block_rows(simd, &panel, rows_of)
             } else if nr == NR && lr == 1 && inner > 0 {
-                block_cols::<S, NR>(simd, &panel, &l[i0..], lc)
+                block_cols::<S, NR, PV>(simd, &panel, &l[i0..], lc)
             } else {
-                block_any::<S, NR>(simd, &panel, lhs, i0, nr)
+                block_any::<S, NR, PV>(simd, &panel, lhs, i0, nr)
             };
             for (ii, a) in acc.iter().enumerate().take(nr) {
                 let i = i0 + ii;
                 let dst = &mut out[i * n + j0..i * n + j0 + w];
-                let (d0, d1) = dst.split_at_mut(w0);
-                for (d, &v) in [d0, d1].into_iter().zip(a) {
-                    if d.is_empty() {
-                        continue;
-                    }
+                for (d, &v) in dst.chunks_mut(lanes).zip(a) {
                     let v =
                         if accumulate { simd.mul_add_f32s(v, vscale, load(simd, d)) } else { simd.mul_f32s(v, vscale) };
                     store(simd, d, v);
@@ -160,9 +166,13 @@ fn lin_comb_nr<S: Simd, const NR: usize>(
 /// A register block of `NR` rows of a row-major left operand, `rows[ii]` the `inner`
 /// elements of row `ii`, against the packed panel.
 #[inline(always)]
-fn block_rows<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], rows: [&[f32]; NR]) -> [[S::f32s; 2]; NR] {
+fn block_rows<S: Simd, const NR: usize, const PV: usize>(
+    simd: S,
+    panel: &[[S::f32s; PV]],
+    rows: [&[f32]; NR],
+) -> [[S::f32s; PV]; NR] {
     let zero = simd.splat_f32s(0.0);
-    let mut acc = [[zero; 2]; NR];
+    let mut acc = [[zero; PV]; NR];
     let inner = panel.len();
     // Equal lengths, so that the indexing below needs no checks.
     let mut rows = rows;
@@ -172,8 +182,9 @@ fn block_rows<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], rows: [
     for (k, p) in panel.iter().enumerate() {
         for (a, r) in acc.iter_mut().zip(&rows) {
             let lv = simd.splat_f32s(r[k]);
-            a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
-            a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+            for (a, &p) in a.iter_mut().zip(p) {
+                *a = simd.mul_add_f32s(lv, p, *a);
+            }
         }
     }
     acc
@@ -182,15 +193,21 @@ fn block_rows<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], rows: [
 /// A register block of `NR` rows of a transposed left operand: element `(ii, k)` at
 /// `l[ii + k·lc]`, the block's `NR` elements of each `k` contiguous.
 #[inline(always)]
-fn block_cols<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], l: &[f32], lc: usize) -> [[S::f32s; 2]; NR] {
+fn block_cols<S: Simd, const NR: usize, const PV: usize>(
+    simd: S,
+    panel: &[[S::f32s; PV]],
+    l: &[f32],
+    lc: usize,
+) -> [[S::f32s; PV]; NR] {
     let zero = simd.splat_f32s(0.0);
-    let mut acc = [[zero; 2]; NR];
+    let mut acc = [[zero; PV]; NR];
     for (k, p) in panel.iter().enumerate() {
         let col: &[f32; NR] = l[k * lc..k * lc + NR].try_into().expect("NR elements");
         for (a, &v) in acc.iter_mut().zip(col) {
             let lv = simd.splat_f32s(v);
-            a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
-            a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+            for (a, &p) in a.iter_mut().zip(p) {
+                *a = simd.mul_add_f32s(lv, p, *a);
+            }
         }
     }
     acc
@@ -199,20 +216,21 @@ fn block_cols<S: Simd, const NR: usize>(simd: S, panel: &[[S::f32s; 2]], l: &[f3
 /// A register block of the first `nr ≤ NR` rows from row `i0` of any left operand (partial
 /// blocks and other strides), element by element.
 #[inline(always)]
-fn block_any<S: Simd, const NR: usize>(
+fn block_any<S: Simd, const NR: usize, const PV: usize>(
     simd: S,
-    panel: &[[S::f32s; 2]],
+    panel: &[[S::f32s; PV]],
     lhs: Strided<'_, f32>,
     i0: usize,
     nr: usize,
-) -> [[S::f32s; 2]; NR] {
+) -> [[S::f32s; PV]; NR] {
     let zero = simd.splat_f32s(0.0);
-    let mut acc = [[zero; 2]; NR];
+    let mut acc = [[zero; PV]; NR];
     for (k, p) in panel.iter().enumerate() {
         for (ii, a) in acc.iter_mut().enumerate().take(nr) {
             let lv = simd.splat_f32s(lhs.data[(i0 + ii) * lhs.row + k * lhs.col]);
-            a[0] = simd.mul_add_f32s(lv, p[0], a[0]);
-            a[1] = simd.mul_add_f32s(lv, p[1], a[1]);
+            for (a, &p) in a.iter_mut().zip(p) {
+                *a = simd.mul_add_f32s(lv, p, *a);
+            }
         }
     }
     acc
@@ -290,6 +308,11 @@ mod tests {
             (3, 0, 5),
             (23, 17, 16),
             (2 * NR, 5, 3),
+            // 17 to 24 columns: the narrow kernel's three-vector panels.
+            (130, 50, 23),
+            (7, 9, 17),
+            (5, 3, 24),
+            (3, 1000, 23),
         ] {
             let lhs: Vec<f64> = (0..rows * inner).map(|i| ((i * 37 % 101) as f64 - 50.0) / 17.0).collect();
             let rhs: Vec<f64> = (0..inner * n).map(|i| ((i * 53 % 97) as f64 - 48.0) / 13.0).collect();
