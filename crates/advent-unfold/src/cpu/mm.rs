@@ -61,8 +61,9 @@ impl<'a, T> Strided<'a, T> {
 /// [`NR_WIDE`] rows by two vectors of columns with 16-lane vectors; with narrower ones,
 /// [`NR_NARROW`] rows by two vectors, or [`NR_NARROW_3`] by three where `n` fits three
 /// vectors but not two; in registers, fused multiply-adds, the left operand's elements
-/// broadcast from where they are. Whole blocks of a row-major or transposed left operand run without bounds checks in
-/// the inner loop, which bounds checks made issue-bound (docs/BENCHMARKS.md).
+/// broadcast from where they are. Whole blocks of a row-major or transposed left operand
+/// run without bounds checks in the inner loop, which bounds checks made issue-bound
+/// (docs/BENCHMARKS.md).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn lin_comb_f32<S: Simd>(
