@@ -24,10 +24,10 @@ pub(crate) fn fast(t: &Tensor) -> bool {
     t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
 }
 
-/// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
 /// What a CPU kernel's `run` returns: its output storage and shape.
 pub(crate) type CpuOut = Result<(CpuStorage, Shape)>;
 
+/// The contiguous data of a storage as a slice (the ops make their inputs contiguous first).
 pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s.as_slice::<T>()?[a..b]),

@@ -42,6 +42,7 @@ macro_rules! float_dispatch {
 }
 
 pub mod act;
+pub mod argmax;
 pub mod attention;
 pub mod conv;
 mod cpu;

@@ -1,5 +1,6 @@
 //! Run-time dispatch of the workspace's CPU kernels (advent-nn's and advent-unfold's) to the
-//! machine's widest vector extension, and the f32 `exp` they share. The crates compile for
+//! machine's widest vector extension, and the two kernels they share: the f32 `exp` and the
+//! argmax over the channels of logits ([`argmax_channels`]). The crates compile for
 //! baseline x86-64 (SSE2), so that one binary runs everywhere; a kernel written as a [`pulp::WithSimd`] struct whose `with_simd` is
 //! `#[inline(always)]` and run through [`vectorized`] is compiled again for AVX2+FMA
 //! (pulp's x86-v3) and AVX-512 (x86-v4), and the best one the machine has is picked at run
@@ -176,9 +177,121 @@ fn exp_reduced(x: f32, n: f32) -> f32 {
     y * f32::from_bits(bits as u32)
 }
 
+/// Positions per task of [`argmax_channels`]: its running maxima and indices (16 kB in f32)
+/// stay in L1 while the channels stream past.
+const ARGMAX_BLOCK: usize = 2048;
+
+/// The channel of the largest value at every position of `b` images of `c` channels,
+/// channel-major: image `i`'s channel `ch` is `x[(i·c + ch)·p ..][..p]` with `p = out.len() / b`,
+/// and `out[i·p + q]` gets the first channel with the largest value at position `q`. Ties go
+/// to the lower channel and a NaN never replaces the running maximum (so a NaN in channel 0
+/// keeps index 0): candle's `argmax` semantics, in one pass over the logits where candle's
+/// strided reduction over the channel dimension makes a gather per value. Blocks of
+/// [`ARGMAX_BLOCK`] positions run in parallel on rayon's pool, each a [`vectorized`] kernel.
+///
+/// # Panics
+/// If `b` or `c` is 0, `out.len()` is not a multiple of `b`, or `x.len() != c · out.len()`.
+pub fn argmax_channels<T: Copy + PartialOrd + Send + Sync>(x: &[T], b: usize, c: usize, out: &mut [u32]) {
+    use rayon::prelude::*;
+    assert!(
+        b > 0 && c > 0 && out.len().is_multiple_of(b),
+        "argmax_channels: {b} images of {c} channels, {} outputs",
+        out.len()
+    );
+    assert_eq!(
+        x.len(),
+        c * out.len(),
+        "argmax_channels: {} values for {} positions of {c} channels",
+        x.len(),
+        out.len()
+    );
+    let p = out.len() / b;
+    if p == 0 {
+        return;
+    }
+    out.par_chunks_mut(p).enumerate().for_each(|(img, o)| {
+        let image = &x[img * c * p..(img + 1) * c * p];
+        o.par_chunks_mut(ARGMAX_BLOCK).enumerate().for_each(|(k, out)| {
+            vectorized(ArgmaxBlock { x: image, c, p, start: k * ARGMAX_BLOCK, out });
+        });
+    });
+}
+
+/// One block of [`argmax_channels`]: positions `start..start + out.len()` of one image.
+struct ArgmaxBlock<'a, T> {
+    x: &'a [T],
+    c: usize,
+    p: usize,
+    start: usize,
+    out: &'a mut [u32],
+}
+
+impl<T: Copy + PartialOrd> WithSimd for ArgmaxBlock<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Self { x, c, p, start, out } = self;
+        let n = out.len();
+        let mut best: Vec<T> = x[start..start + n].to_vec();
+        out.fill(0);
+        for ch in 1..c {
+            let row = &x[ch * p + start..ch * p + start + n];
+            let ch = ch as u32;
+            // Selects, not branches, so that the loop vectorises.
+            for ((bv, o), &v) in best.iter_mut().zip(out.iter_mut()).zip(row) {
+                let gt = *bv < v;
+                *o = if gt { ch } else { *o };
+                *bv = if gt { v } else { *bv };
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{available, current, exp_f32, exp_f32_in_range, pool, Level, PoolError};
+    use super::{argmax_channels, available, current, exp_f32, exp_f32_in_range, pool, Level, PoolError};
+
+    /// The first index of the largest value per position, by a plain loop over the positions.
+    fn by_hand(x: &[f32], b: usize, c: usize, p: usize) -> Vec<u32> {
+        let mut out = Vec::with_capacity(b * p);
+        for img in 0..b {
+            for q in 0..p {
+                let (mut best, mut at) = (x[img * c * p + q], 0);
+                for ch in 1..c {
+                    let v = x[(img * c + ch) * p + q];
+                    if best < v {
+                        (best, at) = (v, ch as u32);
+                    }
+                }
+                out.push(at);
+            }
+        }
+        out
+    }
+
+    /// Against the plain loop, at every level, on sizes around a block (so that the last block
+    /// is partial), with ties, a NaN in channel 0 and one later, and one channel; and in f64.
+    #[test]
+    fn argmax_channels_matches_a_plain_loop() {
+        for (b, c, p) in [(1, 1, 5), (2, 23, 2048 + 37), (3, 4, 1), (1, 5, 4096)] {
+            let mut x: Vec<f32> = (0..b * c * p).map(|i| ((i * 7919 % 1013) as f32 / 97.0).floor()).collect();
+            if p > 10 {
+                x[3] = f32::NAN;
+                x[p + 5] = f32::NAN;
+            }
+            let want = by_hand(&x, b, c, p);
+            for &level in &available() {
+                let mut got = vec![u32::MAX; b * p];
+                pool(level, 2).expect("a pool").install(|| argmax_channels(&x, b, c, &mut got));
+                assert_eq!(got, want, "{level:?}: {b} × {c} × {p}");
+            }
+            let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+            let mut got = vec![u32::MAX; b * p];
+            argmax_channels(&x64, b, c, &mut got);
+            assert_eq!(got, want, "f64: {b} × {c} × {p}");
+        }
+    }
 
     /// A pool's threads run at its level; the portable path is always there; a level the
     /// machine lacks is refused.

@@ -179,7 +179,7 @@ impl Timed {
         } else {
             self.net.eval_logits(&self.one, EvalLabels::LabelFree, None, &[0])?
         };
-        let _ = y.argmax(1)?.to_device(&candle_core::Device::Cpu)?;
+        let _ = advent_nn::argmax::argmax_channels(&y)?.to_device(&candle_core::Device::Cpu)?;
         Ok(t.elapsed().as_secs_f64())
     }
 

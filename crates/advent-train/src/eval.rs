@@ -21,7 +21,8 @@ use advent_data::batch::Batcher;
 use advent_data::window::labelled_frames;
 use advent_data::{Dataset, OnBadInput, Split, Warning};
 use advent_metrics::{Absent, ConfusionMatrix, Consistency, Report};
-use candle_core::{DType, Device};
+use advent_nn::argmax::argmax_channels;
+use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, EvalLabels};
@@ -156,7 +157,7 @@ pub fn evaluate(
             let keys: Vec<u64> = chunk.iter().map(|s| Network::frame_key(s.seq, s.t)).collect();
             let logits = net.eval_logits(&batch.frames, labels, truth, &keys)?;
             // (B, H, W)
-            let pred = logits.argmax(1)?.to_dtype(DType::U32)?.to_device(&Device::Cpu)?;
+            let pred = argmax_channels(&logits)?.to_device(&Device::Cpu)?;
             let (b, h, w) = pred.dims3()?;
             let pred = pred.flatten_all()?.to_vec1::<u32>()?;
             let gt = batch.labels.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<u32>()?;

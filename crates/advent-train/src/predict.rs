@@ -16,7 +16,8 @@ use advent_data::{ClassSet, LabelFormat, LabelMap};
 use advent_lsm::Stream;
 use advent_metrics::ConfusionMatrix;
 use advent_models::Mode;
-use candle_core::{DType, Device, Tensor};
+use advent_nn::argmax::argmax_channels;
+use candle_core::{Device, Tensor};
 
 use crate::checkpoint;
 use crate::config::{Config, DataKind, EvalLabels};
@@ -215,8 +216,7 @@ pub fn predict(
                 None => net.model.forward_frame(&x, Mode::Eval)?,
             };
             let logits = net.finish(&x0, EvalLabels::LabelFree, None, &[Network::frame_key(0, i)])?;
-            let ids: Vec<u32> =
-                logits.argmax(1)?.to_dtype(DType::U32)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
+            let ids: Vec<u32> = argmax_channels(&logits)?.flatten_all()?.to_device(&Device::Cpu)?.to_vec1()?;
             let small = LabelMap { width: w as u32, height: h as u32, data: ids.iter().map(|&v| v as u8).collect() };
             let label = resize_nearest(&small, rgb.height as usize, rgb.width as usize);
             let gt = match (&truth_dir, &format) {

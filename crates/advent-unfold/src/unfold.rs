@@ -279,6 +279,7 @@ impl Prepared {
                 (t.flatten_all()?.to_vec1::<u32>()?, Some(ccfg.ignore_index), Some(t))
             }
             // ŷ = argmax_C x⁽⁰⁾: no gradient flows through an argmax; every pixel valid.
+            RegLabels::Predicted if fast(logits) => (crate::cpu::predicted_labels(logits)?, None, None),
             RegLabels::Predicted => (logits.detach().argmax(1)?.flatten_all()?.to_vec1::<u32>()?, None, None),
         };
         let buckets = bucket_by_class(&host, b, p, ignore);

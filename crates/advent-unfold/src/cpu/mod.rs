@@ -62,6 +62,22 @@ pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str)
     }
 }
 
+/// `argmax_C` of CPU logits (B, C, H, W) in f32 or f64 ([`fast`]), image-major (B·H·W), in
+/// one vectorised pass over them (`advent_simd::argmax_channels`): the label-free `ŷ`, equal
+/// to candle's `argmax(1)` (ties to the lower class), which reads the logits value by value
+/// through strides.
+pub(crate) fn predicted_labels(logits: &Tensor) -> Result<Vec<u32>> {
+    let (b, c, h, w) = logits.dims4()?;
+    let x = logits.detach().contiguous()?;
+    let (storage, layout) = x.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else { bail!("predicted labels: not a CPU tensor") };
+    let mut out = vec![0u32; b * h * w];
+    float_dispatch!(cpu.dtype(), "predicted labels", |T| {
+        advent_simd::argmax_channels(slice::<T>(cpu, layout, "predicted labels")?, b, c, &mut out)
+    });
+    Ok(out)
+}
+
 /// Fails unless the second operand of a two-input op has the logits' dtype.
 pub(crate) fn same_dtype(a: &CpuStorage, b: &CpuStorage, what: &str) -> Result<()> {
     if a.dtype() != b.dtype() {
