@@ -1,10 +1,12 @@
 //! The class map of logits: the argmax over the channels of (B, C, …) logits, as u32, for
-//! evaluation, prediction and the unfolding's label-free `ŷ`. CPU tensors in f32 or f64 take
+//! evaluation, prediction and the bench (the unfolding's label-free `ŷ` takes the same kernel
+//! from advent-simd, which it depends on instead of this crate). CPU tensors in f32 or f64 take
 //! one vectorised pass over the logits ([`crate::simd::argmax_channels`]), where candle's
-//! reduction over a middle dimension reads value by value through strides (1.9 ms a
-//! (1, 23, 128, 256) frame, docs/BENCHMARKS.md); every other device and dtype takes candle's
-//! `argmax(1)`. Both give the first channel with the largest value (ties to the lower
-//! channel; a NaN never wins over channel 0's value). No gradient flows through it.
+//! reduction over a middle dimension reads value by value through strides (2.2 against
+//! 0.6–0.8 ms a (1, 23, 128, 256) frame, docs/BENCHMARKS.md); every other device and dtype
+//! takes candle's `argmax(1)`. Both give the first channel with the largest value (ties to
+//! the lower channel; a NaN never replaces the running maximum). No gradient flows through
+//! it.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Shape, Tensor};
