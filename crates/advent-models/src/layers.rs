@@ -100,7 +100,12 @@ impl Conv2d {
 
     /// (B, Cin, H, W) → (B, Cout, Ho, Wo).
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = conv2d(x, &self.weight, self.params)?;
+        self.forward_with(x, &self.weight)
+    }
+
+    /// The conv of `x` with the weight `w` in place of its own, and its own bias.
+    fn forward_with(&self, x: &Tensor, w: &Tensor) -> Result<Tensor> {
+        let y = conv2d(x, w, self.params)?;
         match &self.bias {
             Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
             None => Ok(y),
@@ -110,22 +115,16 @@ impl Conv2d {
     /// The conv of the input `mix · x`, whose channel `i` is `Σ_j mix[i, j] x_j`, run on `x`
     /// itself: the conv is linear in its input, so it takes the folded weight
     /// `W'[o, j] = Σ_i W[o, i] mix[i, j]` (differentiable, so the gradient reaches `W`).
-    /// `mix` is (Cin, J) in the weight's dtype and on its device, `x` (B, J, H, W). Where J is
-    /// below Cin the conv does J/Cin of the multiply-adds.
+    /// `mix` is (Cin, J) in the weight's dtype and on its device (the caller checks its shape;
+    /// another is candle's shape error), `x` (B, J, H, W). Where J is below Cin the conv does
+    /// J/Cin of the multiply-adds.
     pub(crate) fn forward_mixed(&self, x: &Tensor, mix: &Tensor) -> Result<Tensor> {
         let (o, i, kh, kw) = self.weight.dims4()?;
-        let (mi, j) = mix.dims2()?;
-        if mi != i {
-            candle_core::bail!("Conv2d::forward_mixed: a ({mi}, {j}) mix for a conv of {i} input channels");
-        }
+        let j = mix.dim(1)?;
         // (O, I, k²) → (O, k², I) · (I, J) → (O, k², J) → (O, J, k, k)
         let w = self.weight.reshape((o, i, kh * kw))?.transpose(1, 2)?.contiguous()?;
         let w = w.broadcast_matmul(mix)?.transpose(1, 2)?.reshape((o, j, kh, kw))?;
-        let y = conv2d(x, &w, self.params)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-            None => Ok(y),
-        }
+        self.forward_with(x, &w)
     }
 }
 

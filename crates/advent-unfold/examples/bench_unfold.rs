@@ -101,9 +101,9 @@ fn main() -> Result<()> {
         runs,
     )?;
     let fwd_bwd = if forward_only {
-        f64::NAN
+        None
     } else {
-        median_ms(
+        Some(median_ms(
             || {
                 step += 1;
                 let out = unfold.forward(x.as_tensor(), lab(), step)?;
@@ -111,11 +111,12 @@ fn main() -> Result<()> {
                 sync(grads.get(x.as_tensor()).expect("logits gradient"))
             },
             runs,
-        )?
+        )?)
     };
+    let fwd_bwd = fwd_bwd.map(|t| format!(", forward+backward {t:.1} ms")).unwrap_or_default();
     println!(
         "URs({layers}) on logits {:?} f32, M = {m}, {} labels of {classes} classes, {dev:?}, median of {runs}: \
-         forward {fwd:.1} ms, forward+backward {fwd_bwd:.1} ms",
+         forward {fwd:.1} ms{fwd_bwd}",
         [b, C, H, W],
         if predicted { "predicted" } else { "ground-truth" },
     );
