@@ -51,6 +51,10 @@ pub(crate) trait Real: WithDType {
     /// kernel only (outside one its fused multiply-adds are libm calls).
     fn exp_(self) -> Self;
     fn sqrt_(self) -> Self;
+    /// The larger of two, the other where one is NaN (`f32::max`). In the kernels' running
+    /// maxima this compiles to a vector max, where `if v > m { m = v }` became AVX2 masked
+    /// stores, which AMD cores run slowly.
+    fn max_(self, other: Self) -> Self;
     /// The data of `s` if it holds this type.
     fn storage_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
     /// This thread's reusable scratch buffer of this type ([`with_scratch`]).
@@ -82,6 +86,10 @@ pub(crate) fn with_scratch<T: Real, R>(len: usize, f: impl FnOnce(&mut [T]) -> R
 impl Real for f32 {
     const NEG_INFINITY: Self = f32::NEG_INFINITY;
     #[inline(always)]
+    fn max_(self, other: Self) -> Self {
+        f32::max(self, other)
+    }
+    #[inline(always)]
     fn exp_(self) -> Self {
         crate::simd::exp_f32(self)
     }
@@ -102,6 +110,10 @@ impl Real for f32 {
 
 impl Real for f64 {
     const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    #[inline(always)]
+    fn max_(self, other: Self) -> Self {
+        f64::max(self, other)
+    }
     #[inline(always)]
     fn exp_(self) -> Self {
         self.exp()
@@ -473,9 +485,7 @@ fn class_max<T: Real>(x: &[T], hw: usize) -> Vec<T> {
     let mut max = vec![T::NEG_INFINITY; hw];
     for row in x.chunks(hw) {
         for (m, &v) in max.iter_mut().zip(row) {
-            if v > *m {
-                *m = v;
-            }
+            *m = m.max_(v);
         }
     }
     max
@@ -542,11 +552,10 @@ impl<T: Real> WithSimd for SoftmaxGrad<'_, T> {
             }
         }
         for (k, g) in g.chunks_mut(hw).enumerate() {
+            // A select, not a conditional update: the latter became AVX2 masked stores.
             for (i, g) in g.iter_mut().enumerate() {
-                *g *= scale[i];
-                if t[i] as usize == k {
-                    *g -= hot_scale[i];
-                }
+                let hot = if t[i] as usize == k { hot_scale[i] } else { T::zero() };
+                *g = *g * scale[i] - hot;
             }
         }
         Ok(())

@@ -177,9 +177,9 @@ fn exp_reduced(x: f32, n: f32) -> f32 {
     y * f32::from_bits(bits as u32)
 }
 
-/// Positions per task of [`argmax_channels`]: its running maxima and indices (16 kB in f32)
-/// stay in L1 while the channels stream past.
-const ARGMAX_BLOCK: usize = 2048;
+/// Positions per task of [`argmax_channels`]: its running maxima and indices, two buffers of
+/// each (16 kB in f32), stay in L1 while the channels stream past.
+const ARGMAX_BLOCK: usize = 1024;
 
 /// The channel of the largest value at every position of `b` images of `c` channels,
 /// channel-major: image `i`'s channel `ch` is `x[(i·c + ch)·p ..][..p]` with `p = out.len() / b`,
@@ -233,18 +233,25 @@ impl<T: Copy + PartialOrd> WithSimd for ArgmaxBlock<'_, T> {
     fn with_simd<S: Simd>(self, _: S) {
         let Self { x, c, p, start, out } = self;
         let n = out.len();
-        let mut best: Vec<T> = x[start..start + n].to_vec();
-        out.fill(0);
+        // The running maxima and their indices in two buffers each, read from one and
+        // written to the other: a select of a buffer into itself became an AVX2 masked
+        // store, which AMD cores run slowly.
+        let (mut best, mut best_next) = (x[start..start + n].to_vec(), x[start..start + n].to_vec());
+        let (mut idx, mut next) = (vec![0u32; n], vec![0u32; n]);
         for ch in 1..c {
             let row = &x[ch * p + start..ch * p + start + n];
             let ch = ch as u32;
             // Selects, not branches, so that the loop vectorises.
-            for ((bv, o), &v) in best.iter_mut().zip(out.iter_mut()).zip(row) {
-                let gt = *bv < v;
-                *o = if gt { ch } else { *o };
-                *bv = if gt { v } else { *bv };
+            let outs = best_next.iter_mut().zip(next.iter_mut());
+            for (((bo, o), &b), (&i, &v)) in outs.zip(&best).zip(idx.iter().zip(row)) {
+                let gt = b < v;
+                *o = if gt { ch } else { i };
+                *bo = if gt { v } else { b };
             }
+            std::mem::swap(&mut best, &mut best_next);
+            std::mem::swap(&mut idx, &mut next);
         }
+        out.copy_from_slice(&idx);
     }
 }
 

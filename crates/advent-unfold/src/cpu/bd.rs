@@ -229,9 +229,7 @@ fn exp_tile<T: Real>(x: &[&[T]], s: &mut [T], mx: &mut [T], z: &mut [T]) -> usiz
     mx.fill(T::NEG_INFINITY);
     for row in x {
         for (m, &v) in mx.iter_mut().zip(row.iter()) {
-            if v > *m {
-                *m = v;
-            }
+            *m = m.max_(v);
         }
     }
     z.fill(T::zero());

@@ -32,6 +32,10 @@ pub(crate) trait Real: WithDType {
     /// `exp` of an argument known to lie in [−87.33, 88] (not NaN): [`exp_f32_in_range`] in f32,
     /// under the same rule.
     fn exp_in_range(self) -> Self;
+    /// The larger of two, the other where one is NaN (`f32::max`). In the kernels' running
+    /// maxima this compiles to a vector max, where `if v > m { m = v }` became AVX2 masked
+    /// stores, which AMD cores run slowly.
+    fn max_(self, other: Self) -> Self;
     /// Of two slices, the one in this type (for data the kernels keep in both, as the mask).
     fn pick<'a>(f32s: &'a [f32], f64s: &'a [f64]) -> &'a [Self];
     /// `Σ a_i b_i`, `Σ a_i` and `max a_i` (−∞ when empty) with the vector registers of `simd`.
@@ -52,6 +56,10 @@ pub(crate) trait Real: WithDType {
 
 impl Real for f32 {
     const NEG_INFINITY: Self = f32::NEG_INFINITY;
+    #[inline(always)]
+    fn max_(self, other: Self) -> Self {
+        f32::max(self, other)
+    }
     #[inline(always)]
     fn exp_(self) -> Self {
         exp_f32(self)
@@ -91,6 +99,10 @@ impl Real for f32 {
 
 impl Real for f64 {
     const NEG_INFINITY: Self = f64::NEG_INFINITY;
+    #[inline(always)]
+    fn max_(self, other: Self) -> Self {
+        f64::max(self, other)
+    }
     #[inline(always)]
     fn exp_(self) -> Self {
         self.exp()
