@@ -185,9 +185,7 @@ fn softmax_rows<T: Real>(z: &[T], c: usize) -> Vec<T> {
             for (o, r) in out.chunks_mut(c).zip(z.chunks(c)) {
                 let mut m = T::NEG_INFINITY;
                 for &v in r {
-                    if v > m {
-                        m = v;
-                    }
+                    m = m.max_(v);
                 }
                 let mut sum = T::zero();
                 for (o, &v) in o.iter_mut().zip(r) {

@@ -13,7 +13,9 @@
 //! float sum; a select on `bool`s or on a float compare became a branch per element: measured
 //! in `perf annotate`). The kernels use plain `for` loops: a closure handed to an iterator
 //! adapter (`.map(..).collect()`) is compiled as a function of its own, without the vector
-//! extension (measured: SSE2 code in the middle of the AVX-512 kernel). f64, which only the
+//! extension (measured: SSE2 code in the middle of the AVX-512 kernel). No loop updates a
+//! slice's element under a condition: LLVM makes `if v > m { m = v }` an AVX2 masked store,
+//! which AMD cores run slowly, so running maxima use [`Real::max_`]. f64, which only the
 //! tests use, keeps plain loops.
 
 use candle_core::WithDType;
