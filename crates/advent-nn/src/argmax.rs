@@ -2,8 +2,8 @@
 //! evaluation, prediction and the bench (the unfolding's label-free `ŷ` takes the same kernel
 //! from advent-simd, which it depends on instead of this crate). CPU tensors in f32 or f64 take
 //! one vectorised pass over the logits ([`crate::simd::argmax_channels`]), where candle's
-//! reduction over a middle dimension reads value by value through strides (2.2 against
-//! 0.6–0.8 ms a (1, 23, 128, 256) frame, docs/BENCHMARKS.md); every other device and dtype
+//! reduction over a middle dimension reads value by value through strides (timings in
+//! docs/BENCHMARKS.md); every other device and dtype
 //! takes candle's `argmax(1)`. Both give the first channel with the largest value (ties to
 //! the lower channel; a NaN never replaces the running maximum). No gradient flows through
 //! it.

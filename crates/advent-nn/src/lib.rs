@@ -17,8 +17,8 @@
 //! LayerNorm (`norm`), multi-head attention (`attention`), adaptive average pooling (`pool`)
 //! and 1-D linear resizing (`resize`), compositions of candle ops on every device (candle-nn's
 //! own LayerNorm and last-dimension softmax have no backward). The logits' channel argmax
-//! (`argmax`) is one vectorised pass on CPU, three to five times faster than candle's strided
-//! reduction. This crate knows nothing of
+//! (`argmax`) is one vectorised pass on CPU, faster than candle's strided reduction
+//! (docs/BENCHMARKS.md). This crate knows nothing of
 //! models, data or the training loop.
 
 /// The dtype dispatch of every CPU kernel: `$body` with `$t` standing for f32 or f64, as
