@@ -131,38 +131,26 @@ pub fn vectorized<K: WithSimd>(kernel: K) -> K::Output {
 /// are compiled with FMA, but a libm call each where the caller is not (baseline x86-64), so
 /// call it from a [`vectorized`] kernel only. (Rust does not fuse separate multiplies and
 /// adds; what fusing them gained is in docs/BENCHMARKS.md.)
+///
+/// The clamp is written `if x < −87.33 { −87.33 } else { x }`, which x86 computes as one
+/// `max` that returns `x` when it is NaN; the NaN then passes through every step (the
+/// scale read from its bits is 0, and NaN · 0 is NaN), so no separate check is needed.
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
-    let y = exp_f32_in_range(x.max(-87.33));
-    if x.is_nan() {
-        x
-    } else {
-        y
-    }
+    exp_f32_in_range(if x < -87.33 { -87.33 } else { x })
 }
 
-/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp, no check.
-/// Outside that range the result is meaningless. The same vectorisation rule applies.
+/// [`exp_f32`] for arguments known to lie in [−87.33, 88] (not NaN): no clamp. Outside that
+/// range the result is meaningless. The same vectorisation rule applies.
 #[inline(always)]
 pub fn exp_f32_in_range(x: f32) -> f32 {
-    exp_reduced(x, exp_exponent(x))
-}
-
-/// 1.5 · 2^23: adding it rounds to an integer held in the low mantissa bits.
-const EXP_MAGIC: f32 = 12_582_912.0;
-
-/// `round(x / ln 2)`, as a float.
-#[inline(always)]
-fn exp_exponent(x: f32) -> f32 {
-    x.mul_add(std::f32::consts::LOG2_E, EXP_MAGIC) - EXP_MAGIC
-}
-
-/// `2^n · exp(x − n ln 2)` for an integer `n ∈ [−126, 127]` near `x / ln 2`: the two-part
-/// reduction, the polynomial and the exponent bits of [`exp_f32`].
-#[inline(always)]
-fn exp_reduced(x: f32, n: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
+    // `t = x log2 e + 1.5 · 2^23 + 127` rounds to an integer: `t − SHIFT` is `n`, and the
+    // low mantissa bits of `t` hold `n + 127`, 2^n's exponent bits (no float-to-int
+    // conversion, which would not vectorise).
+    let t = x.mul_add(std::f32::consts::LOG2_E, EXP_SHIFT);
+    let n = t - EXP_SHIFT;
     let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
     let p = 1.987_569_1e-4_f32;
     let p = p.mul_add(r, 1.398_199_9e-3);
@@ -171,11 +159,13 @@ fn exp_reduced(x: f32, n: f32) -> f32 {
     let p = p.mul_add(r, 1.666_666_5e-1);
     let p = p.mul_add(r, 5e-1);
     let y = p.mul_add(r * r, r) + 1.0;
-    // 2^n as a float's exponent bits, read from the low mantissa bits of n + MAGIC (no
-    // float-to-int conversion, which would not vectorise).
-    let bits = (((n + EXP_MAGIC).to_bits() as i32) - 0x4B40_0000 + 127) << 23;
-    y * f32::from_bits(bits as u32)
+    // Shifting `n + 127` into the exponent field drops the bits above it (those of
+    // 1.5 · 2^23), leaving exactly 2^n for n ∈ [−126, 127].
+    y * f32::from_bits(t.to_bits() << 23)
 }
+
+/// 1.5 · 2^23 + 127: adding it rounds to an integer held, plus 127, in the low mantissa bits.
+const EXP_SHIFT: f32 = 12_583_039.0;
 
 /// Positions per task of [`argmax_channels`]: its running maxima and indices, two buffers of
 /// each (16 kB in f32), stay in L1 while the channels stream past.
@@ -316,21 +306,56 @@ mod tests {
         }
     }
 
-    /// The f32 `exp` against `f64::exp` over the softmax range and beyond.
-    #[test]
-    fn exp_f32_accuracy() {
-        let mut worst = [0f64; 2];
-        for i in 0..=200_000 {
-            let x = -87.0 + 175.0 * i as f64 / 200_000.0;
-            let want = (x as f32 as f64).exp();
-            for (w, got) in worst.iter_mut().zip([exp_f32(x as f32), exp_f32_in_range(x as f32)]) {
-                *w = w.max((got as f64 - want).abs() / want);
+    /// [`exp_f32`] and [`exp_f32_in_range`] over a slice, as the kernels call them: inside a
+    /// [`super::vectorized`] kernel, so compiled for the level it runs at.
+    struct ExpMap<'a> {
+        x: &'a [f32],
+        out: [&'a mut [f32]; 2],
+    }
+
+    impl super::WithSimd for ExpMap<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            let [a, b] = self.out;
+            for ((a, b), &x) in a.iter_mut().zip(b.iter_mut()).zip(self.x) {
+                (*a, *b) = (exp_f32(x), exp_f32_in_range(x));
             }
         }
-        assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "relative errors {worst:?}");
-        assert_eq!(exp_f32(0.0), 1.0);
-        assert!(exp_f32(-1000.0) < 2e-38 && exp_f32(-1000.0) >= 0.0);
-        assert!(exp_f32(f32::NAN).is_nan());
-        assert_eq!(exp_f32(f32::NEG_INFINITY), exp_f32(-87.33));
+    }
+
+    /// The f32 `exp` against `f64::exp` over the softmax range and beyond, called plainly and
+    /// from a vectorised kernel at every level the machine has: within 3e-7 relative, 1 at 0,
+    /// NaN (of either sign) stays NaN, and −∞ and −1000 give the clamp's value.
+    #[test]
+    fn exp_f32_accuracy() {
+        let mut x: Vec<f32> = (0..=200_000).map(|i| (-87.0 + 175.0 * i as f64 / 200_000.0) as f32).collect();
+        let special = [0.0, -0.0, -1000.0, f32::NEG_INFINITY, f32::NAN, -f32::NAN, -87.33];
+        x.extend(special);
+        let plain: Vec<[f32; 2]> = x.iter().map(|&v| [exp_f32(v), exp_f32_in_range(v)]).collect();
+        let mut runs = vec![("plain".to_string(), plain)];
+        for &level in &available() {
+            let (mut a, mut b) = (vec![0f32; x.len()], vec![0f32; x.len()]);
+            pool(level, 1).expect("a pool").install(|| super::vectorized(ExpMap { x: &x, out: [&mut a, &mut b] }));
+            runs.push((format!("{level:?}"), a.into_iter().zip(b).map(|(a, b)| [a, b]).collect()));
+        }
+        let grid = x.len() - special.len();
+        for (how, got) in &runs {
+            let mut worst = [0f64; 2];
+            for (&v, g) in x[..grid].iter().zip(got) {
+                let want = (v as f64).exp();
+                for (w, &g) in worst.iter_mut().zip(g) {
+                    *w = w.max((g as f64 - want).abs() / want);
+                }
+            }
+            assert!(worst[0] < 3e-7 && worst[1] < 3e-7, "{how}: relative errors {worst:?}");
+            let e = |v: f32| got[grid + special.iter().position(|s| s.to_bits() == v.to_bits()).expect("special")][0];
+            assert_eq!(e(0.0), 1.0, "{how}");
+            assert_eq!(e(-0.0), 1.0, "{how}");
+            assert!(e(f32::NAN).is_nan() && e(-f32::NAN).is_nan(), "{how}: NaN");
+            assert!(e(-1000.0) < 2e-38 && e(-1000.0) > 0.0, "{how}: {}", e(-1000.0));
+            assert_eq!(e(f32::NEG_INFINITY), e(-87.33), "{how}");
+            assert_eq!(e(-1000.0), e(-87.33), "{how}");
+        }
     }
 }
