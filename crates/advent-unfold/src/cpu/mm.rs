@@ -151,14 +151,47 @@ fn lin_comb_nr<S: Simd, const NR: usize, const PV: usize>(
             } else {
                 block_any::<S, NR, PV>(simd, &panel, lhs, i0, nr)
             };
-            for (ii, a) in acc.iter().enumerate().take(nr) {
-                let i = i0 + ii;
-                let dst = &mut out[i * n + j0..i * n + j0 + w];
-                for (d, &v) in dst.chunks_mut(lanes).zip(a) {
-                    let v =
-                        if accumulate { simd.mul_add_f32s(v, vscale, load(simd, d)) } else { simd.mul_f32s(v, vscale) };
-                    store(simd, d, v);
-                }
+            store_block(simd, acc, nr, out, i0, Out { n, j0, w, scale: vscale, accumulate });
+        }
+    }
+}
+
+/// Where a register block goes: columns `j0..j0 + w` of the (·, `n`) output, scaled, and
+/// added to what is there when `accumulate`.
+#[derive(Clone, Copy)]
+struct Out<V> {
+    n: usize,
+    j0: usize,
+    w: usize,
+    scale: V,
+    accumulate: bool,
+}
+
+/// The first `nr` rows of a register block into rows `i0..` of `out`. The loops run to the
+/// constants `NR` and `PV` and test the row and the column inside, so that LLVM unrolls them
+/// and stores the accumulators straight from their registers (a loop to `nr` made it spill
+/// them all to the stack first).
+#[inline(always)]
+fn store_block<S: Simd, const NR: usize, const PV: usize>(
+    simd: S,
+    acc: [[S::f32s; PV]; NR],
+    nr: usize,
+    out: &mut [f32],
+    i0: usize,
+    Out { n, j0, w, scale, accumulate }: Out<S::f32s>,
+) {
+    let lanes = S::F32_LANES;
+    for (ii, a) in acc.iter().enumerate() {
+        if ii >= nr {
+            break;
+        }
+        let at = (i0 + ii) * n + j0;
+        for (v, &x) in a.iter().enumerate() {
+            let lo = v * lanes;
+            if lo < w {
+                let d = &mut out[at + lo..at + w.min(lo + lanes)];
+                let y = if accumulate { simd.mul_add_f32s(x, scale, load(simd, d)) } else { simd.mul_f32s(x, scale) };
+                store(simd, d, y);
             }
         }
     }
