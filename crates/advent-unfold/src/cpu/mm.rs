@@ -297,42 +297,53 @@ pub(crate) fn lin_comb_plain<T: WithDType>(
 
 #[cfg(test)]
 mod tests {
-    use super::{lin_comb_f32, lin_comb_plain, Strided, NR_WIDE as NR};
+    use super::{lin_comb_f32, lin_comb_nr, lin_comb_plain, Strided, NR_NARROW, NR_NARROW_3, NR_WIDE as NR};
 
     const NC: usize = 32;
 
-    /// [`lin_comb_f32`] under the machine's best vector extension, as the kernels call it.
-    fn lin_comb32(
+    /// Which register blocks a [`Run`] uses: [`lin_comb_f32`]'s own choice for the level, or
+    /// one configuration forced, so that every configuration (the AVX-512 one, 8 rows by two
+    /// vectors, included) is checked at whatever level the machine runs.
+    #[derive(Clone, Copy, Debug)]
+    enum Blocks {
+        Auto,
+        Wide,
+        Narrow,
+        Narrow3,
+    }
+
+    struct Run<'a> {
+        blocks: Blocks,
         shape: (usize, usize, usize),
-        lhs: Strided<'_, f32>,
-        rhs: &[f32],
-        out: &mut [f32],
+        lhs: Strided<'a, f32>,
+        rhs: &'a [f32],
+        out: &'a mut [f32],
         scale: f32,
         acc: bool,
-    ) {
-        struct Run<'a> {
-            shape: (usize, usize, usize),
-            lhs: Strided<'a, f32>,
-            rhs: &'a [f32],
-            out: &'a mut [f32],
-            scale: f32,
-            acc: bool,
-        }
-        impl pulp::WithSimd for Run<'_> {
-            type Output = ();
-            #[inline(always)]
-            fn with_simd<S: pulp::Simd>(self, simd: S) {
-                lin_comb_f32(simd, self.shape, self.lhs, self.rhs, self.out, self.scale, self.acc);
+    }
+
+    impl pulp::WithSimd for Run<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, simd: S) {
+            let Self { blocks, shape, lhs, rhs, out, scale, acc } = self;
+            match blocks {
+                Blocks::Auto => lin_comb_f32(simd, shape, lhs, rhs, out, scale, acc),
+                Blocks::Wide => lin_comb_nr::<S, NR, 2>(simd, shape, lhs, rhs, out, scale, acc),
+                Blocks::Narrow => lin_comb_nr::<S, NR_NARROW, 2>(simd, shape, lhs, rhs, out, scale, acc),
+                Blocks::Narrow3 => lin_comb_nr::<S, NR_NARROW_3, 3>(simd, shape, lhs, rhs, out, scale, acc),
             }
         }
-        pulp::Arch::new().dispatch(Run { shape, lhs, rhs, out, scale, acc });
     }
 
     /// Against a plain triple loop in f64, on shapes with and without partial blocks, with an
     /// operand read transposed, a scale, and accumulation into the output; f32 (the SIMD
-    /// kernel) and f64 (the plain loops).
+    /// kernel, at every level the machine has and with every block configuration) and f64
+    /// (the plain loops).
     #[test]
     fn matches_the_definition() {
+        let pools: Vec<_> =
+            advent_simd::available().into_iter().map(|l| (l, advent_simd::pool(l, 1).expect("a pool"))).collect();
         for (rows, inner, n) in [
             (1, 1, 1),
             (NR, 3, NC),
@@ -363,10 +374,25 @@ mod tests {
                 // f32, the left operand read row-major and transposed.
                 let to32 = |v: &[f64]| -> Vec<f32> { v.iter().map(|&x| x as f32).collect() };
                 let (l32, lt32, r32) = (to32(&lhs), to32(&lt), to32(&rhs));
-                let mut got32 = to32(&prior);
-                lin_comb32((rows, inner, n), Strided::rows(&l32, inner), &r32, &mut got32, 2.0, acc);
-                let mut got32t = to32(&prior);
-                lin_comb32((rows, inner, n), Strided::cols(&lt32, rows), &r32, &mut got32t, 2.0, acc);
+                let mut runs = Vec::new();
+                for (level, pool) in &pools {
+                    for blocks in [Blocks::Auto, Blocks::Wide, Blocks::Narrow, Blocks::Narrow3] {
+                        for (how, l) in [("rows", Strided::rows(&l32, inner)), ("cols", Strided::cols(&lt32, rows))] {
+                            let mut got = to32(&prior);
+                            let run = Run {
+                                blocks,
+                                shape: (rows, inner, n),
+                                lhs: l,
+                                rhs: &r32,
+                                out: &mut got,
+                                scale: 2.0,
+                                acc,
+                            };
+                            pool.install(|| advent_simd::vectorized(run));
+                            runs.push((format!("{level:?} {blocks:?} {how}"), got));
+                        }
+                    }
+                }
                 for i in 0..rows {
                     for j in 0..n {
                         let w = want(i, j, acc);
@@ -375,7 +401,8 @@ mod tests {
                             (g - w).abs() <= 1e-12 * (1.0 + w.abs()),
                             "f64 ({rows},{inner},{n}) {acc} at ({i},{j})"
                         );
-                        for (g32, how) in [(got32[i * n + j], "rows"), (got32t[i * n + j], "cols")] {
+                        for (how, got32) in &runs {
+                            let g32 = got32[i * n + j];
                             assert!(
                                 (g32 as f64 - w).abs() <= 1e-4 * (1.0 + w.abs()),
                                 "f32 {how} ({rows},{inner},{n}) {acc} at ({i},{j}): {g32} against {w}"
