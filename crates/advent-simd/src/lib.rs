@@ -133,8 +133,9 @@ pub fn vectorized<K: WithSimd>(kernel: K) -> K::Output {
 /// adds; what fusing them gained is in docs/BENCHMARKS.md.)
 ///
 /// The clamp is written `if x < −87.33 { −87.33 } else { x }`, which x86 computes as one
-/// `max` that returns `x` when it is NaN; the NaN then passes through every step (the
-/// scale read from its bits is 0, and NaN · 0 is NaN), so no separate check is needed.
+/// `max` that returns `x` when it is NaN; the NaN then passes through every step to the
+/// polynomial's value, and NaN times whatever scale its bits give is NaN, so no separate
+/// check is needed.
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     exp_f32_in_range(if x < -87.33 { -87.33 } else { x })
