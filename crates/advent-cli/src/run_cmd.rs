@@ -139,7 +139,8 @@ pub struct BenchArgs {
     labels: advent_train::bench::BenchLabels,
     /// Also time the config with this key overridden, e.g. `--against reg.kind=urs`
     /// (repeatable): both run in one process, their runs alternated, and the report adds the
-    /// median ratio of their times (steadier than two separate runs on a shared machine).
+    /// median ratio of their times (steadier than two separate runs on a shared machine) and
+    /// the smallest and largest ratio of a single pair (how noisy the machine is now).
     #[arg(long, value_name = "KEY=VALUE")]
     against: Vec<String>,
     /// Also write the report as JSON here.
@@ -400,20 +401,22 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         let (a, b) = (&c.base, &c.other);
         println!("device            {}", a.device);
         println!("input             {}×{}, batch {}", a.size[0], a.size[1], a.batch_size);
-        println!("                  {:>12}  {:>12}  {:>8}", "base", args.against.join(" "), "ratio");
+        println!("                  {:>12}  {:>12}  {:>8}  {:>12}", "base", args.against.join(" "), "ratio", "pairs");
         println!("parameters        {:>10.3} M  {:>10.3} M", a.parameters as f64 / 1e6, b.parameters as f64 / 1e6);
+        let [ilo, ihi] = c.inference_ratio_range;
         println!(
-            "inference         {:>9.1} ms  {:>9.1} ms  {:>8.3}",
+            "inference         {:>9.1} ms  {:>9.1} ms  {:>8.3}  {ilo:>6.3}–{ihi:.3}",
             1e3 * a.inference_s,
             1e3 * b.inference_s,
             c.inference_ratio
         );
+        let [tlo, thi] = c.train_step_ratio_range;
         println!(
-            "training step     {:>10.3} s  {:>10.3} s  {:>8.3}",
+            "training step     {:>10.3} s  {:>10.3} s  {:>8.3}  {tlo:>6.3}–{thi:.3}",
             a.train_step_s, b.train_step_s, c.train_step_ratio
         );
         println!(
-            "(medians of {} alternated pairs after a warm-up; ratio: median over the pairs; {} labels, {:.1} classes an image)",
+            "(medians of {} alternated pairs after a warm-up; ratio: median over the pairs, pairs: their smallest and largest; {} labels, {:.1} classes an image)",
             a.iterations,
             a.labels.as_str(),
             a.classes_per_image

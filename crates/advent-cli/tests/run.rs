@@ -252,6 +252,9 @@ fn bench_reports_the_cost_of_a_config() {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     for key in ["inference_ratio", "train_step_ratio"] {
         assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
+        let range = &v[format!("{key}_range")];
+        let (lo, hi) = (range[0].as_f64().unwrap_or(f64::NAN), range[1].as_f64().unwrap_or(f64::NAN));
+        assert!(0.0 < lo && lo <= v[key].as_f64().unwrap() && v[key].as_f64().unwrap() <= hi, "{key}_range in {v}");
     }
     assert_eq!((v["base"]["iterations"].as_u64(), v["other"]["iterations"].as_u64()), (Some(2), Some(2)), "{v}");
     let mut bad = vec!["bench", "--iterations", "1", "--against", "reg.kind=most"];

@@ -262,6 +262,19 @@ pub struct Comparison {
     pub inference_ratio: f64,
     /// The median over the alternated pairs of `other / base` training-step time.
     pub train_step_ratio: f64,
+    /// The smallest and largest pair ratio of the inference times: how far a single pair can
+    /// be off on this machine now.
+    pub inference_ratio_range: [f64; 2],
+    /// The same for the training steps.
+    pub train_step_ratio_range: [f64; 2],
+}
+
+/// The ratios `y_i / x_i` of alternated pairs: their median and their smallest and largest.
+fn pair_ratios(x: &[f64], y: &[f64]) -> (f64, [f64; 2]) {
+    let r: Vec<f64> = x.iter().zip(y).map(|(x, y)| y / x).collect();
+    let lo = r.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = r.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (median(r), [lo, hi])
 }
 
 /// Measures two configs in one process, their runs alternated (base then other, other then
@@ -274,10 +287,13 @@ pub fn compare(base: &Config, other: &Config, iterations: usize, labels: BenchLa
     let mut b = Timed::new(other, labels)?;
     let (ia, ib) = with_frozen_weights(|| alternate(&mut a, &mut b, iterations, |t| t.infer()))?;
     let (ta, tb) = alternate(&mut a, &mut b, iterations, Timed::train)?;
-    let ratios = |x: &[f64], y: &[f64]| median(x.iter().zip(y).map(|(x, y)| y / x).collect());
+    let (inference_ratio, inference_ratio_range) = pair_ratios(&ia, &ib);
+    let (train_step_ratio, train_step_ratio_range) = pair_ratios(&ta, &tb);
     Ok(Comparison {
-        inference_ratio: ratios(&ia, &ib),
-        train_step_ratio: ratios(&ta, &tb),
+        inference_ratio,
+        train_step_ratio,
+        inference_ratio_range,
+        train_step_ratio_range,
         base: a.report(ia, ta),
         other: b.report(ib, tb),
     })
@@ -298,8 +314,17 @@ fn check_iterations(iterations: usize) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{bench_labels, BenchLabels};
+    use super::{bench_labels, pair_ratios, BenchLabels};
     use candle_core::Device;
+
+    /// By hand: pairs (2, 3), (4, 4), (1, 3), (5, 4) give ratios 1.5, 1, 3, 0.8, whose median
+    /// (the upper middle of four, as [`super::median`] takes it) is 1.5, smallest 0.8, largest 3.
+    #[test]
+    fn pair_ratios_by_hand() {
+        let (m, [lo, hi]) = pair_ratios(&[2.0, 4.0, 1.0, 5.0], &[3.0, 4.0, 3.0, 4.0]);
+        assert_eq!((m, lo, hi), (1.5, 0.8, 3.0));
+        assert_eq!(pair_ratios(&[2.0], &[1.0]), (0.5, [0.5, 0.5]));
+    }
 
     /// Random labels hit every class of an image this large; the weather world's frames have
     /// fewer, every label is a class or ignored, and both kinds parse from their names.
