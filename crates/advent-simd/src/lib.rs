@@ -8,13 +8,18 @@
 //! adapters may stay calls into baseline code, so kernels use `for` loops.
 //!
 //! [`pool`] builds a rayon pool whose threads run every kernel at one [`Level`]: the tests
-//! compare the AVX2 and AVX-512 paths with the portable one through it. The environment
+//! compare the AVX2 and AVX-512 paths with the portable one through it ([`levels_to_test`]).
+//! With the `emulate` feature there is one more level for them, [`Level::Emulated512`]:
+//! AVX-512's 16 lanes in portable code, so that the lane-width logic of kernels written with
+//! pulp's vector types (advent-unfold's products and reductions) runs at that width on
+//! machines without AVX-512. The environment
 //! variable `ADVENT_SIMD` (`portable`, `avx2` or `avx512`) holds the whole process to one
 //! level, for benchmarks (`docs/BENCHMARKS.md`); a level the machine lacks is refused with
 //! a message on first use and the best one is used. It steers our kernels only: gemm's
-//! products pick their kernels themselves. The kernels keep
+//! products pick their kernels themselves. advent-nn's kernels keep
 //! the order of every float operation the same at every level (no reassociation; `mul_add`
-//! is fused at every level, in hardware or by libm), so their results agree bit for bit.
+//! is fused at every level, in hardware or by libm), so their results agree bit for bit;
+//! advent-unfold's reductions over pulp's vectors sum lane by lane, so theirs agree to rounding.
 
 use std::cell::Cell;
 
@@ -29,6 +34,13 @@ pub enum Level {
     Avx2,
     /// AVX-512 F/BW/CD/DQ/VL (pulp's x86-v4).
     Avx512,
+    /// AVX-512's vector width on any machine: baseline code with pulp's emulated 512-bit
+    /// vectors (`pulp::Scalar512b`, 16 f32 lanes held as arrays), slow. For tests only, and
+    /// only with this crate's `emulate` feature: it runs the kernels' lane-width logic (register
+    /// blocks, partial vectors, reductions over pulp's vector types) at AVX-512's 16 lanes on a
+    /// machine without AVX-512. Never picked by the dispatch nor listed by [`available`];
+    /// [`levels_to_test`] lists it.
+    Emulated512,
 }
 
 thread_local! {
@@ -63,10 +75,12 @@ fn forced() -> Option<Level> {
     FORCED.with(Cell::get).or_else(from_env)
 }
 
-/// pulp's dispatch for a level, or `None` where the machine lacks it.
+/// pulp's dispatch for a level, or `None` where the machine lacks it (and for the emulated
+/// level, which is no `pulp::Arch`).
 fn arch(level: Level) -> Option<pulp::Arch> {
     match level {
         Level::Portable => Some(pulp::Arch::Scalar),
+        Level::Emulated512 => None,
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
         Level::Avx2 => pulp::x86::V3::try_new().map(pulp::Arch::V3),
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
@@ -79,6 +93,21 @@ fn arch(level: Level) -> Option<pulp::Arch> {
 /// The levels this machine can run, portable first.
 pub fn available() -> Vec<Level> {
     [Level::Portable, Level::Avx2, Level::Avx512].into_iter().filter(|&l| arch(l).is_some()).collect()
+}
+
+/// The levels a test should run its kernels at: [`available`], then [`Level::Emulated512`]
+/// where the `emulate` feature is on.
+pub fn levels_to_test() -> Vec<Level> {
+    let mut levels = available();
+    if cfg!(feature = "emulate") {
+        levels.push(Level::Emulated512);
+    }
+    levels
+}
+
+/// Whether [`pool`] can hold threads to `level` here.
+fn runs_here(level: Level) -> bool {
+    arch(level).is_some() || (cfg!(feature = "emulate") && level == Level::Emulated512)
 }
 
 /// The level kernels run at on this thread: the forced one, else the best available.
@@ -99,9 +128,9 @@ pub enum PoolError {
 
 /// A rayon pool of `threads` threads on which every kernel runs at `level` (its worker
 /// threads hold it; run work there with `ThreadPool::install`). An error if the machine
-/// lacks the level.
+/// lacks the level (or, for [`Level::Emulated512`], if the `emulate` feature is off).
 pub fn pool(level: Level, threads: usize) -> Result<rayon::ThreadPool, PoolError> {
-    if arch(level).is_none() {
+    if !runs_here(level) {
         return Err(PoolError::Unavailable(level));
     }
     rayon::ThreadPoolBuilder::new()
@@ -114,9 +143,13 @@ pub fn pool(level: Level, threads: usize) -> Result<rayon::ThreadPool, PoolError
 /// Runs a kernel compiled for the current [`Level`] of this thread.
 #[inline(always)]
 pub fn vectorized<K: WithSimd>(kernel: K) -> K::Output {
-    match forced().and_then(arch) {
-        Some(arch) => arch.dispatch(kernel),
-        None => pulp::Arch::new().dispatch(kernel),
+    match forced() {
+        #[cfg(feature = "emulate")]
+        Some(Level::Emulated512) => kernel.with_simd(pulp::Scalar512b),
+        level => match level.and_then(arch) {
+            Some(arch) => arch.dispatch(kernel),
+            None => pulp::Arch::new().dispatch(kernel),
+        },
     }
 }
 
@@ -248,7 +281,7 @@ impl<T: Copy + PartialOrd> WithSimd for ArgmaxBlock<'_, T> {
 
 #[cfg(test)]
 mod tests {
-    use super::{argmax_channels, available, current, exp_f32, exp_f32_in_range, pool, Level, PoolError};
+    use super::{argmax_channels, current, exp_f32, exp_f32_in_range, levels_to_test, pool, Level, PoolError};
 
     /// The first index of the largest value per position, by a plain loop over the positions.
     fn by_hand(x: &[f32], b: usize, c: usize, p: usize) -> Vec<u32> {
@@ -279,7 +312,7 @@ mod tests {
                 x[p + 5] = f32::NAN;
             }
             let want = by_hand(&x, b, c, p);
-            for &level in &available() {
+            for &level in &levels_to_test() {
                 let mut got = vec![u32::MAX; b * p];
                 pool(level, 2).expect("a pool").install(|| argmax_channels(&x, b, c, &mut got));
                 assert_eq!(got, want, "{level:?}: {b} × {c} × {p}");
@@ -292,18 +325,44 @@ mod tests {
     }
 
     /// A pool's threads run at its level; the portable path is always there; a level the
-    /// machine lacks is refused.
+    /// machine lacks is refused, and the emulated one without the `emulate` feature.
     #[test]
     fn a_pool_runs_at_its_level() {
-        let levels = available();
+        let levels = levels_to_test();
         assert_eq!(levels[0], Level::Portable);
+        assert_eq!(levels.contains(&Level::Emulated512), cfg!(feature = "emulate"));
         for &level in &levels {
             assert_eq!(pool(level, 1).expect("a pool").install(current), level);
         }
-        for level in [Level::Avx2, Level::Avx512] {
+        for level in [Level::Avx2, Level::Avx512, Level::Emulated512] {
             if !levels.contains(&level) {
                 assert!(matches!(pool(level, 1), Err(PoolError::Unavailable(l)) if l == level));
             }
+        }
+    }
+
+    /// The f32 lanes of the vectors a kernel gets.
+    struct Lanes;
+
+    impl super::WithSimd for Lanes {
+        type Output = usize;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) -> usize {
+            S::F32_LANES
+        }
+    }
+
+    /// Each level's kernels get vectors of its width: 1 lane portable, 8 with AVX2, 16 with
+    /// AVX-512 and emulated.
+    #[test]
+    fn a_kernel_gets_its_levels_lanes() {
+        for &level in &levels_to_test() {
+            let want = match level {
+                Level::Portable => 1,
+                Level::Avx2 => 8,
+                Level::Avx512 | Level::Emulated512 => 16,
+            };
+            assert_eq!(pool(level, 1).expect("a pool").install(|| super::vectorized(Lanes)), want, "{level:?}");
         }
     }
 
@@ -326,7 +385,7 @@ mod tests {
     }
 
     /// The f32 `exp` against `f64::exp` over the softmax range and beyond, called plainly and
-    /// from a vectorised kernel at every level the machine has: within 3e-7 relative, 1 at 0,
+    /// from a vectorised kernel at every level of [`levels_to_test`]: within 3e-7 relative, 1 at 0,
     /// NaN (of either sign) stays NaN, and −∞ and −1000 give the clamp's value.
     #[test]
     fn exp_f32_accuracy() {
@@ -335,7 +394,7 @@ mod tests {
         x.extend(special);
         let plain: Vec<[f32; 2]> = x.iter().map(|&v| [exp_f32(v), exp_f32_in_range(v)]).collect();
         let mut runs = vec![("plain".to_string(), plain)];
-        for &level in &available() {
+        for &level in &levels_to_test() {
             let (mut a, mut b) = (vec![0f32; x.len()], vec![0f32; x.len()]);
             pool(level, 1).expect("a pool").install(|| super::vectorized(ExpMap { x: &x, out: [&mut a, &mut b] }));
             runs.push((format!("{level:?}"), a.into_iter().zip(b).map(|(a, b)| [a, b]).collect()));

@@ -1,5 +1,6 @@
 //! The unfolding's CPU kernels at every vector extension this machine has (the portable
-//! path always, AVX2+FMA, AVX-512), forced through `advent_simd::pool`: the one fused op's
+//! path always, AVX2+FMA, AVX-512) and at AVX-512's 16 lanes emulated (so that its register
+//! blocks and partial vectors run on any machine), forced through `advent_simd::pool`: the one fused op's
 //! output and its gradients for the logits and every scalar against `forward_portable`
 //! (candle ops, no kernel of this crate), in f32 and f64, both label modes. The logits have
 //! 23 classes, as a weather-world model's do, so the attention's products with the
@@ -7,7 +8,7 @@
 //! two-vector ones elsewhere; about 190 anchors make two blocks of 128 rows, the second
 //! partial; 30 × 40 pixels make two Bhattacharyya tiles, the second partial.
 
-use advent_simd::{available, pool, Level};
+use advent_simd::{levels_to_test, pool, Level};
 use advent_testkit::{assert_close, rand_tensor, to_vec};
 use advent_unfold::{ContrastConfig, RegLabels, UnfoldConfig, Unfolding};
 use candle_core::{DType, Device, Result, Tensor, Var};
@@ -77,7 +78,7 @@ fn both(dtype: DType) -> Result<Vec<Pair>> {
 
 #[test]
 fn every_level_matches_the_portable_composition() -> Result<()> {
-    let levels = available();
+    let levels = levels_to_test();
     assert_eq!(levels[0], Level::Portable);
     for dtype in [DType::F64, DType::F32] {
         let tol = if dtype == DType::F64 { 1e-10 } else { 2e-4 };

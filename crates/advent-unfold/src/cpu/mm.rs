@@ -338,12 +338,12 @@ mod tests {
 
     /// Against a plain triple loop in f64, on shapes with and without partial blocks, with an
     /// operand read transposed, a scale, and accumulation into the output; f32 (the SIMD
-    /// kernel, at every level the machine has and with every block configuration) and f64
-    /// (the plain loops).
+    /// kernel, at every level of `advent_simd::levels_to_test`, AVX-512's 16 lanes emulated
+    /// among them, and with every block configuration) and f64 (the plain loops).
     #[test]
     fn matches_the_definition() {
         let pools: Vec<_> =
-            advent_simd::available().into_iter().map(|l| (l, advent_simd::pool(l, 1).expect("a pool"))).collect();
+            advent_simd::levels_to_test().into_iter().map(|l| (l, advent_simd::pool(l, 1).expect("a pool"))).collect();
         for (rows, inner, n) in [
             (1, 1, 1),
             (NR, 3, NC),

@@ -199,8 +199,9 @@ pub(crate) fn max_f32<S: Simd>(simd: S, a: &[f32]) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    /// The f32 reductions against f64 loops, for lengths with and without a partial vector,
-    /// and on empty input.
+    /// The f32 reductions against f64 loops, at every level of `advent_simd::levels_to_test`,
+    /// for lengths with and without a partial vector, with an odd and an even number of whole
+    /// vectors (the dot product and the sum keep two accumulators), and on empty input.
     #[test]
     fn reductions() {
         struct Run<'a>(&'a [f32], &'a [f32]);
@@ -211,16 +212,20 @@ mod tests {
                 (super::dot_f32(simd, self.0, self.1), super::sum_f32(simd, self.0), super::max_f32(simd, self.0))
             }
         }
-        for n in [0, 1, 7, 16, 17, 32, 33, 50, 129] {
-            let a: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0).collect();
-            let b: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0).collect();
-            let (dot, sum, max) = super::vectorized(Run(&a, &b));
-            let want_dot: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
-            let want_sum: f64 = a.iter().map(|&x| x as f64).sum();
-            let want_max = a.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            assert!((dot as f64 - want_dot).abs() <= 1e-4 * (1.0 + want_dot.abs()), "dot, n = {n}");
-            assert!((sum as f64 - want_sum).abs() <= 1e-4 * (1.0 + want_sum.abs()), "sum, n = {n}");
-            assert_eq!(max, want_max, "max, n = {n}");
+        for level in advent_simd::levels_to_test() {
+            let pool = advent_simd::pool(level, 1).expect("a pool");
+            for n in [0, 1, 7, 15, 16, 17, 31, 32, 33, 48, 50, 129] {
+                let a: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0).collect();
+                let b: Vec<f32> = (0..n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0).collect();
+                let (dot, sum, max) = pool.install(|| super::vectorized(Run(&a, &b)));
+                let want_dot: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+                let want_sum: f64 = a.iter().map(|&x| x as f64).sum();
+                let want_max = a.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+                let at = format!("{level:?}, n = {n}");
+                assert!((dot as f64 - want_dot).abs() <= 1e-4 * (1.0 + want_dot.abs()), "dot, {at}");
+                assert!((sum as f64 - want_sum).abs() <= 1e-4 * (1.0 + want_sum.abs()), "sum, {at}");
+                assert_eq!(max, want_max, "max, {at}");
+            }
         }
     }
 }
