@@ -389,6 +389,14 @@ pub fn predict(args: &PredictArgs) -> Result<()> {
     Ok(())
 }
 
+/// The device of a bench report, with the vector extension our CPU kernels ran at.
+fn device_line(r: &advent_train::bench::BenchReport) -> String {
+    match &r.simd {
+        Some(level) => format!("{} (our kernels at {level})", r.device),
+        None => r.device.clone(),
+    }
+}
+
 /// Runs `advent-cli bench`.
 pub fn bench(args: &BenchArgs) -> Result<()> {
     let cfg = args.config.load()?;
@@ -399,7 +407,7 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
             .with_context(|| format!("the config of --against {}", args.against.join(" ")))?;
         let c = advent_train::bench::compare(&cfg, &other, args.iterations, args.labels)?;
         let (a, b) = (&c.base, &c.other);
-        println!("device            {}", a.device);
+        println!("device            {}", device_line(a));
         println!("input             {}×{}, batch {}", a.size[0], a.size[1], a.batch_size);
         println!("                  {:>12}  {:>12}  {:>8}  {:>12}", "base", args.against.join(" "), "ratio", "pairs");
         println!("parameters        {:>10.3} M  {:>10.3} M", a.parameters as f64 / 1e6, b.parameters as f64 / 1e6);
@@ -427,7 +435,7 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         return Ok(());
     }
     let r = advent_train::bench::bench(&cfg, args.iterations, args.labels)?;
-    println!("device            {}", r.device);
+    println!("device            {}", device_line(&r));
     println!("input             {}×{}, batch {}", r.size[0], r.size[1], r.batch_size);
     println!("parameters        {:.3} M", r.parameters as f64 / 1e6);
     println!("GFLOPs / image    {:.3}", r.gflops);

@@ -237,13 +237,21 @@ fn bench_reports_the_cost_of_a_config() {
     let json = dir.path().join("bench.json");
     let mut args = vec!["bench", "--iterations", "1", "--json", json.to_str().unwrap()];
     args.extend_from_slice(TINY);
-    let o = cli(dir.path(), &args);
+    // Held to the portable kernels, which every machine has: the report says so.
+    let o = Command::new(env!("CARGO_BIN_EXE_advent-cli"))
+        .current_dir(dir.path())
+        .args(&args)
+        .env("ADVENT_SIMD", "portable")
+        .output()
+        .expect("advent-cli runs");
     assert!(o.status.success() && text(&o).contains("GFLOPs"), "{}", text(&o));
+    assert!(text(&o).contains("our kernels at portable"), "{}", text(&o));
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     for key in ["parameters", "gflops", "inference_fps", "train_images_per_s", "classes_per_image"] {
         assert!(v[key].as_f64().is_some_and(|x| x > 0.0), "{key} in {v}");
     }
     assert_eq!(v["labels"], "world", "{v}");
+    assert_eq!(v["simd"], "portable", "{v}");
     // Two configs side by side: both reports and the ratios of their times.
     let mut pair = vec!["bench", "--iterations", "2", "--against", "reg.kind=urs", "--json", json.to_str().unwrap()];
     pair.extend_from_slice(TINY);
@@ -257,6 +265,10 @@ fn bench_reports_the_cost_of_a_config() {
         assert!(0.0 < lo && lo <= v[key].as_f64().unwrap() && v[key].as_f64().unwrap() <= hi, "{key}_range in {v}");
     }
     assert_eq!((v["base"]["iterations"].as_u64(), v["other"]["iterations"].as_u64()), (Some(2), Some(2)), "{v}");
+    // Not forced here, the kernels ran at the level this process would: the best there is, or
+    // the one an inherited ADVENT_SIMD names.
+    let level = advent_nn::simd::current().name();
+    assert_eq!((v["base"]["simd"].as_str(), v["other"]["simd"].as_str()), (Some(level), Some(level)), "{v}");
     let mut bad = vec!["bench", "--iterations", "1", "--against", "reg.kind=most"];
     bad.extend_from_slice(TINY);
     let o = cli(dir.path(), &bad);

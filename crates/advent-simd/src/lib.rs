@@ -43,6 +43,19 @@ pub enum Level {
     Emulated512,
 }
 
+impl Level {
+    /// Its name, as `ADVENT_SIMD` spells it: `portable`, `avx2`, `avx512` (and `emulated512`,
+    /// which `ADVENT_SIMD` does not take).
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Portable => "portable",
+            Level::Avx2 => "avx2",
+            Level::Avx512 => "avx512",
+            Level::Emulated512 => "emulated512",
+        }
+    }
+}
+
 thread_local! {
     /// The level this thread's kernels are held to ([`pool`]); none: the best there is.
     static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
@@ -53,14 +66,11 @@ fn from_env() -> Option<Level> {
     static LEVEL: std::sync::OnceLock<Option<Level>> = std::sync::OnceLock::new();
     *LEVEL.get_or_init(|| {
         let v = std::env::var("ADVENT_SIMD").ok()?;
-        let level = match v.to_ascii_lowercase().as_str() {
-            "portable" => Level::Portable,
-            "avx2" => Level::Avx2,
-            "avx512" => Level::Avx512,
-            _ => {
-                eprintln!("ADVENT_SIMD={v}: not one of portable, avx2, avx512; using the best level");
-                return None;
-            }
+        let asked = v.to_ascii_lowercase();
+        let named = [Level::Portable, Level::Avx2, Level::Avx512].into_iter().find(|l| l.name() == asked);
+        let Some(level) = named else {
+            eprintln!("ADVENT_SIMD={v}: not one of portable, avx2, avx512; using the best level");
+            return None;
         };
         if arch(level).is_none() {
             eprintln!("ADVENT_SIMD={v}: this machine has no {level:?}; using the best level");

@@ -82,6 +82,11 @@ fn bench_labels(
 pub struct BenchReport {
     /// The device, in candle's words.
     pub device: String,
+    /// On a CPU, the vector extension our kernels ran at (`portable`, `avx2`, `avx512`: the
+    /// best the machine has, or the one `ADVENT_SIMD` forced; gemm's products pick their own);
+    /// none on a GPU. Absent from reports written before it was recorded.
+    #[serde(default)]
+    pub simd: Option<String>,
     /// `[height, width]`.
     pub size: [usize; 2],
     /// Training batch size.
@@ -123,6 +128,7 @@ struct Timed {
     classes_per_image: f64,
     label_kind: BenchLabels,
     device: String,
+    simd: Option<String>,
     size: [usize; 2],
     batch_size: usize,
     parameters: u64,
@@ -153,6 +159,7 @@ impl Timed {
             classes_per_image,
             label_kind,
             device: format!("{:?}", dev.location()),
+            simd: dev.is_cpu().then(|| advent_nn::simd::current().name().to_string()),
             size: [h, w],
             batch_size: b,
             parameters: counts.params,
@@ -200,6 +207,7 @@ impl Timed {
         let (inference_s, train_step_s) = (median(inference), median(train));
         BenchReport {
             device: self.device.clone(),
+            simd: self.simd.clone(),
             size: self.size,
             batch_size: self.batch_size,
             parameters: self.parameters,
