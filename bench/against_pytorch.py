@@ -6,10 +6,17 @@ programs' training step and single-image inference, the ratios of our images/s t
 
     cargo build --release -p advent-cli
     pip install torch segmentation-models-pytorch
-    python bench/against_pytorch.py [--pairs 3] [--iterations 3] [--set KEY=VALUE ...]
+    python bench/against_pytorch.py [--pairs 3] [--iterations 3] [--set KEY=VALUE ...] [--simd LEVEL ...]
 
 `--set` adds overrides to our side only (e.g. `--set train.batch_size=4` needs `--batch 4` for
 PyTorch's side too). The PyTorch side is `bench/pytorch_deeplab.py`.
+
+`--simd LEVEL` (repeatable: `best`, `portable`, `avx2`, `avx512`) runs our side once per level
+in each pair, with `ADVENT_SIMD` holding our kernels to it (`best`: unset; gemm's products
+pick their own extension either way), each against the pair's one PyTorch run; it prints each
+level's medians and, from the second level on, their ratio to the first level's. On an AVX-512
+machine, `--simd best --simd avx2` measures how far the AVX2 path is from the AVX-512 one.
+A level the report does not confirm (the machine lacks it) stops the script.
 """
 import argparse
 import json
@@ -24,15 +31,15 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def run_rss(cmd):
-    """Runs cmd and returns (stdout, peak RSS of that process in MB)."""
+def run_rss(cmd, env=None):
+    """Runs cmd (in env, else ours) and returns (stdout, peak RSS of that process in MB)."""
     pid = os.fork()
     if pid == 0:
         fd = os.open(tmp_out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
         os.dup2(fd, 1)
         err = os.open(os.devnull, os.O_WRONLY)
         os.dup2(err, 2)
-        os.execvp(cmd[0], cmd)
+        os.execvpe(cmd[0], cmd, os.environ if env is None else env)
     _, status, usage = os.wait4(pid, 0)
     if os.waitstatus_to_exitcode(status) != 0:
         sys.exit(f"{' '.join(cmd)} failed: rerun it by hand to see why")
@@ -50,7 +57,10 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--cli", default=os.path.join(ROOT, "target", "release", "advent-cli"))
     ap.add_argument("--set", action="append", default=[], help="extra override for our side")
+    ap.add_argument("--simd", action="append", choices=["best", "portable", "avx2", "avx512"],
+                    help="a level for our kernels (repeatable; default: best)")
     args = ap.parse_args()
+    levels = args.simd or ["best"]
     if not os.path.exists(args.cli):
         sys.exit(f"{args.cli} not found: run `cargo build --release -p advent-cli` first")
     report = os.path.join(tempfile.gettempdir(), f"against_pytorch_{os.getpid()}.json")
@@ -60,26 +70,45 @@ def main():
         ours_cmd += ["--set", s]
     torch_cmd = [sys.executable, os.path.join(HERE, "pytorch_deeplab.py"), str(args.batch), str(args.iterations),
                  str(max(5, args.iterations))]
-    rows = []
-    print(f"{'pair':>4}  {'ours step':>9}  {'torch step':>10}  {'train x':>7}  {'ours inf':>8}  {'torch inf':>9}"
-          f"  {'infer x':>7}  {'ours RSS':>8}  {'torch RSS':>9}")
+    rows = {level: [] for level in levels}
+    print(f"{'pair':>4}  {'simd':>8}  {'ours step':>9}  {'torch step':>10}  {'train x':>7}  {'ours inf':>8}"
+          f"  {'torch inf':>9}  {'infer x':>7}  {'ours RSS':>8}  {'torch RSS':>9}")
     for pair in range(1, args.pairs + 1):
-        _, ours_rss = run_rss(ours_cmd)
-        with open(report) as f:
-            ours = json.load(f)
+        ours = {}
+        for level in levels:
+            env = {k: v for k, v in os.environ.items() if k != "ADVENT_SIMD"}
+            if level != "best":
+                env["ADVENT_SIMD"] = level
+            _, rss = run_rss(ours_cmd, env)
+            with open(report) as f:
+                ours[level] = (json.load(f), rss)
+            ran = ours[level][0].get("simd")
+            if level != "best" and ran != level:
+                sys.exit(f"asked for our kernels at {level}, the report says they ran at {ran}: this "
+                         "machine lacks it (or the binary is older than the report's `simd` field)")
         text, torch_rss = run_rss(torch_cmd)
         m = re.search(r"train step ([0-9.]+) s .*inference ([0-9.]+) ms", text)
         if not m:
             sys.exit(f"could not read PyTorch's figures from: {text!r}")
         t_step, t_inf = float(m.group(1)), float(m.group(2)) / 1e3
-        o_step, o_inf = ours["train_step_s"], ours["inference_s"]
-        row = (t_step / o_step, t_inf / o_inf, ours_rss / torch_rss)
-        rows.append(row)
-        print(f"{pair:>4}  {o_step:>8.3f}s  {t_step:>9.3f}s  {row[0]:>7.2f}  {o_inf * 1e3:>6.1f}ms  {t_inf * 1e3:>7.1f}ms"
-              f"  {row[1]:>7.2f}  {ours_rss:>6.0f}MB  {torch_rss:>7.0f}MB")
-    med = [statistics.median(r[i] for r in rows) for i in range(3)]
-    print(f"median of {len(rows)} pairs: training {med[0]:.2f}x PyTorch's images/s, inference {med[1]:.2f}x its "
-          f"frames/s, peak RSS {med[2]:.2f}x its")
+        for level in levels:
+            got, ours_rss = ours[level]
+            o_step, o_inf = got["train_step_s"], got["inference_s"]
+            row = (t_step / o_step, t_inf / o_inf, ours_rss / torch_rss)
+            rows[level].append(row)
+            ran = got.get("simd") or "?"
+            print(f"{pair:>4}  {ran:>8}  {o_step:>8.3f}s  {t_step:>9.3f}s  {row[0]:>7.2f}  {o_inf * 1e3:>6.1f}ms"
+                  f"  {t_inf * 1e3:>7.1f}ms  {row[1]:>7.2f}  {ours_rss:>6.0f}MB  {torch_rss:>7.0f}MB")
+    meds = {}
+    for level in levels:
+        med = [statistics.median(r[i] for r in rows[level]) for i in range(3)]
+        meds[level] = med
+        print(f"{level}: median of {args.pairs} pairs: training {med[0]:.2f}x PyTorch's images/s, inference "
+              f"{med[1]:.2f}x its frames/s, peak RSS {med[2]:.2f}x its")
+    first = levels[0]
+    for level in levels[1:]:
+        a, b = meds[first], meds[level]
+        print(f"{level} against {first}: training ratio {b[0] / a[0]:.2f}x, inference ratio {b[1] / a[1]:.2f}x")
     for path in (report, tmp_out):
         if os.path.exists(path):
             os.remove(path)
