@@ -267,7 +267,7 @@ fn bench_reports_the_cost_of_a_config() {
     assert_eq!((v["base"]["iterations"].as_u64(), v["other"]["iterations"].as_u64()), (Some(2), Some(2)), "{v}");
     // Not forced here, the kernels ran at the level this process would: the best there is, or
     // the one an inherited ADVENT_SIMD names.
-    let level = advent_nn::simd::current().name();
+    let level = advent_nn::simd::current_name();
     assert_eq!((v["base"]["simd"].as_str(), v["other"]["simd"].as_str()), (Some(level), Some(level)), "{v}");
     let mut bad = vec!["bench", "--iterations", "1", "--against", "reg.kind=most"];
     bad.extend_from_slice(TINY);

@@ -8,8 +8,9 @@
 //! adapters may stay calls into baseline code, so kernels use `for` loops.
 //!
 //! [`pool`] builds a rayon pool whose threads run every kernel at one [`Level`]: the tests
-//! compare the AVX2 and AVX-512 paths with the portable one through it ([`levels_to_test`]).
-//! With the `emulate` feature there is one more level for them, [`Level::Emulated512`]:
+//! compare the AVX2 and AVX-512 paths with the portable one through it. With the `emulate`
+//! feature, which advent-unfold's tests turn on (so a workspace test run has it), there is
+//! one more level for them, [`Level::Emulated512`] in [`levels_to_test`]:
 //! AVX-512's 16 lanes in portable code, so that the lane-width logic of kernels written with
 //! pulp's vector types (advent-unfold's products and reductions) runs at that width on
 //! machines without AVX-512. The environment
@@ -120,9 +121,20 @@ fn runs_here(level: Level) -> bool {
     arch(level).is_some() || (cfg!(feature = "emulate") && level == Level::Emulated512)
 }
 
-/// The level kernels run at on this thread: the forced one, else the best available.
+/// The level kernels run at on this thread: the forced one, else the best available. Off
+/// x86 the unforced dispatch is pulp's own pick for the machine (NEON on aarch64), which has
+/// no [`Level`]: this says `Portable` there, [`current_name`] says `native`.
 pub fn current() -> Level {
     forced().unwrap_or_else(|| *available().last().unwrap_or(&Level::Portable))
+}
+
+/// What kernels run at on this thread, for reports: [`Level::name`] of [`current`], except
+/// `native` for pulp's own pick off x86 when nothing is forced.
+pub fn current_name() -> &'static str {
+    match forced() {
+        None if !cfg!(any(target_arch = "x86", target_arch = "x86_64")) => "native",
+        _ => current().name(),
+    }
 }
 
 /// Why [`pool`] failed.
@@ -291,7 +303,9 @@ impl<T: Copy + PartialOrd> WithSimd for ArgmaxBlock<'_, T> {
 
 #[cfg(test)]
 mod tests {
-    use super::{argmax_channels, current, exp_f32, exp_f32_in_range, levels_to_test, pool, Level, PoolError};
+    use super::{
+        argmax_channels, current, current_name, exp_f32, exp_f32_in_range, levels_to_test, pool, Level, PoolError,
+    };
 
     /// The first index of the largest value per position, by a plain loop over the positions.
     fn by_hand(x: &[f32], b: usize, c: usize, p: usize) -> Vec<u32> {
@@ -342,7 +356,9 @@ mod tests {
         assert_eq!(levels[0], Level::Portable);
         assert_eq!(levels.contains(&Level::Emulated512), cfg!(feature = "emulate"));
         for &level in &levels {
-            assert_eq!(pool(level, 1).expect("a pool").install(current), level);
+            let pool = pool(level, 1).expect("a pool");
+            assert_eq!(pool.install(current), level);
+            assert_eq!(pool.install(current_name), level.name());
         }
         for level in [Level::Avx2, Level::Avx512, Level::Emulated512] {
             if !levels.contains(&level) {

@@ -83,8 +83,9 @@ pub struct BenchReport {
     /// The device, in candle's words.
     pub device: String,
     /// On a CPU, the vector extension our kernels ran at (`portable`, `avx2`, `avx512`: the
-    /// best the machine has, or the one `ADVENT_SIMD` forced; gemm's products pick their own);
-    /// none on a GPU. Absent from reports written before it was recorded.
+    /// best the machine has, or the one `ADVENT_SIMD` forced; `native` off x86, pulp's pick;
+    /// gemm's products pick their own); none on a GPU. Absent from reports written before it
+    /// was recorded.
     #[serde(default)]
     pub simd: Option<String>,
     /// `[height, width]`.
@@ -159,7 +160,7 @@ impl Timed {
             classes_per_image,
             label_kind,
             device: format!("{:?}", dev.location()),
-            simd: dev.is_cpu().then(|| advent_nn::simd::current().name().to_string()),
+            simd: dev.is_cpu().then(|| advent_nn::simd::current_name().to_string()),
             size: [h, w],
             batch_size: b,
             parameters: counts.params,
