@@ -12,11 +12,13 @@ programs' training step and single-image inference, the ratios of our images/s t
 PyTorch's side too). The PyTorch side is `bench/pytorch_deeplab.py`.
 
 `--simd LEVEL` (repeatable: `best`, `portable`, `avx2`, `avx512`) runs our side once per level
-in each pair, with `ADVENT_SIMD` holding our kernels to it (`best`: unset; gemm's products
-pick their own extension either way), each against the pair's one PyTorch run; it prints each
-level's medians and, from the second level on, their ratio to the first level's. On an AVX-512
-machine, `--simd best --simd avx2` measures how far the AVX2 path is from the AVX-512 one.
-A level the report does not confirm (the machine lacks it) stops the script.
+in each pair, the levels taking turns at going first, with `ADVENT_SIMD` holding our kernels
+to it (`best`: unset, an inherited one dropped; gemm's products pick their own extension
+either way), each against the pair's one PyTorch run; it prints each level's medians and,
+from the second level on, the median and range over the pairs of its images/s and frames/s
+over the first level's in the same pair. On an AVX-512 machine, `--simd best --simd avx2`
+measures how far the AVX2 path is from the AVX-512 one. A level the machine lacks (the smoke
+preset's report, run first, does not confirm it) stops the script.
 """
 import argparse
 import json
@@ -60,10 +62,44 @@ def main():
     ap.add_argument("--simd", action="append", choices=["best", "portable", "avx2", "avx512"],
                     help="a level for our kernels (repeatable; default: best)")
     args = ap.parse_args()
-    levels = args.simd or ["best"]
+    levels = list(dict.fromkeys(args.simd or ["best"]))
     if not os.path.exists(args.cli):
         sys.exit(f"{args.cli} not found: run `cargo build --release -p advent-cli` first")
     report = os.path.join(tempfile.gettempdir(), f"against_pytorch_{os.getpid()}.json")
+    try:
+        compare(args, levels, report)
+    finally:
+        for path in (report, tmp_out):
+            if os.path.exists(path):
+                os.remove(path)
+
+
+def env_for(level):
+    """Our environment with ADVENT_SIMD holding our kernels to `level` (`best`: none, an
+    inherited one dropped)."""
+    env = {k: v for k, v in os.environ.items() if k != "ADVENT_SIMD"}
+    if level != "best":
+        env["ADVENT_SIMD"] = level
+    return env
+
+
+def spread(values):
+    """`median (smallest-largest)` of ratios."""
+    return f"{statistics.median(values):.2f}x ({min(values):.2f}-{max(values):.2f})"
+
+
+def compare(args, levels, report):
+    # A forced level the machine lacks falls back to the best one, which the report would
+    # say: find out on the smoke preset before the long runs.
+    for level in levels:
+        if level == "best":
+            continue
+        run_rss([args.cli, "bench", "--preset", "smoke", "--iterations", "1", "--json", report], env_for(level))
+        with open(report) as f:
+            ran = json.load(f).get("simd")
+        if ran != level:
+            sys.exit(f"asked for our kernels at {level}, the report says they ran at {ran}: this machine "
+                     "lacks it (or the binary is older than the report's `simd` field)")
     ours_cmd = [args.cli, "bench", "--preset", "paper", "--set", "lsm.enabled=false", "--set", "reg.kind=none",
                 "--set", f"train.batch_size={args.batch}", "--iterations", str(args.iterations), "--json", report]
     for s in args.set:
@@ -71,21 +107,18 @@ def main():
     torch_cmd = [sys.executable, os.path.join(HERE, "pytorch_deeplab.py"), str(args.batch), str(args.iterations),
                  str(max(5, args.iterations))]
     rows = {level: [] for level in levels}
-    print(f"{'pair':>4}  {'simd':>8}  {'ours step':>9}  {'torch step':>10}  {'train x':>7}  {'ours inf':>8}"
+    # Per pair, each level's images/s and frames/s over the first level's.
+    against_first = {level: [] for level in levels[1:]}
+    print(f"{'pair':>4}  {'simd':>13}  {'ours step':>9}  {'torch step':>10}  {'train x':>7}  {'ours inf':>8}"
           f"  {'torch inf':>9}  {'infer x':>7}  {'ours RSS':>8}  {'torch RSS':>9}")
     for pair in range(1, args.pairs + 1):
+        # The levels take turns at running first, so that none always follows another.
+        k = (pair - 1) % len(levels)
         ours = {}
-        for level in levels:
-            env = {k: v for k, v in os.environ.items() if k != "ADVENT_SIMD"}
-            if level != "best":
-                env["ADVENT_SIMD"] = level
-            _, rss = run_rss(ours_cmd, env)
+        for level in levels[k:] + levels[:k]:
+            _, rss = run_rss(ours_cmd, env_for(level))
             with open(report) as f:
                 ours[level] = (json.load(f), rss)
-            ran = ours[level][0].get("simd")
-            if level != "best" and ran != level:
-                sys.exit(f"asked for our kernels at {level}, the report says they ran at {ran}: this "
-                         "machine lacks it (or the binary is older than the report's `simd` field)")
         text, torch_rss = run_rss(torch_cmd)
         m = re.search(r"train step ([0-9.]+) s .*inference ([0-9.]+) ms", text)
         if not m:
@@ -96,23 +129,20 @@ def main():
             o_step, o_inf = got["train_step_s"], got["inference_s"]
             row = (t_step / o_step, t_inf / o_inf, ours_rss / torch_rss)
             rows[level].append(row)
+            if level != levels[0]:
+                base = ours[levels[0]][0]
+                against_first[level].append((base["train_step_s"] / o_step, base["inference_s"] / o_inf))
             ran = got.get("simd") or "?"
-            print(f"{pair:>4}  {ran:>8}  {o_step:>8.3f}s  {t_step:>9.3f}s  {row[0]:>7.2f}  {o_inf * 1e3:>6.1f}ms"
+            label = ran if level == ran else f"{level}->{ran}"
+            print(f"{pair:>4}  {label:>13}  {o_step:>8.3f}s  {t_step:>9.3f}s  {row[0]:>7.2f}  {o_inf * 1e3:>6.1f}ms"
                   f"  {t_inf * 1e3:>7.1f}ms  {row[1]:>7.2f}  {ours_rss:>6.0f}MB  {torch_rss:>7.0f}MB")
-    meds = {}
     for level in levels:
         med = [statistics.median(r[i] for r in rows[level]) for i in range(3)]
-        meds[level] = med
         print(f"{level}: median of {args.pairs} pairs: training {med[0]:.2f}x PyTorch's images/s, inference "
               f"{med[1]:.2f}x its frames/s, peak RSS {med[2]:.2f}x its")
-    first = levels[0]
-    for level in levels[1:]:
-        a, b = meds[first], meds[level]
-        print(f"{level} against {first}: training ratio {b[0] / a[0]:.2f}x, inference ratio {b[1] / a[1]:.2f}x")
-    for path in (report, tmp_out):
-        if os.path.exists(path):
-            os.remove(path)
-
+    for level, pairs in against_first.items():
+        print(f"{level} against {levels[0]}, per pair (median, range): training {spread([p[0] for p in pairs])} "
+              f"the images/s, inference {spread([p[1] for p in pairs])} the frames/s")
 
 if __name__ == "__main__":
     main()
