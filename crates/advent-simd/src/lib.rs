@@ -57,6 +57,10 @@ impl Level {
     }
 }
 
+/// The levels of real vector extensions, narrowest first: what a machine may run and
+/// `ADVENT_SIMD` may name ([`Level::Emulated512`] is neither).
+const MACHINE_LEVELS: [Level; 3] = [Level::Portable, Level::Avx2, Level::Avx512];
+
 thread_local! {
     /// The level this thread's kernels are held to ([`pool`]); none: the best there is.
     static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
@@ -68,7 +72,7 @@ fn from_env() -> Option<Level> {
     *LEVEL.get_or_init(|| {
         let v = std::env::var("ADVENT_SIMD").ok()?;
         let asked = v.to_ascii_lowercase();
-        let named = [Level::Portable, Level::Avx2, Level::Avx512].into_iter().find(|l| l.name() == asked);
+        let named = MACHINE_LEVELS.into_iter().find(|l| l.name() == asked);
         let Some(level) = named else {
             eprintln!("ADVENT_SIMD={v}: not one of portable, avx2, avx512; using the best level");
             return None;
@@ -103,7 +107,7 @@ fn arch(level: Level) -> Option<pulp::Arch> {
 
 /// The levels this machine can run, portable first.
 pub fn available() -> Vec<Level> {
-    [Level::Portable, Level::Avx2, Level::Avx512].into_iter().filter(|&l| arch(l).is_some()).collect()
+    MACHINE_LEVELS.into_iter().filter(|&l| arch(l).is_some()).collect()
 }
 
 /// The levels a test should run its kernels at: [`available`], then [`Level::Emulated512`]
