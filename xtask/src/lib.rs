@@ -10,6 +10,8 @@
 //!   moments and resumed must end byte-identical to an uninterrupted one.
 //! - `cuda-build`: the `cuda` feature built without a GPU or a CUDA toolkit, from NVIDIA's
 //!   PyPI wheels ([`cuda`]).
+//! - `test-avx512`: the SIMD level tests on an emulated AVX-512 CPU (Bochs), for machines
+//!   without one ([`avx512`]).
 //! - `ci`: what `.ci/run` runs.
 //!
 //! What the grid is (presets, rows, the paper's numbers and claims) is written once, in
@@ -17,6 +19,7 @@
 //! `advent-cli`, never in this process, and this crate reads configs and run folders
 //! through advent-train's own types.
 
+pub mod avx512;
 pub mod compare;
 pub mod cuda;
 pub mod grid;

@@ -51,6 +51,24 @@ enum Task {
         #[arg(long)]
         no_tests: bool,
     },
+    /// Run the tests that hold our kernels to each vector level on an emulated AVX-512 CPU
+    /// (Bochs as a Skylake-X, booting Debian's kernel), for machines without AVX-512. Needs
+    /// Debian's bochs, bochsbios, vgabios, xorriso, isolinux, syslinux-common and
+    /// busybox-static; about seven minutes on one core.
+    TestAvx512 {
+        /// The working folder (kernel, initramfs, ISO image, Bochs' log, the guest's console).
+        #[arg(long, default_value = "target/test-avx512")]
+        work: PathBuf,
+        /// The Linux kernel image to boot (default: Debian's, by apt-get download).
+        #[arg(long, value_name = "PATH")]
+        kernel: Option<PathBuf>,
+        /// Bochs' CPU model (an AVX-512 one).
+        #[arg(long, default_value = "corei7_skylake_x")]
+        cpu: String,
+        /// The longest the emulation may run, in seconds.
+        #[arg(long, default_value_t = 3600)]
+        timeout_s: u64,
+    },
     /// Kill smoke runs at random moments, resume them, and check that each ends
     /// byte-identical to an uninterrupted run (docs/RELIABILITY.md).
     KillResume {
@@ -154,6 +172,9 @@ fn main() -> Result<()> {
         Task::Compare { grid } => xtask::compare_cmd(&grid.options()),
         Task::CudaBuild { venv, target_dir, compute_cap, no_tests } => {
             xtask::cuda::cuda_build(&xtask::cuda::CudaOptions { venv, target_dir, compute_cap, tests: !no_tests })
+        }
+        Task::TestAvx512 { work, kernel, cpu, timeout_s } => {
+            xtask::avx512::test_avx512(&xtask::avx512::Avx512Options { work, kernel, cpu, timeout_s })
         }
         Task::KillResume { runs, kills, seed, out, sets, advent_cli } => {
             let opts = xtask::kill::KillOptions {
