@@ -11,15 +11,15 @@
 //! tests' lines are echoed, and the run passes when the probe (advent-simd's `levels`
 //! example) reports `avx512` and every binary exits 0.
 //!
-//! Two details of Bochs 2.7 make the kernel's command line longer than usual: it reports the
-//! protection-key state's XSAVE size as 0 and a compacted XSAVE size where Linux expects the
-//! standard one, and Linux then turns XSAVE off altogether (no AVX at all); `clearcpuid=`
-//! takes PKU and XSAVEC/XSAVES away, so the kernel saves the AVX-512 state in the standard
-//! format. Its Tiger Lake model hangs Debian's 6.1 kernel early in boot; the Skylake-X model
-//! boots it in about three minutes on one core.
+//! The kernel's command line carries `clearcpuid=` for PKU, OSPKE, XSAVEC and XSAVES. Bochs
+//! 2.7's Tiger Lake model reports the protection-key state's XSAVE size as 0 and a compacted
+//! XSAVE size where Linux expects the standard one, and Linux then turns XSAVE off (no AVX at
+//! all); without those features the kernel saves the AVX-512 state in the standard format.
+//! That model then hangs bookworm's 6.1 kernel early in boot anyway, so the default is the
+//! Skylake-X model, which boots it; the arguments stay (it was not tried without them).
 //!
-//! Emulation is slow (about a hundred times slower than the host), so the guest runs only the
-//! level tests and advent-unfold's quicker kernel tests ([`BINARIES`]).
+//! Emulation is slow, so the guest runs only the level tests and advent-unfold's quicker
+//! kernel tests ([`BINARIES`]).
 
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -65,18 +65,24 @@ const BINARIES: [Binary; 7] = [
     Binary { package: "advent-unfold", kind: "test", target: "bd" },
 ];
 
-/// The files the ISO image needs from the host, with the Debian package that has each.
-const HOST_FILES: [(&str, &str); 4] = [
-    ("/usr/lib/ISOLINUX/isolinux.bin", "isolinux"),
-    ("/usr/lib/syslinux/modules/bios/ldlinux.c32", "syslinux-common"),
-    ("/usr/share/bochs/BIOS-bochs-latest", "bochsbios"),
-    ("/usr/share/vgabios/vgabios.bin", "vgabios"),
-];
+/// The boot loader the ISO image carries, in Debian's places.
+const ISOLINUX: &str = "/usr/lib/ISOLINUX/isolinux.bin";
+const LDLINUX: &str = "/usr/lib/syslinux/modules/bios/ldlinux.c32";
+/// The emulated machine's BIOS and VGA BIOS.
+const BIOS: &str = "/usr/share/bochs/BIOS-bochs-latest";
+const VGABIOS: &str = "/usr/share/vgabios/vgabios.bin";
+
+/// The files the run needs from the host, with the Debian package that has each.
+const HOST_FILES: [(&str, &str); 4] =
+    [(ISOLINUX, "isolinux"), (LDLINUX, "syslinux-common"), (BIOS, "bochsbios"), (VGABIOS, "vgabios")];
 
 /// The kernel's command line (see the module's doc for `clearcpuid`: PKU, OSPKE, XSAVEC and
 /// XSAVES by their bit numbers, which Linux 6.1 takes where later kernels also take names).
 const CMDLINE: &str = "console=ttyS0,115200 loglevel=3 mitigations=off clearcpuid=515,516,321,323 \
                        nokaslr tsc=reliable no_timer_check rdinit=/init";
+
+/// The initramfs' top-level folders: busybox's links, the mount points, the test binaries.
+const TOP_DIRS: [&str; 6] = ["bin", "dev", "proc", "sys", "tmp", "t"];
 
 /// A binary the guest runs: its name in the initramfs' `/t` and its arguments.
 pub type GuestRun = (String, Vec<String>);
@@ -156,23 +162,26 @@ fn shared_libs(elf: &Path) -> Result<Vec<PathBuf>> {
     parse_ldd(&text).with_context(|| format!("ldd {}", elf.display()))
 }
 
-/// The paths in `ldd`'s output: `name => /path (0x…)` and the loader's `/path (0x…)`; a
+/// The paths in `ldd`'s output: `name => /path (0x…)`, and the loader's `/path (0x…)` or
+/// `/path => /resolved (0x…)` (both paths kept: the binaries ask for the first); a
 /// `name => not found` is an error.
 pub fn parse_ldd(text: &str) -> Result<Vec<PathBuf>> {
     let mut libs = Vec::new();
     for line in text.lines().map(str::trim) {
-        let path = match line.split_once("=>") {
+        let (name, path) = match line.split_once("=>") {
             Some((name, rest)) => {
                 let rest = rest.trim();
                 if rest.starts_with("not found") {
                     bail!("{} not found", name.trim());
                 }
-                rest.split_whitespace().next().unwrap_or("")
+                (name.trim(), rest.split_whitespace().next().unwrap_or(""))
             }
-            None => line.split_whitespace().next().unwrap_or(""),
+            None => ("", line.split_whitespace().next().unwrap_or("")),
         };
-        if path.starts_with('/') {
-            libs.push(PathBuf::from(path));
+        for p in [name, path] {
+            if p.starts_with('/') {
+                libs.push(PathBuf::from(p));
+            }
         }
     }
     Ok(libs)
@@ -188,9 +197,11 @@ pub struct Cpio {
 
 impl Cpio {
     /// One entry: `name` without a leading `/`, `mode` with its file-type bits.
-    fn entry(&mut self, name: &str, mode: u32, body: &[u8]) {
+    fn entry(&mut self, name: &str, mode: u32, body: &[u8]) -> Result<()> {
+        let size =
+            u32::try_from(body.len()).with_context(|| format!("{name}: {} bytes, over newc's 4 GiB", body.len()))?;
         self.ino += 1;
-        let fields = [self.ino, mode, 0, 0, 1, 0, body.len() as u32, 0, 0, 0, 0, name.len() as u32 + 1, 0];
+        let fields = [self.ino, mode, 0, 0, 1, 0, size, 0, 0, 0, 0, name.len() as u32 + 1, 0];
         self.data.extend_from_slice(b"070701");
         for f in fields {
             self.data.extend_from_slice(format!("{f:08X}").as_bytes());
@@ -200,6 +211,7 @@ impl Cpio {
         self.pad();
         self.data.extend_from_slice(body);
         self.pad();
+        Ok(())
     }
 
     fn pad(&mut self) {
@@ -209,18 +221,19 @@ impl Cpio {
     }
 
     /// A directory (its parents must come first).
-    pub fn dir(&mut self, name: &str) {
-        self.entry(name, 0o040755, &[]);
+    pub fn dir(&mut self, name: &str) -> Result<()> {
+        self.entry(name, 0o040755, &[])
     }
 
     /// A regular file.
-    pub fn file(&mut self, name: &str, mode: u32, body: &[u8]) {
-        self.entry(name, 0o100000 | mode, body);
+    pub fn file(&mut self, name: &str, mode: u32, body: &[u8]) -> Result<()> {
+        self.entry(name, 0o100000 | mode, body)
     }
 
     /// The archive, with its trailer.
     pub fn finish(mut self) -> Vec<u8> {
-        self.entry("TRAILER!!!", 0, &[]);
+        // An empty body always fits.
+        let _ = self.entry("TRAILER!!!", 0, &[]);
         self.data
     }
 }
@@ -249,15 +262,20 @@ pub struct Outcome {
     pub available: Option<String>,
     /// Whether `/init` reached its end.
     pub done: bool,
+    /// The binary that began and has not ended, if any.
+    pub running: Option<String>,
 }
 
 /// Reads [`Outcome`] off the serial console's text.
 pub fn read_outcome(serial: &str) -> Outcome {
-    let mut out = Outcome { exits: Vec::new(), available: None, done: false };
+    let mut out = Outcome { exits: Vec::new(), available: None, done: false, running: None };
     for line in serial.lines().map(|l| l.trim_end_matches('\r')) {
-        if let Some(rest) = line.strip_prefix(END) {
+        if let Some(name) = line.strip_prefix(BEGIN) {
+            out.running = Some(name.trim().to_string());
+        } else if let Some(rest) = line.strip_prefix(END) {
             if let Some((name, rc)) = rest.rsplit_once(' ') {
                 out.exits.push((name.to_string(), rc.trim().parse().unwrap_or(-1)));
+                out.running = None;
             }
         } else if let Some(rest) = line.strip_prefix("available: ") {
             out.available.get_or_insert_with(|| rest.to_string());
@@ -281,8 +299,13 @@ fn debian_kernel(work: &Path) -> Result<PathBuf> {
     if let Some(k) = find(&dir) {
         return Ok(k);
     }
-    let deps =
-        Command::new("apt-cache").args(["depends", "linux-image-amd64"]).output().context("apt-cache depends")?;
+    let deps = Command::new("apt-cache")
+        .args(["depends", "linux-image-amd64"])
+        .output()
+        .context("could not run apt-cache depends linux-image-amd64")?;
+    if !deps.status.success() {
+        bail!("apt-cache depends linux-image-amd64 failed: {}", String::from_utf8_lossy(&deps.stderr));
+    }
     let deps = String::from_utf8_lossy(&deps.stdout);
     let pkg = deps
         .lines()
@@ -290,27 +313,32 @@ fn debian_kernel(work: &Path) -> Result<PathBuf> {
         .find(|p| p.starts_with("linux-image-"))
         .context("apt-cache depends linux-image-amd64 names no linux-image package")?
         .to_string();
-    std::fs::create_dir_all(&dir)?;
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     eprintln!("test-avx512: downloading {pkg}");
-    let status = Command::new("apt-get").args(["download", "-q", &pkg]).current_dir(&dir).status()?;
+    let status = Command::new("apt-get")
+        .args(["download", "-q", &pkg])
+        .current_dir(&dir)
+        .status()
+        .context("could not run apt-get download")?;
     if !status.success() {
         bail!("apt-get download {pkg} failed ({status})");
     }
-    let deb = std::fs::read_dir(&dir)?
+    let deb = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
         .flatten()
         .map(|e| e.path())
         .find(|p| p.extension().is_some_and(|e| e == "deb"))
-        .context("apt-get download left no .deb")?;
-    let status = Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&dir).status()?;
+        .with_context(|| format!("apt-get download left no .deb in {}", dir.display()))?;
+    let status = Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&dir).status().context("could not run dpkg-deb")?;
     if !status.success() {
-        bail!("dpkg-deb -x {} failed", deb.display());
+        bail!("dpkg-deb -x {} failed ({status})", deb.display());
     }
     find(&dir).with_context(|| format!("no boot/vmlinuz-* in {}", deb.display()))
 }
 
-/// The bytes of `elf` without its debug sections (`strip --strip-debug`, a quarter of the
-/// size of a test binary), or as it is where binutils' `strip` is missing: the guest reads
-/// every byte of the initramfs at emulated speed.
+/// The bytes of `elf` without its debug sections (`strip --strip-debug`), or as it is where
+/// binutils' `strip` is missing: the guest reads every byte of the initramfs at emulated
+/// speed.
 fn without_debuginfo(elf: &Path) -> Result<Vec<u8>> {
     let out = std::env::temp_dir().join(format!("advent-test-avx512-{}", std::process::id()));
     let stripped = Command::new("strip").arg("--strip-debug").arg("-o").arg(&out).arg(elf).status();
@@ -329,8 +357,9 @@ fn initramfs(binaries: &[PathBuf]) -> Result<(Vec<u8>, Vec<GuestRun>)> {
         bail!("test-avx512 needs /bin/busybox (Debian: apt-get install busybox-static)");
     }
     let mut cpio = Cpio::default();
-    for d in ["bin", "dev", "proc", "sys", "tmp", "t"] {
-        cpio.dir(d);
+    let mut dirs: Vec<String> = TOP_DIRS.iter().map(|d| d.to_string()).collect();
+    for d in &dirs {
+        cpio.dir(d)?;
     }
     let mut libs: Vec<PathBuf> = shared_libs(&busybox)?;
     for b in binaries {
@@ -338,31 +367,30 @@ fn initramfs(binaries: &[PathBuf]) -> Result<(Vec<u8>, Vec<GuestRun>)> {
     }
     libs.sort();
     libs.dedup();
-    let mut dirs: Vec<String> = Vec::new();
     for lib in &libs {
         let mut at = PathBuf::new();
         for part in lib.parent().into_iter().flat_map(|p| p.components().skip(1)) {
             at.push(part);
             let name = at.to_string_lossy().into_owned();
-            if !dirs.contains(&name) && !["bin", "dev", "proc", "sys", "tmp", "t"].contains(&name.as_str()) {
-                cpio.dir(&name);
+            if !dirs.contains(&name) {
+                cpio.dir(&name)?;
                 dirs.push(name);
             }
         }
     }
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     for lib in &libs {
-        cpio.file(lib.to_string_lossy().trim_start_matches('/'), 0o755, &read(lib)?);
+        cpio.file(lib.to_string_lossy().trim_start_matches('/'), 0o755, &read(lib)?)?;
     }
-    cpio.file("bin/busybox", 0o755, &read(&busybox)?);
+    cpio.file("bin/busybox", 0o755, &read(&busybox)?)?;
     let mut runs = Vec::new();
     for (b, path) in BINARIES.iter().zip(binaries) {
         let name = format!("{}-{}-{}", b.package, b.kind, b.target);
-        cpio.file(&format!("t/{name}"), 0o755, &without_debuginfo(path)?);
+        cpio.file(&format!("t/{name}"), 0o755, &without_debuginfo(path)?)?;
         let args = if b.kind == "example" { vec![] } else { vec!["--test-threads=1".to_string()] };
         runs.push((name, args));
     }
-    cpio.file("init", 0o755, init_script(&runs).as_bytes());
+    cpio.file("init", 0o755, init_script(&runs).as_bytes())?;
     Ok((cpio.finish(), runs))
 }
 
@@ -373,8 +401,8 @@ fn bochsrc(opts: &Avx512Options, iso: &Path, serial: &Path, log: &Path) -> Strin
     format!(
         "megs: 1024\n\
          cpu: model={cpu}, count=1, ips=200000000\n\
-         romimage: file=/usr/share/bochs/BIOS-bochs-latest\n\
-         vgaromimage: file=/usr/share/vgabios/vgabios.bin\n\
+         romimage: file={BIOS}\n\
+         vgaromimage: file={VGABIOS}\n\
          display_library: rfb, options=\"timeout=0\"\n\
          ata0-master: type=cdrom, path={iso}, status=inserted\n\
          boot: cdrom\n\
@@ -390,6 +418,11 @@ fn bochsrc(opts: &Avx512Options, iso: &Path, serial: &Path, log: &Path) -> Strin
     )
 }
 
+/// Writes `bytes` to `path`, naming it on failure.
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
 /// `cargo xtask test-avx512`.
 pub fn test_avx512(opts: &Avx512Options) -> Result<()> {
     need_tool("bochs", "bochs")?;
@@ -401,7 +434,7 @@ pub fn test_avx512(opts: &Avx512Options) -> Result<()> {
         }
     }
     std::fs::create_dir_all(&opts.work).with_context(|| format!("creating {}", opts.work.display()))?;
-    let work = opts.work.canonicalize()?;
+    let work = opts.work.canonicalize().with_context(|| format!("resolving {}", opts.work.display()))?;
     let kernel = match &opts.kernel {
         Some(k) => k.clone(),
         None => debian_kernel(&work)?,
@@ -411,17 +444,19 @@ pub fn test_avx512(opts: &Avx512Options) -> Result<()> {
     let tree = work.join("iso");
     let boot = tree.join("isolinux");
     if tree.exists() {
-        std::fs::remove_dir_all(&tree)?;
+        std::fs::remove_dir_all(&tree).with_context(|| format!("removing {}", tree.display()))?;
     }
-    std::fs::create_dir_all(&boot)?;
-    std::fs::write(boot.join("initrd"), &archive)?;
+    std::fs::create_dir_all(&boot).with_context(|| format!("creating {}", boot.display()))?;
+    write(&boot.join("initrd"), &archive)?;
     std::fs::copy(&kernel, boot.join("vmlinuz")).with_context(|| format!("copying {}", kernel.display()))?;
-    for (file, _) in &HOST_FILES[..2] {
-        std::fs::copy(file, boot.join(Path::new(file).file_name().unwrap_or_default()))?;
+    for file in [ISOLINUX, LDLINUX] {
+        let to = boot.join(Path::new(file).file_name().unwrap_or_default());
+        std::fs::copy(file, &to).with_context(|| format!("copying {file} to {}", to.display()))?;
     }
-    std::fs::write(
-        boot.join("isolinux.cfg"),
-        format!("SERIAL 0 115200\nDEFAULT t\nPROMPT 0\nTIMEOUT 1\nLABEL t\n  KERNEL vmlinuz\n  APPEND initrd=initrd {CMDLINE}\n"),
+    write(
+        &boot.join("isolinux.cfg"),
+        format!("SERIAL 0 115200\nDEFAULT t\nPROMPT 0\nTIMEOUT 1\nLABEL t\n  KERNEL vmlinuz\n  APPEND initrd=initrd {CMDLINE}\n")
+            .as_bytes(),
     )?;
     let iso = work.join("boot.iso");
     let status = Command::new("xorriso")
@@ -439,7 +474,7 @@ pub fn test_avx512(opts: &Avx512Options) -> Result<()> {
     for f in [&serial, &log] {
         let _ = std::fs::remove_file(f);
     }
-    std::fs::write(&rc, bochsrc(opts, &iso, &serial, &log))?;
+    write(&rc, bochsrc(opts, &iso, &serial, &log).as_bytes())?;
     eprintln!(
         "test-avx512: booting {} on Bochs' {} ({} MiB initramfs); the guest's console is {}",
         kernel.display(),
@@ -456,64 +491,109 @@ pub fn test_avx512(opts: &Avx512Options) -> Result<()> {
 fn emulate(rc: &Path, serial: &Path, log: &Path, limit: Duration) -> Result<Outcome> {
     // Debian's Bochs has its debugger built in, which stops before the first instruction:
     // "c" on its standard input continues, and the end of input quits it later.
-    let mut child = Command::new("bochs")
-        .args(["-q", "-f"])
-        .arg(rc)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .context("could not start bochs")?;
-    if let Some(mut stdin) = child.stdin.take() {
+    let mut bochs = Bochs(
+        Command::new("bochs")
+            .args(["-q", "-f"])
+            .arg(rc)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .context("could not start bochs")?,
+    );
+    if let Some(mut stdin) = bochs.0.stdin.take() {
         use std::io::Write;
-        stdin.write_all(b"c\n")?;
+        stdin.write_all(b"c\n").context("writing to bochs' standard input")?;
     }
     let start = Instant::now();
-    let (mut seen, mut text, mut pending, mut last_note) = (0u64, String::new(), String::new(), Instant::now());
-    let result = loop {
-        std::thread::sleep(Duration::from_secs(2));
-        if let Ok(mut f) = std::fs::File::open(serial) {
-            f.seek(SeekFrom::Start(seen))?;
-            let mut more = Vec::new();
-            f.read_to_end(&mut more)?;
-            seen += more.len() as u64;
-            pending.push_str(&String::from_utf8_lossy(&more));
-            while let Some(i) = pending.find('\n') {
-                let line: String = pending.drain(..=i).collect();
-                let l = line.trim_end();
-                if echoed(l) {
-                    eprintln!("  {l}");
-                }
-                text.push_str(l);
-                text.push('\n');
+    let (mut console, mut seen, mut last_note) = (Console::default(), 0u64, Instant::now());
+    let mut read_more = |console: &mut Console| -> Result<()> {
+        let Ok(mut f) = std::fs::File::open(serial) else { return Ok(()) };
+        let mut more = Vec::new();
+        f.seek(SeekFrom::Start(seen))
+            .and_then(|_| f.read_to_end(&mut more))
+            .with_context(|| format!("reading {}", serial.display()))?;
+        seen += more.len() as u64;
+        for line in console.push(&more) {
+            if echoed(&line) {
+                eprintln!("  {line}");
             }
         }
-        let outcome = read_outcome(&text);
+        Ok(())
+    };
+    loop {
+        std::thread::sleep(Duration::from_secs(2));
+        read_more(&mut console)?;
+        let outcome = read_outcome(&console.text);
         if outcome.done {
-            break Ok(outcome);
+            return Ok(outcome);
         }
-        if let Some(status) = child.try_wait()? {
-            break if outcome.exits.is_empty() {
-                Err(anyhow::anyhow!("bochs stopped ({status}) before the tests ran; see {}", log.display()))
-            } else {
-                Ok(outcome)
-            };
+        if let Some(status) = bochs.0.try_wait().context("waiting for bochs")? {
+            // What the guest wrote just before Bochs stopped, and a last line with no newline.
+            read_more(&mut console)?;
+            console.finish();
+            let outcome = read_outcome(&console.text);
+            if outcome.exits.is_empty() && outcome.running.is_none() {
+                bail!("bochs stopped ({status}) before the tests ran; see {}", log.display());
+            }
+            return Ok(outcome);
         }
         if start.elapsed() > limit {
-            break Err(anyhow::anyhow!(
-                "the emulation ran past {} s; the guest's console so far is {}",
-                limit.as_secs(),
-                serial.display()
-            ));
+            let at = outcome.running.map(|r| format!(", in {r}")).unwrap_or_default();
+            bail!("the emulation ran past {} s{at}; the guest's console is {}", limit.as_secs(), serial.display());
         }
         if last_note.elapsed() > Duration::from_secs(60) {
             eprintln!("test-avx512: {} min in emulation", start.elapsed().as_secs() / 60);
             last_note = Instant::now();
         }
-    };
-    let _ = child.kill();
-    let _ = child.wait();
-    result
+    }
+}
+
+/// The Bochs process, killed when this is dropped (on every way out of [`emulate`]).
+struct Bochs(std::process::Child);
+
+impl Drop for Bochs {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The guest's console as whole lines: bytes come in arbitrary pieces, and a line is decoded
+/// once it is complete, so that a character split between two reads stays whole.
+#[derive(Default)]
+pub struct Console {
+    pending: Vec<u8>,
+    /// Every complete line so far, each ending in `\n`, without carriage returns.
+    pub text: String,
+}
+
+impl Console {
+    /// Adds `bytes`, returning the lines they complete.
+    pub fn push(&mut self, bytes: &[u8]) -> Vec<String> {
+        self.pending.extend_from_slice(bytes);
+        let mut lines = Vec::new();
+        while let Some(i) = self.pending.iter().position(|&b| b == b'\n') {
+            let raw: Vec<u8> = self.pending.drain(..=i).collect();
+            lines.push(self.take(&raw));
+        }
+        lines
+    }
+
+    /// Ends the text with the last line, if it had no newline.
+    pub fn finish(&mut self) {
+        if !self.pending.is_empty() {
+            let raw = std::mem::take(&mut self.pending);
+            self.take(&raw);
+        }
+    }
+
+    fn take(&mut self, raw: &[u8]) -> String {
+        let line = String::from_utf8_lossy(raw).trim_end().to_string();
+        self.text.push_str(&line);
+        self.text.push('\n');
+        line
+    }
 }
 
 /// Whether a line of the guest's console is one of the tests' (echoed as progress).
@@ -557,7 +637,7 @@ mod tests {
     #[test]
     fn cpio_newc_by_hand() {
         let mut c = Cpio::default();
-        c.file("ab", 0o644, b"xyz");
+        c.file("ab", 0o644, b"xyz").unwrap();
         let data = c.finish();
         let mut want = b"070701".to_vec();
         for f in ["00000001", "000081A4", "00000000", "00000000", "00000001", "00000000", "00000003"] {
@@ -586,8 +666,26 @@ mod tests {
             [PathBuf::from("/lib/x86_64-linux-gnu/libc.so.6"), PathBuf::from("/lib64/ld-linux-x86-64.so.2")]
         );
         assert!(parse_ldd("\tstatically linked\n").unwrap().is_empty());
+        let loader = parse_ldd("\t/lib64/ld-linux-x86-64.so.2 => /usr/lib64/ld-linux-x86-64.so.2 (0x7f)\n").unwrap();
+        assert_eq!(
+            loader,
+            [PathBuf::from("/lib64/ld-linux-x86-64.so.2"), PathBuf::from("/usr/lib64/ld-linux-x86-64.so.2")]
+        );
         let missing = parse_ldd("\tlibfoo.so.1 => not found\n").unwrap_err();
         assert!(missing.to_string().contains("libfoo.so.1"));
+    }
+
+    /// Bytes in pieces become whole lines: a carriage return dropped, a character split
+    /// between two reads kept whole, a last line without a newline kept by `finish`.
+    #[test]
+    fn console_lines() {
+        let mut c = Console::default();
+        assert!(c.push(b"ab").is_empty());
+        assert_eq!(c.push(b"c\r\nd\xc3"), ["abc"]);
+        assert_eq!(c.push(b"\xa9\n"), ["d\u{e9}"]);
+        assert!(c.push(b"tail").is_empty());
+        c.finish();
+        assert_eq!(c.text, "abc\nd\u{e9}\ntail\n");
     }
 
     #[test]
@@ -610,8 +708,9 @@ mod tests {
         assert!(o.done);
         let err = judge(&o, &runs, Path::new("s")).unwrap_err().to_string();
         assert!(err.contains("b failed (exit 101)") && !err.contains("a "), "{err}");
-        let partial = read_outcome("available: portable avx2 avx512\nADVENT-END a 0\n");
+        let partial = read_outcome("available: portable avx2 avx512\nADVENT-END a 0\nADVENT-BEGIN b\ntest x ... ok\n");
         assert!(!partial.done);
+        assert_eq!(partial.running.as_deref(), Some("b"));
         assert!(judge(&partial, &runs, Path::new("s")).unwrap_err().to_string().contains("b did not finish"));
         let no512 = read_outcome("available: portable avx2\nADVENT-END a 0\nADVENT-END b 0\nADVENT-DONE\n");
         assert!(judge(&no512, &runs, Path::new("s")).unwrap_err().to_string().contains("cannot run at avx512"));

@@ -54,7 +54,7 @@ enum Task {
     /// Run the tests that hold our kernels to each vector level on an emulated AVX-512 CPU
     /// (Bochs as a Skylake-X, booting Debian's kernel), for machines without AVX-512. Needs
     /// Debian's bochs, bochsbios, vgabios, xorriso, isolinux, syslinux-common and
-    /// busybox-static; about seven minutes on one core.
+    /// busybox-static; minutes of emulation on one core.
     TestAvx512 {
         /// The working folder (kernel, initramfs, ISO image, Bochs' log, the guest's console).
         #[arg(long, default_value = "target/test-avx512")]
