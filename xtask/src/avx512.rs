@@ -12,11 +12,11 @@
 //! example) reports `avx512` and every binary exits 0.
 //!
 //! The kernel's command line carries `clearcpuid=` for PKU, OSPKE, XSAVEC and XSAVES. Bochs
-//! 2.7's Tiger Lake model reports the protection-key state's XSAVE size as 0 and a compacted
-//! XSAVE size where Linux expects the standard one, and Linux then turns XSAVE off (no AVX at
-//! all); without those features the kernel saves the AVX-512 state in the standard format.
-//! That model then hangs bookworm's 6.1 kernel early in boot anyway, so the default is the
-//! Skylake-X model, which boots it; the arguments stay (it was not tried without them).
+//! 2.7 reports a compacted XSAVE size where Linux expects the standard one (and, as a Tiger
+//! Lake, the protection-key state's size as 0), and Linux then turns XSAVE off: no AVX at
+//! all, on the Skylake-X model too. Without those features the kernel saves the AVX-512
+//! state in the standard format. The Tiger Lake model then hangs bookworm's 6.1 kernel early
+//! in boot anyway, so the default is the Skylake-X model, which boots it.
 //!
 //! Emulation is slow, so the guest runs only the level tests and advent-unfold's quicker
 //! kernel tests ([`BINARIES`]).
