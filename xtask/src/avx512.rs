@@ -28,6 +28,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
+use crate::run_command;
+
 /// What `cargo xtask test-avx512` does.
 #[derive(Debug, Clone)]
 pub struct Avx512Options {
@@ -315,24 +317,17 @@ fn debian_kernel(work: &Path) -> Result<PathBuf> {
         .to_string();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     eprintln!("test-avx512: downloading {pkg}");
-    let status = Command::new("apt-get")
-        .args(["download", "-q", &pkg])
-        .current_dir(&dir)
-        .status()
-        .context("could not run apt-get download")?;
-    if !status.success() {
-        bail!("apt-get download {pkg} failed ({status})");
-    }
+    run_command(
+        Command::new("apt-get").args(["download", "-q", &pkg]).current_dir(&dir),
+        &format!("apt-get download {pkg}"),
+    )?;
     let deb = std::fs::read_dir(&dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .flatten()
         .map(|e| e.path())
         .find(|p| p.extension().is_some_and(|e| e == "deb"))
         .with_context(|| format!("apt-get download left no .deb in {}", dir.display()))?;
-    let status = Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&dir).status().context("could not run dpkg-deb")?;
-    if !status.success() {
-        bail!("dpkg-deb -x {} failed ({status})", deb.display());
-    }
+    run_command(Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&dir), &format!("dpkg-deb -x {}", deb.display()))?;
     find(&dir).with_context(|| format!("no boot/vmlinuz-* in {}", deb.display()))
 }
 
@@ -459,17 +454,15 @@ pub fn test_avx512(opts: &Avx512Options) -> Result<()> {
             .as_bytes(),
     )?;
     let iso = work.join("boot.iso");
-    let status = Command::new("xorriso")
-        .args(["-as", "mkisofs", "-quiet", "-o"])
-        .arg(&iso)
-        .args(["-b", "isolinux/isolinux.bin", "-c", "isolinux/boot.cat", "-no-emul-boot"])
-        .args(["-boot-load-size", "4", "-boot-info-table"])
-        .arg(&tree)
-        .status()
-        .context("could not run xorriso")?;
-    if !status.success() {
-        bail!("xorriso failed ({status})");
-    }
+    run_command(
+        Command::new("xorriso")
+            .args(["-as", "mkisofs", "-quiet", "-o"])
+            .arg(&iso)
+            .args(["-b", "isolinux/isolinux.bin", "-c", "isolinux/boot.cat", "-no-emul-boot"])
+            .args(["-boot-load-size", "4", "-boot-info-table"])
+            .arg(&tree),
+        "xorriso",
+    )?;
     let (serial, log, rc) = (work.join("serial.txt"), work.join("bochs.log"), work.join("bochsrc"));
     for f in [&serial, &log] {
         let _ = std::fs::remove_file(f);

@@ -21,6 +21,8 @@ use std::process::Command;
 
 use anyhow::{bail, Context, Result};
 
+use crate::run_command;
+
 /// The wheels of the environment, pinned to one CUDA release.
 pub const WHEELS: [&str; 8] = [
     "nvidia-cuda-nvcc==13.0.*",
@@ -60,15 +62,6 @@ pub struct CudaOptions {
     pub tests: bool,
 }
 
-/// Runs `cmd`, failing with its description unless it succeeds.
-fn run(cmd: &mut Command, what: &str) -> Result<()> {
-    let status = cmd.status().with_context(|| format!("could not start {what}"))?;
-    if !status.success() {
-        bail!("{what} failed ({status})");
-    }
-    Ok(())
-}
-
 /// The environment's CUDA root (`.../site-packages/nvidia/cu13`), making the environment
 /// first, or installing the wheels again when the set of [`WHEELS`] it was made with (its
 /// `advent-wheels.txt`) is not this one.
@@ -78,10 +71,10 @@ pub fn toolkit(venv: &Path) -> Result<PathBuf> {
     if std::fs::read_to_string(&stamp).ok().as_deref() != Some(want.as_str()) {
         eprintln!("cuda-build: installing {} into {}", WHEELS.join(" "), venv.display());
         if !venv.join("bin/pip").is_file() {
-            run(Command::new("python3").args(["-m", "venv"]).arg(venv), "python3 -m venv")?;
+            run_command(Command::new("python3").args(["-m", "venv"]).arg(venv), "python3 -m venv")?;
         }
         let mut pip = Command::new(venv.join("bin/pip"));
-        run(pip.args(["install", "--quiet"]).args(WHEELS), "pip install of the CUDA wheels")?;
+        run_command(pip.args(["install", "--quiet"]).args(WHEELS), "pip install of the CUDA wheels")?;
         std::fs::write(&stamp, &want)?;
     }
     let lib = std::fs::read_dir(venv.join("lib")).with_context(|| format!("reading {}", venv.join("lib").display()))?;
@@ -158,7 +151,7 @@ fn prepare_libs(lib: &Path, bindings: &Path, work: &Path) -> Result<()> {
     std::fs::create_dir_all(work)?;
     let src = work.join("libcuda_stub.c");
     std::fs::write(&src, stub_source(&names))?;
-    run(
+    run_command(
         Command::new("cc")
             .args(["-shared", "-fPIC", "-Wl,-soname,libcuda.so.1", "-o"])
             .arg(lib.join("libcuda.so"))
@@ -187,12 +180,12 @@ pub fn cuda_build(opts: &CudaOptions) -> Result<()> {
     let mut build = Command::new(&cargo);
     build.args(["build", "--release", "--locked", "-p", "advent-cli", "--features", "cuda"]);
     env(&mut build);
-    run(&mut build, "cargo build --features cuda")?;
+    run_command(&mut build, "cargo build --features cuda")?;
     if opts.tests {
         let mut tests = Command::new(&cargo);
         tests.args(["test", "--release", "--workspace", "--locked", "--no-run", "--features", &features]);
         env(&mut tests);
-        run(&mut tests, "cargo test --no-run --features cuda")?;
+        run_command(&mut tests, "cargo test --no-run --features cuda")?;
     }
     eprintln!(
         "cuda-build: {} (sm_{}); test binaries in {}; at run time put the CUDA 13 libraries \

@@ -115,16 +115,23 @@ pub fn advent_cli_binary(explicit: Option<PathBuf>) -> Result<PathBuf> {
     let root = workspace_root();
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
     eprintln!("building advent-cli (cargo build --release -p advent-cli)");
-    let status = std::process::Command::new(cargo)
-        .args(["build", "--release", "--locked", "-p", "advent-cli"])
-        .current_dir(&root)
-        .status()
-        .context("running cargo build")?;
-    if !status.success() {
-        bail!("cargo build --release -p advent-cli failed");
-    }
+    run_command(
+        std::process::Command::new(cargo)
+            .args(["build", "--release", "--locked", "-p", "advent-cli"])
+            .current_dir(&root),
+        "cargo build --release -p advent-cli",
+    )?;
     let target = std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root.join("target"), PathBuf::from);
     Ok(target.join("release").join(format!("advent-cli{}", std::env::consts::EXE_SUFFIX)))
+}
+
+/// Runs `cmd`, failing with its description `what` unless it starts and succeeds.
+pub(crate) fn run_command(cmd: &mut std::process::Command, what: &str) -> Result<()> {
+    let status = cmd.status().with_context(|| format!("could not start {what}"))?;
+    if !status.success() {
+        bail!("{what} failed ({status})");
+    }
+    Ok(())
 }
 
 /// The workspace's root folder.
